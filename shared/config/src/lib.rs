@@ -1,0 +1,547 @@
+//! Typed configuration of a terrain-ipp mission.
+//!
+//! Every key carries its unit in its name (`resolution_m`, `budget_s`). Files are TOML with unknown
+//! keys rejected; [`Config::validate`] adds the cross-field rules serde cannot express. Every error
+//! names the key path and the offending value so a user can fix the file from the message alone.
+//!
+//! The built-in defaults are the `paper-sim` preset (`configs/paper-sim.toml`, embedded at build
+//! time), so there is exactly one place where the paper's constants live.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// The paper's simulation preset, compiled in as the built-in defaults.
+pub const PAPER_SIM_TOML: &str = include_str!("../../../configs/paper-sim.toml");
+
+/// A configuration problem, always naming where it is and what value was found.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {reason}")]
+    Io { path: String, reason: String },
+    #[error("{origin}:{line}:{column}: {table}{message}")]
+    Parse {
+        origin: String,
+        line: usize,
+        column: usize,
+        /// `in [section] ` prefix when the error sits inside a table.
+        table: String,
+        message: String,
+    },
+    #[error("config key `{key}` = {value}: {reason}")]
+    Invalid {
+        key: String,
+        value: String,
+        reason: String,
+    },
+}
+
+impl ConfigError {
+    fn invalid(key: &str, value: impl fmt::Display, reason: impl Into<String>) -> Self {
+        ConfigError::Invalid {
+            key: key.to_string(),
+            value: value.to_string(),
+            reason: reason.into(),
+        }
+    }
+}
+
+/// The whole mission configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub grid: GridConfig,
+    pub gp: GpConfig,
+    pub sensor: SensorConfig,
+    pub ground_truth: GroundTruthConfig,
+    pub flight: FlightConfig,
+    pub metrics: MetricsConfig,
+}
+
+/// Regular grid over the field. Cells are row-major (`index = row * cols + col`); columns run
+/// along +x (east), rows along +y (north), cell (0, 0) sits at the lowest x and y.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridConfig {
+    pub rows: usize,
+    pub cols: usize,
+    pub resolution_m: f64,
+    /// World x of the centre of cell (row 0, col 0).
+    pub origin_x_m: f64,
+    /// World y of the centre of cell (row 0, col 0).
+    pub origin_y_m: f64,
+}
+
+/// Covariance function of the GP prior.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KernelKind {
+    Matern32,
+    Matern52,
+    SquaredExponential,
+}
+
+impl fmt::Display for KernelKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            KernelKind::Matern32 => "matern32",
+            KernelKind::Matern52 => "matern52",
+            KernelKind::SquaredExponential => "squared-exponential",
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GpConfig {
+    pub kernel: KernelKind,
+    pub length_scale_m: f64,
+    pub signal_variance: f64,
+    /// Pseudo-observation noise sigma_n^2 of Eq. (gp_cov).
+    pub noise_variance: f64,
+    /// Constant prior mean of every cell.
+    pub prior_mean: f64,
+    /// Resolution of the training inputs X when it differs from the map's (the paper's footnote).
+    /// Absent: X* = X.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_resolution_m: Option<f64>,
+}
+
+/// How the simulated camera draws its noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NoiseModel {
+    /// Standard deviation = sqrt(variance): what the filter assumes.
+    Correct,
+    /// The authors' simulator: the variance used as the standard deviation.
+    AuthorsBug,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// sigma^2(h) = noise_a * (1 - exp(-noise_b_per_m * h)).
+    pub noise_a: f64,
+    pub noise_b_per_m: f64,
+    /// Full field-of-view angle along x (columns).
+    pub fov_x_deg: f64,
+    /// Full field-of-view angle along y (rows).
+    pub fov_y_deg: f64,
+    pub noise_model: NoiseModel,
+    /// Resolution envelopes, lowest altitude first. Empty: full resolution at every altitude.
+    #[serde(default)]
+    pub envelopes: Vec<EnvelopeConfig>,
+}
+
+/// Above `above_altitude_m` one measurement averages a `downsample` x `downsample` block.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvelopeConfig {
+    pub above_altitude_m: f64,
+    pub downsample: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GroundTruthSource {
+    /// The authors' generator: disk moving average of white noise, min-max normalised.
+    RandomField,
+    /// A rows x cols array of f64 or f32 in a `.npy` file.
+    Npy,
+    /// A grayscale (or RGB, converted by luma) PNG of rows x cols pixels, scaled to [0, 1];
+    /// the top image row is the map's northmost row.
+    Png,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GroundTruthConfig {
+    pub source: GroundTruthSource,
+    /// Disk radii the random field draws from, one per seed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cluster_radii_cells: Vec<usize>,
+    /// File for the `npy` and `png` sources; relative paths resolve against the config file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<PathBuf>,
+}
+
+/// The flight: where it starts, what it may spend, where it may go, how often it captures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlightConfig {
+    pub start_x_m: f64,
+    pub start_y_m: f64,
+    pub start_altitude_m: f64,
+    pub budget_s: f64,
+    pub camera_rate_hz: f64,
+    pub x_min_m: f64,
+    pub x_max_m: f64,
+    pub y_min_m: f64,
+    pub y_max_m: f64,
+    pub altitude_min_m: f64,
+    pub altitude_max_m: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// Cells whose mean is >= this are "interesting" (mu_th); the thresholded trace sums only them.
+    pub interesting_threshold: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self::paper_sim()
+    }
+}
+
+impl Config {
+    /// The built-in defaults: the paper's simulation set-up.
+    pub fn paper_sim() -> Self {
+        match Self::from_toml_str(PAPER_SIM_TOML, "<built-in paper-sim>") {
+            Ok(config) => config,
+            // The preset is compiled in and covered by tests; failing here is a build defect.
+            Err(e) => panic!("built-in paper-sim preset is invalid: {e}"),
+        }
+    }
+
+    /// Reads, parses and validates a config file. Relative ground-truth paths resolve against the
+    /// file's folder.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let mut config = Self::from_toml_str(&text, &path.display().to_string())?;
+        if let Some(p) = config.ground_truth.path.as_mut()
+            && p.is_relative()
+            && let Some(dir) = path.parent()
+        {
+            *p = dir.join(&*p);
+        }
+        Ok(config)
+    }
+
+    /// Parses and validates TOML text; `origin` names the text in error messages.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| parse_error(&e, text, origin))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The resolved config as TOML (every key, defaults filled in).
+    pub fn to_toml_string(&self) -> String {
+        match toml::to_string_pretty(self) {
+            Ok(s) => s,
+            // Every field is a plain number, string, list or table: serialisation cannot fail.
+            Err(e) => panic!("config serialisation failed: {e}"),
+        }
+    }
+
+    /// Number of map cells.
+    pub fn cells(&self) -> usize {
+        self.grid.rows * self.grid.cols
+    }
+
+    /// Cross-field and range rules.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let g = &self.grid;
+        positive_count("grid.rows", g.rows)?;
+        positive_count("grid.cols", g.cols)?;
+        positive("grid.resolution_m", g.resolution_m)?;
+        finite("grid.origin_x_m", g.origin_x_m)?;
+        finite("grid.origin_y_m", g.origin_y_m)?;
+
+        let gp = &self.gp;
+        positive("gp.length_scale_m", gp.length_scale_m)?;
+        positive("gp.signal_variance", gp.signal_variance)?;
+        positive("gp.noise_variance", gp.noise_variance)?;
+        finite("gp.prior_mean", gp.prior_mean)?;
+        if let Some(r) = gp.training_resolution_m {
+            positive("gp.training_resolution_m", r)?;
+            let extent = g.resolution_m * g.rows.max(g.cols) as f64;
+            if r > extent {
+                return Err(ConfigError::invalid(
+                    "gp.training_resolution_m",
+                    r,
+                    format!("coarser than the whole map ({extent} m)"),
+                ));
+            }
+        }
+
+        let s = &self.sensor;
+        positive("sensor.noise_a", s.noise_a)?;
+        positive("sensor.noise_b_per_m", s.noise_b_per_m)?;
+        for (key, v) in [("sensor.fov_x_deg", s.fov_x_deg), ("sensor.fov_y_deg", s.fov_y_deg)] {
+            if !(v.is_finite() && v > 0.0 && v < 180.0) {
+                return Err(ConfigError::invalid(key, v, "must be in (0, 180) degrees"));
+            }
+        }
+        let mut last: Option<&EnvelopeConfig> = None;
+        for (i, e) in s.envelopes.iter().enumerate() {
+            let key = format!("sensor.envelopes[{i}]");
+            if !(e.above_altitude_m.is_finite() && e.above_altitude_m >= 0.0) {
+                return Err(ConfigError::invalid(
+                    &format!("{key}.above_altitude_m"),
+                    e.above_altitude_m,
+                    "must be a finite altitude >= 0",
+                ));
+            }
+            if e.downsample < 2 {
+                return Err(ConfigError::invalid(
+                    &format!("{key}.downsample"),
+                    e.downsample,
+                    "must be >= 2 (1 is full resolution, which needs no envelope)",
+                ));
+            }
+            if let Some(prev) = last {
+                if e.above_altitude_m <= prev.above_altitude_m {
+                    return Err(ConfigError::invalid(
+                        &format!("{key}.above_altitude_m"),
+                        e.above_altitude_m,
+                        format!(
+                            "envelopes must be listed by increasing altitude (previous: {})",
+                            prev.above_altitude_m
+                        ),
+                    ));
+                }
+                if e.downsample <= prev.downsample {
+                    return Err(ConfigError::invalid(
+                        &format!("{key}.downsample"),
+                        e.downsample,
+                        format!(
+                            "a higher envelope must downsample more (previous: {})",
+                            prev.downsample
+                        ),
+                    ));
+                }
+            }
+            last = Some(e);
+        }
+
+        let gt = &self.ground_truth;
+        match gt.source {
+            GroundTruthSource::RandomField => {
+                if gt.cluster_radii_cells.is_empty() {
+                    return Err(ConfigError::invalid(
+                        "ground_truth.cluster_radii_cells",
+                        "[]",
+                        "the random-field source needs at least one radius",
+                    ));
+                }
+                if let Some(&r) = gt.cluster_radii_cells.iter().find(|&&r| r == 0) {
+                    return Err(ConfigError::invalid(
+                        "ground_truth.cluster_radii_cells",
+                        r,
+                        "radii must be >= 1 cell",
+                    ));
+                }
+            }
+            GroundTruthSource::Npy | GroundTruthSource::Png => {
+                if gt.path.is_none() {
+                    return Err(ConfigError::invalid(
+                        "ground_truth.path",
+                        "(missing)",
+                        format!(
+                            "required for source = \"{}\"",
+                            if gt.source == GroundTruthSource::Npy {
+                                "npy"
+                            } else {
+                                "png"
+                            }
+                        ),
+                    ));
+                }
+            }
+        }
+
+        let f = &self.flight;
+        positive("flight.budget_s", f.budget_s)?;
+        positive("flight.camera_rate_hz", f.camera_rate_hz)?;
+        ordered("flight.x_min_m", f.x_min_m, "flight.x_max_m", f.x_max_m)?;
+        ordered("flight.y_min_m", f.y_min_m, "flight.y_max_m", f.y_max_m)?;
+        ordered(
+            "flight.altitude_min_m",
+            f.altitude_min_m,
+            "flight.altitude_max_m",
+            f.altitude_max_m,
+        )?;
+        if f.altitude_min_m <= 0.0 {
+            return Err(ConfigError::invalid(
+                "flight.altitude_min_m",
+                f.altitude_min_m,
+                "must be > 0 (the camera needs height above the ground)",
+            ));
+        }
+        within("flight.start_x_m", f.start_x_m, f.x_min_m, f.x_max_m)?;
+        within("flight.start_y_m", f.start_y_m, f.y_min_m, f.y_max_m)?;
+        within(
+            "flight.start_altitude_m",
+            f.start_altitude_m,
+            f.altitude_min_m,
+            f.altitude_max_m,
+        )?;
+
+        finite(
+            "metrics.interesting_threshold",
+            self.metrics.interesting_threshold,
+        )?;
+        Ok(())
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(key, v, "must be a finite number > 0"))
+    }
+}
+
+fn positive_count(key: &str, v: usize) -> Result<(), ConfigError> {
+    if v > 0 {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(key, v, "must be >= 1"))
+    }
+}
+
+fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(key, v, "must be a finite number"))
+    }
+}
+
+fn ordered(lo_key: &str, lo: f64, hi_key: &str, hi: f64) -> Result<(), ConfigError> {
+    finite(lo_key, lo)?;
+    finite(hi_key, hi)?;
+    if lo < hi {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(
+            lo_key,
+            lo,
+            format!("must be below `{hi_key}` = {hi}"),
+        ))
+    }
+}
+
+fn within(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(
+            key,
+            v,
+            format!("must lie within the flight bounds [{lo}, {hi}]"),
+        ))
+    }
+}
+
+/// Turns a toml error into one line: file, line, column, the enclosing `[table]`, the message.
+fn parse_error(e: &toml::de::Error, text: &str, origin: &str) -> ConfigError {
+    let (line, column, table) = match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            let table = before
+                .lines()
+                .rev()
+                .map(str::trim)
+                .find(|l| l.starts_with('['))
+                .map(|l| format!("in {} ", l.split('#').next().unwrap_or(l).trim()))
+                .unwrap_or_default();
+            (line, column, table)
+        }
+        None => (0, 0, String::new()),
+    };
+    ConfigError::Parse {
+        origin: origin.to_string(),
+        line,
+        column,
+        table,
+        message: e.message().trim().replace('\n', " "),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with(edit: impl Fn(&str) -> String) -> Result<Config, ConfigError> {
+        Config::from_toml_str(&edit(PAPER_SIM_TOML), "test.toml")
+    }
+
+    #[test]
+    fn paper_preset_parses_and_round_trips() {
+        let c = Config::paper_sim();
+        assert_eq!(c.cells(), 1600);
+        let again = Config::from_toml_str(&c.to_toml_string(), "round-trip").unwrap();
+        assert_eq!(c, again);
+    }
+
+    #[test]
+    fn unknown_key_names_table_and_key() {
+        let e = with(|t| t.replace("[sensor]\n", "[sensor]\nfov_z_deg = 3.0\n")).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("fov_z_deg"), "{msg}");
+        assert!(msg.contains("[sensor]"), "{msg}");
+        assert!(msg.starts_with("test.toml:"), "{msg}");
+    }
+
+    #[test]
+    fn negative_resolution_is_rejected_with_key_and_value() {
+        let e = with(|t| t.replace("resolution_m = 0.75", "resolution_m = -0.75")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "config key `grid.resolution_m` = -0.75: must be a finite number > 0"
+        );
+    }
+
+    #[test]
+    fn fov_of_180_or_more_is_rejected() {
+        let e = with(|t| t.replace("fov_y_deg = 60.0", "fov_y_deg = 180.0")).unwrap_err();
+        assert!(e.to_string().contains("`sensor.fov_y_deg` = 180"), "{e}");
+    }
+
+    #[test]
+    fn envelopes_out_of_order_are_rejected() {
+        let e = with(|t| {
+            t.replace(
+                "above_altitude_m = 10.0\ndownsample = 2\n",
+                "above_altitude_m = 10.0\ndownsample = 2\n\n[[sensor.envelopes]]\nabove_altitude_m = 5.0\ndownsample = 4\n",
+            )
+        })
+        .unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`sensor.envelopes[1].above_altitude_m` = 5"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn start_outside_bounds_is_rejected() {
+        let e = with(|t| t.replace("start_x_m = 7.5", "start_x_m = 70.5")).unwrap_err();
+        assert!(e.to_string().contains("`flight.start_x_m` = 70.5"), "{e}");
+    }
+
+    #[test]
+    fn file_source_needs_a_path() {
+        let e = with(|t| t.replace("source = \"random-field\"", "source = \"npy\"")).unwrap_err();
+        assert!(e.to_string().contains("ground_truth.path"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_reported_with_line() {
+        let e = with(|t| t.replace("rows = 40", "rows = \"forty\"")).unwrap_err();
+        let ConfigError::Parse { line, table, .. } = &e else {
+            panic!("expected a parse error, got {e}")
+        };
+        assert!(*line > 1, "{e}");
+        assert_eq!(table, "in [grid] ");
+    }
+}
