@@ -1,1 +1,178 @@
-fn main() {}
+//! `terrain-ipp`: the front door. Each subcommand is a small wrapper over the shared libraries.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use std::path::{Path, PathBuf};
+use terrain_config::{Config, KernelKind};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "terrain-ipp",
+    version,
+    about = "Multiresolution mapping and informative path planning for UAV terrain monitoring",
+    long_about = "Multiresolution mapping and informative path planning for UAV terrain monitoring \
+                  (Popovic et al., IROS 2017).\n\nWithout --config every command uses the built-in \
+                  defaults: the paper's simulation set-up (configs/paper-sim.toml)."
+)]
+struct Cli {
+    /// Log filter (error, warn, info, debug, trace, or a tracing directive).
+    #[arg(long, global = true, default_value = "info")]
+    log_level: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Debug, Clone)]
+struct ConfigArg {
+    /// Config file (TOML). Default: the built-in paper-sim preset.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+}
+
+impl ConfigArg {
+    fn load(&self) -> Result<Config> {
+        match &self.config {
+            Some(p) => Ok(Config::load(p)?),
+            None => Ok(Config::paper_sim()),
+        }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Validate a config file and print it fully resolved.
+    CheckConfig {
+        /// The config file.
+        file: PathBuf,
+    },
+    /// Fuse your own flight plan (a CSV of capture poses) over a simulated field.
+    Survey {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// CSV with header `x,y,altitude` (metres, config frame) and optionally `t_s`.
+        #[arg(long)]
+        poses: PathBuf,
+        /// Seed of the ground truth and the camera noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Run directory to write. Default: runs/survey-<seed>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
+    TrainGp {
+        /// Cell size of the maps, metres.
+        #[arg(long)]
+        resolution_m: f64,
+        /// Covariance function.
+        #[arg(long, value_enum, default_value = "matern32")]
+        kernel: KernelArg,
+        /// Maps as 2-D .npy arrays (all the same shape).
+        #[arg(required = true)]
+        maps: Vec<PathBuf>,
+    },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum KernelArg {
+    Matern32,
+    Matern52,
+    SquaredExponential,
+}
+
+impl From<KernelArg> for KernelKind {
+    fn from(k: KernelArg) -> Self {
+        match k {
+            KernelArg::Matern32 => KernelKind::Matern32,
+            KernelArg::Matern52 => KernelKind::Matern52,
+            KernelArg::SquaredExponential => KernelKind::SquaredExponential,
+        }
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_tracing(&cli.log_level);
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn init_tracing(level: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .or_else(|_| tracing_subscriber::EnvFilter::try_new(level))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .without_time()
+        .init();
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::CheckConfig { file } => {
+            let config = Config::load(&file)?;
+            print!("{}", config.to_toml_string());
+            Ok(())
+        }
+        Command::Survey {
+            config,
+            poses,
+            seed,
+            out,
+        } => {
+            let cfg = config.load()?;
+            let pose_list = terrain_sim::io::read_poses(&poses)?;
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/survey-{seed}")));
+            let report =
+                terrain_sim::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
+                    tracing::info!("{line}")
+                })?;
+            let m = report.final_metrics;
+            println!(
+                "survey: {} captures, {} measurements fused; Tr(P) = {:.4}, RMSE = {:.4}, WRMSE = {:.4}, MLL = {:.4}, WMLL = {:.4}",
+                report.frames, report.measurements, m.trace, m.rmse, m.wrmse, m.mll, m.wmll
+            );
+            println!("run directory: {}", report.out.display());
+            Ok(())
+        }
+        Command::TrainGp {
+            resolution_m,
+            kernel,
+            maps,
+        } => train_gp(resolution_m, kernel.into(), &maps),
+    }
+}
+
+fn train_gp(resolution_m: f64, kind: KernelKind, paths: &[PathBuf]) -> Result<()> {
+    if !(resolution_m.is_finite() && resolution_m > 0.0) {
+        bail!("--resolution-m = {resolution_m}: must be a finite number > 0");
+    }
+    let mut maps = Vec::new();
+    let mut shape: Option<(usize, usize, &Path)> = None;
+    for p in paths {
+        let a = terrain_sim::io::read_npy(p)?;
+        if let Some((r, c, first)) = shape {
+            terrain_sim::io::check_field(p, &a, r, c)
+                .with_context(|| format!("all maps must have the shape of {}", first.display()))?;
+        } else {
+            terrain_sim::io::check_field(p, &a, a.rows, a.cols)?;
+            shape = Some((a.rows, a.cols, p));
+        }
+        maps.push(a.data);
+    }
+    let Some((rows, cols, _)) = shape else {
+        bail!("no maps given");
+    };
+    let grid = terrain_mapping::Grid::new(rows, cols, resolution_m, 0.0, 0.0);
+    tracing::info!(
+        "fitting {kind} to {} map(s) of {rows} x {cols} cells",
+        maps.len()
+    );
+    let fit = terrain_mapping::gp_train::fit_gp(&grid, &maps, kind, &Default::default())?;
+    print!("{}", fit.to_toml());
+    Ok(())
+}

@@ -56,6 +56,9 @@ pub struct Config {
     pub ground_truth: GroundTruthConfig,
     pub flight: FlightConfig,
     pub metrics: MetricsConfig,
+    pub planning: PlanningConfig,
+    pub cmaes: CmaesConfig,
+    pub coverage: CoverageConfig,
 }
 
 /// Regular grid over the field. Cells are row-major (`index = row * cols + col`); columns run
@@ -189,6 +192,73 @@ pub struct MetricsConfig {
     pub interesting_threshold: f64,
 }
 
+/// The informative objective's form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObjectiveForm {
+    /// gain / max(T, 1/f).
+    Rate,
+    /// gain * e^(-lambda T).
+    Exponential,
+}
+
+/// Trajectories, the objective and the lattice (Sections V-A, V-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanningConfig {
+    /// N control waypoints per plan, the UAV's position included.
+    pub control_points: usize,
+    /// Reference speed and acceleration of the segment-time heuristic.
+    pub max_speed_mps: f64,
+    pub max_accel_mps2: f64,
+    /// Coefficients per polynomial segment (12 = degree 11, the paper's "order 12").
+    pub polynomial_coeffs: usize,
+    /// Minimised derivative: 2 = acceleration (the authors' code), 4 = snap (the paper's text).
+    pub minimised_derivative: usize,
+    /// Plans with more measurements are rejected.
+    pub max_measurements: usize,
+    pub objective: ObjectiveForm,
+    /// lambda of the exponential form.
+    pub exponential_lambda_per_s: f64,
+    /// Count only cells whose mean is >= metrics.interesting_threshold in the objective.
+    pub use_threshold: bool,
+    /// The lattice search scores the thresholded trace too (the authors' search used the full trace).
+    pub lattice_uses_threshold: bool,
+    /// Lattice levels; the point count falls linearly from `lattice_points_lowest` to 1.
+    pub lattice_altitudes_m: Vec<f64>,
+    pub lattice_points_lowest: usize,
+    /// Spacing of the samples that keep a plan inside the flight bounds.
+    pub bounds_check_dt_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CmaesConfig {
+    pub population: usize,
+    pub max_iterations: usize,
+    /// Initial step sizes per waypoint coordinate.
+    pub step_xy_m: f64,
+    pub step_altitude_m: f64,
+    /// Threads evaluating a population (0: all cores).
+    pub threads: usize,
+}
+
+/// The lawnmower baseline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoverageConfig {
+    pub altitude_m: f64,
+    /// Reference speed; absent: the speed at which the pattern takes the whole budget.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_mps: Option<f64>,
+    /// Distance between legs; absent: one footprint width.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leg_spacing_m: Option<f64>,
+    /// Distance between waypoints along a leg; absent: half a footprint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waypoint_spacing_m: Option<f64>,
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self::paper_sim()
@@ -272,7 +342,10 @@ impl Config {
         let s = &self.sensor;
         positive("sensor.noise_a", s.noise_a)?;
         positive("sensor.noise_b_per_m", s.noise_b_per_m)?;
-        for (key, v) in [("sensor.fov_x_deg", s.fov_x_deg), ("sensor.fov_y_deg", s.fov_y_deg)] {
+        for (key, v) in [
+            ("sensor.fov_x_deg", s.fov_x_deg),
+            ("sensor.fov_y_deg", s.fov_y_deg),
+        ] {
             if !(v.is_finite() && v > 0.0 && v < 180.0) {
                 return Err(ConfigError::invalid(key, v, "must be in (0, 180) degrees"));
             }
@@ -386,6 +459,99 @@ impl Config {
             "metrics.interesting_threshold",
             self.metrics.interesting_threshold,
         )?;
+        self.validate_planning()
+    }
+
+    fn validate_planning(&self) -> Result<(), ConfigError> {
+        let p = &self.planning;
+        if p.control_points < 2 {
+            return Err(ConfigError::invalid(
+                "planning.control_points",
+                p.control_points,
+                "must be >= 2 (the UAV's position and at least one waypoint)",
+            ));
+        }
+        positive("planning.max_speed_mps", p.max_speed_mps)?;
+        positive("planning.max_accel_mps2", p.max_accel_mps2)?;
+        if !(1..=6).contains(&p.minimised_derivative) {
+            return Err(ConfigError::invalid(
+                "planning.minimised_derivative",
+                p.minimised_derivative,
+                "must be 1..=6 (2 = acceleration, 4 = snap)",
+            ));
+        }
+        if !p.polynomial_coeffs.is_multiple_of(2)
+            || p.polynomial_coeffs < 2 * p.minimised_derivative
+            || p.polynomial_coeffs > 14
+        {
+            return Err(ConfigError::invalid(
+                "planning.polynomial_coeffs",
+                p.polynomial_coeffs,
+                format!(
+                    "must be even, >= 2 x minimised_derivative ({}) and <= 14",
+                    2 * p.minimised_derivative
+                ),
+            ));
+        }
+        positive_count("planning.max_measurements", p.max_measurements)?;
+        if !(p.exponential_lambda_per_s.is_finite() && p.exponential_lambda_per_s >= 0.0) {
+            return Err(ConfigError::invalid(
+                "planning.exponential_lambda_per_s",
+                p.exponential_lambda_per_s,
+                "must be a finite number >= 0",
+            ));
+        }
+        if p.lattice_altitudes_m.is_empty() {
+            return Err(ConfigError::invalid(
+                "planning.lattice_altitudes_m",
+                "[]",
+                "needs at least one level",
+            ));
+        }
+        let f = &self.flight;
+        for (i, &h) in p.lattice_altitudes_m.iter().enumerate() {
+            if !(h.is_finite() && h >= f.altitude_min_m && h <= f.altitude_max_m) {
+                return Err(ConfigError::invalid(
+                    &format!("planning.lattice_altitudes_m[{i}]"),
+                    h,
+                    format!(
+                        "must lie within the flight altitudes [{}, {}]",
+                        f.altitude_min_m, f.altitude_max_m
+                    ),
+                ));
+            }
+        }
+        positive_count("planning.lattice_points_lowest", p.lattice_points_lowest)?;
+        positive("planning.bounds_check_dt_s", p.bounds_check_dt_s)?;
+
+        let c = &self.cmaes;
+        if c.population < 2 {
+            return Err(ConfigError::invalid(
+                "cmaes.population",
+                c.population,
+                "must be >= 2",
+            ));
+        }
+        positive_count("cmaes.max_iterations", c.max_iterations)?;
+        positive("cmaes.step_xy_m", c.step_xy_m)?;
+        positive("cmaes.step_altitude_m", c.step_altitude_m)?;
+
+        let cov = &self.coverage;
+        within(
+            "coverage.altitude_m",
+            cov.altitude_m,
+            f.altitude_min_m,
+            f.altitude_max_m,
+        )?;
+        for (key, v) in [
+            ("coverage.speed_mps", cov.speed_mps),
+            ("coverage.leg_spacing_m", cov.leg_spacing_m),
+            ("coverage.waypoint_spacing_m", cov.waypoint_spacing_m),
+        ] {
+            if let Some(v) = v {
+                positive(key, v)?;
+            }
+        }
         Ok(())
     }
 }

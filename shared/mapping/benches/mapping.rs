@@ -1,1 +1,71 @@
-fn main(){}
+//! Mapping benchmarks: prior build at n = 1600 and 6400; one fusion update at n = 1600 for a
+//! 15 x 15 capture at 8.66 m (m = 225) and a 2 x 2-block capture at 25 m (m = 400).
+//! Single-threaded (`Par::Seq`) unless the name says otherwise.
+//!
+//! Run: `cargo bench -p terrain-mapping --bench mapping`
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use terrain_config::KernelKind;
+use terrain_mapping::{GaussianMap, Grid, Kernel, Measurement, Par, SensorModel, prior_covariance};
+
+fn paper_kernel() -> Kernel {
+    Kernel::new(KernelKind::Matern32, 1.3f64.exp() * 0.75, 0.6f64.exp())
+}
+
+fn grid(side: usize) -> Grid {
+    // Same 0.75 m cells; the 6400-cell map is 60 x 60 m.
+    let origin = -(side as f64) * 0.75 / 2.0 + 0.75;
+    Grid::new(side, side, 0.75, origin, origin)
+}
+
+fn prior(c: &mut Criterion) {
+    let mut g = c.benchmark_group("prior_build");
+    g.sample_size(10);
+    for side in [40usize, 80] {
+        let gr = grid(side);
+        g.bench_with_input(BenchmarkId::new("seq", gr.cells()), &gr, |b, gr| {
+            b.iter(|| {
+                prior_covariance(black_box(gr), &paper_kernel(), 0.7f64.exp(), None, Par::Seq)
+                    .unwrap()
+            })
+        });
+    }
+    g.finish();
+}
+
+fn fusion(c: &mut Criterion) {
+    let gr = grid(40);
+    let p = prior_covariance(&gr, &paper_kernel(), 0.7f64.exp(), None, Par::Seq).unwrap();
+    let sensor = SensorModel {
+        noise_a: 0.05,
+        noise_b_per_m: 0.2,
+        fov_x_deg: 60.0,
+        fov_y_deg: 60.0,
+        envelopes: vec![(10.0, 2)],
+    };
+    let mut g = c.benchmark_group("fusion_update_n1600");
+    for (label, h) in [("m225_8.66m", 8.66), ("m400_25m", 25.0)] {
+        let batch: Vec<Measurement> = sensor
+            .capture_blocks(&gr, 0.0, 0.0, h)
+            .into_iter()
+            .map(|block| Measurement {
+                block,
+                value: 0.6,
+                variance: sensor.variance(h),
+            })
+            .collect();
+        let base = GaussianMap::new(gr, 0.5, p.clone());
+        g.bench_function(BenchmarkId::new("seq", label), |b| {
+            b.iter_batched_ref(
+                || base.clone(),
+                |map| map.fuse(black_box(&batch)).unwrap(),
+                criterion::BatchSize::LargeInput,
+            )
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, fusion, prior);
+criterion_main!(benches);

@@ -35,6 +35,7 @@ pub enum FusionError {
 #[derive(Debug, Default, Clone)]
 pub struct Workspace {
     pht: Vec<f64>,
+    tile: Vec<f64>,
     s: Vec<f64>,
     innov: Vec<f64>,
 }
@@ -77,7 +78,11 @@ pub fn validate(grid: &Grid, batch: &[Measurement]) -> Result<(), FusionError> {
     Ok(())
 }
 
-fn validate_observation(grid: &Grid, index: usize, o: &impl Observation) -> Result<(), FusionError> {
+fn validate_observation(
+    grid: &Grid,
+    index: usize,
+    o: &impl Observation,
+) -> Result<(), FusionError> {
     let block = o.block();
     if !block.fits(grid) {
         return Err(FusionError::BlockOutOfRange {
@@ -184,23 +189,77 @@ fn kalman_update<O: Observation>(
         faer::linalg::matmul::matmul(mu, Accum::Add, w, y, 1.0, par);
     }
 
-    // P <- P - W W^T on the lower triangle, then mirror.
-    {
-        let p = MatMut::from_column_major_slice_mut(cov, n, n);
-        faer::linalg::matmul::triangular::matmul(
-            p,
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            w,
-            BlockStructure::Rectangular,
-            w.transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            par,
-        );
-    }
-    mirror_lower(cov, n);
+    symmetric_downdate(cov, n, w, &mut ws.tile, par);
     Ok(())
+}
+
+/// Tile edge of the symmetric downdate: a tile of W W^T (TILE^2 f64) stays in L2 while it is
+/// subtracted from both of its mirror positions.
+const TILE: usize = 192;
+
+/// P <- P - W W^T, keeping P exactly symmetric. Each off-diagonal tile of W W^T is computed once
+/// and subtracted from (I, J) and, transposed, from (J, I) while still in cache; diagonal tiles use
+/// faer's lower-triangular product and are mirrored. Half the flops of a full product and no
+/// separate pass over the matrix to mirror it.
+pub fn symmetric_downdate(
+    cov: &mut [f64],
+    n: usize,
+    w: MatRef<'_, f64>,
+    tile: &mut Vec<f64>,
+    par: Par,
+) {
+    tile.clear();
+    tile.resize(TILE * TILE, 0.0);
+    for jb in (0..n).step_by(TILE) {
+        let nj = TILE.min(n - jb);
+        let wj = w.subrows(jb, nj);
+        for ib in (jb..n).step_by(TILE) {
+            let ni = TILE.min(n - ib);
+            let wi = w.subrows(ib, ni);
+            let c = MatMut::from_column_major_slice_mut(&mut tile[..ni * nj], ni, nj);
+            if ib == jb {
+                faer::linalg::matmul::triangular::matmul(
+                    c,
+                    BlockStructure::TriangularLower,
+                    Accum::Replace,
+                    wi,
+                    BlockStructure::Rectangular,
+                    wj.transpose(),
+                    BlockStructure::Rectangular,
+                    1.0,
+                    par,
+                );
+                for jj in 0..nj {
+                    for ii in jj..ni {
+                        let v = tile[ii + jj * ni];
+                        let (gi, gj) = (ib + ii, jb + jj);
+                        cov[gi + gj * n] -= v;
+                        if gi != gj {
+                            cov[gj + gi * n] = cov[gi + gj * n];
+                        }
+                    }
+                }
+            } else {
+                faer::linalg::matmul::matmul(c, Accum::Replace, wi, wj.transpose(), 1.0, par);
+                for jj in 0..nj {
+                    let col = &tile[jj * ni..(jj + 1) * ni];
+                    let gj = jb + jj;
+                    let dst = &mut cov[ib + gj * n..ib + ni + gj * n];
+                    for (d, v) in dst.iter_mut().zip(col) {
+                        *d -= v;
+                    }
+                }
+                for ii in 0..ni {
+                    let gi = ib + ii;
+                    for jj in 0..nj {
+                        let gj = jb + jj;
+                        // (gj, gi) mirrors (gi, gj), which now holds the updated value.
+                        cov[gj + gi * n] = cov[gi + gj * n];
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Copies the strict lower triangle of a column-major n x n matrix onto its upper triangle, in
@@ -330,7 +389,14 @@ mod tests {
         (GaussianMap::new(grid, 0.5, p), s)
     }
 
-    fn capture(map: &GaussianMap, s: &SensorModel, x: f64, y: f64, h: f64, z: f64) -> Vec<Measurement> {
+    fn capture(
+        map: &GaussianMap,
+        s: &SensorModel,
+        x: f64,
+        y: f64,
+        h: f64,
+        z: f64,
+    ) -> Vec<Measurement> {
         s.capture_blocks(&map.grid, x, y, h)
             .into_iter()
             .map(|block| Measurement {
@@ -373,7 +439,10 @@ mod tests {
     }
 
     fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
     }
 
     #[test]
@@ -383,7 +452,11 @@ mod tests {
         let batch = capture(&map, &s, 7.5, 7.5, 8.66, 0.7);
         assert_eq!(batch.len(), 225);
         map.fuse(&batch).unwrap();
-        assert!((map.trace() - 331.8561).abs() < 1e-3, "Tr(P) = {}", map.trace());
+        assert!(
+            (map.trace() - 331.8561).abs() < 1e-3,
+            "Tr(P) = {}",
+            map.trace()
+        );
     }
 
     #[test]
@@ -392,7 +465,11 @@ mod tests {
         let batch = capture(&map, &s, -10.0, -10.0, 8.66, 0.3);
         assert_eq!(batch.len(), 14 * 14);
         map.fuse(&batch).unwrap();
-        assert!((map.trace() - 339.3582).abs() < 1e-3, "Tr(P) = {}", map.trace());
+        assert!(
+            (map.trace() - 339.3582).abs() < 1e-3,
+            "Tr(P) = {}",
+            map.trace()
+        );
     }
 
     #[test]
@@ -481,7 +558,11 @@ mod tests {
                 assert_eq!(map.cov[i * n + j], map.cov[j * n + i]);
             }
         }
-        assert!(MatRef::from_column_major_slice(&map.cov, n, n).llt(Side::Lower).is_ok());
+        assert!(
+            MatRef::from_column_major_slice(&map.cov, n, n)
+                .llt(Side::Lower)
+                .is_ok()
+        );
         assert!(map.mean.iter().all(|v| v.is_finite()));
     }
 

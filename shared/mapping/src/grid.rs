@@ -18,7 +18,13 @@ pub struct Grid {
 }
 
 impl Grid {
-    pub fn new(rows: usize, cols: usize, resolution_m: f64, origin_x_m: f64, origin_y_m: f64) -> Self {
+    pub fn new(
+        rows: usize,
+        cols: usize,
+        resolution_m: f64,
+        origin_x_m: f64,
+        origin_y_m: f64,
+    ) -> Self {
         Self {
             rows,
             cols,

@@ -73,7 +73,9 @@ impl Kernel {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PriorError {
-    #[error("K + sigma_n^2 I is not positive definite (pivot {index}); check the GP hyperparameters")]
+    #[error(
+        "K + sigma_n^2 I is not positive definite (pivot {index}); check the GP hyperparameters"
+    )]
     NotPositiveDefinite { index: usize },
 }
 
@@ -99,11 +101,11 @@ pub fn prior_covariance(
             for i in 0..n {
                 a[(i, i)] += noise_variance;
             }
-            let llt = a
-                .llt(Side::Lower)
-                .map_err(|faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }| {
+            let llt = a.llt(Side::Lower).map_err(
+                |faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }| {
                     PriorError::NotPositiveDefinite { index }
-                })?;
+                },
+            )?;
             let inv = llt.inverse();
             let s2 = noise_variance * noise_variance;
             for j in 0..n {
@@ -120,14 +122,18 @@ pub fn prior_covariance(
             for i in 0..train.len() {
                 a[(i, i)] += noise_variance;
             }
-            let llt = a
-                .llt(Side::Lower)
-                .map_err(|faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }| {
+            let llt = a.llt(Side::Lower).map_err(
+                |faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }| {
                     PriorError::NotPositiveDefinite { index }
-                })?;
+                },
+            )?;
             // V = L^-1 K(X, X*); P = K(X*, X*) - V^T V.
             let mut v = kernel.gram(&train, &pred);
-            faer::linalg::triangular_solve::solve_lower_triangular_in_place(llt.L(), v.as_mut(), par);
+            faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+                llt.L(),
+                v.as_mut(),
+                par,
+            );
             let kss = kernel.gram(&pred, &pred);
             let mut out = MatRef::from_column_major_slice(&p, n, n).to_owned();
             faer::linalg::matmul::matmul(
@@ -248,7 +254,8 @@ mod tests {
         let grid = Grid::new(12, 12, 0.5, 0.0, 0.0);
         let tg = training_grid(&grid, 1.0);
         assert_eq!((tg.rows, tg.cols), (6, 6));
-        let p = prior_covariance(&grid, &paper_kernel(), 0.7f64.exp(), Some(1.0), Par::Seq).unwrap();
+        let p =
+            prior_covariance(&grid, &paper_kernel(), 0.7f64.exp(), Some(1.0), Par::Seq).unwrap();
         let n = grid.cells();
         let m = MatRef::from_column_major_slice(&p, n, n);
         for i in 0..n {

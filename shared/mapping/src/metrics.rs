@@ -28,9 +28,12 @@ pub fn trace_interesting(mean: &[f64], variances: &[f64], threshold: f64) -> f64
 /// A constant ground truth weighs every cell equally.
 pub fn weights(ground_truth: &[f64]) -> Vec<f64> {
     let lo = ground_truth.iter().cloned().fold(f64::INFINITY, f64::min);
-    let hi = ground_truth.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let hi = ground_truth
+        .iter()
+        .cloned()
+        .fold(f64::NEG_INFINITY, f64::max);
     let n = ground_truth.len() as f64;
-    if !(hi > lo) {
+    if hi <= lo || !hi.is_finite() || !lo.is_finite() {
         return vec![1.0 / n; ground_truth.len()];
     }
     let w: Vec<f64> = ground_truth.iter().map(|g| (g - lo) / (hi - lo)).collect();
@@ -81,12 +84,17 @@ mod tests {
         let var = [0.1, 0.2, 0.3, 0.4];
         let m = compute(&mu, &var, &gt, 0.5);
         // Errors 0.1, 0, 0.3, 0.
-        assert!((m.rmse - (0.1f64.powi(2) + 0.3f64.powi(2)) .sqrt() / 2.0).abs() < 1e-15);
+        assert!((m.rmse - (0.1f64.powi(2) + 0.3f64.powi(2)).sqrt() / 2.0).abs() < 1e-15);
         // Weights (0, .5, 1, 1) / 2.5.
         let wrmse = (1.0 / 2.5 * 0.09f64).sqrt();
         assert!((m.wrmse - wrmse).abs() < 1e-15);
         let loss = |p: f64, e: f64| 0.5 * (2.0 * PI * p).ln() + e * e / (2.0 * p);
-        let l = [loss(0.1, 0.1), loss(0.2, 0.0), loss(0.3, 0.3), loss(0.4, 0.0)];
+        let l = [
+            loss(0.1, 0.1),
+            loss(0.2, 0.0),
+            loss(0.3, 0.3),
+            loss(0.4, 0.0),
+        ];
         assert!((m.mll - l.iter().sum::<f64>() / 4.0).abs() < 1e-14);
         let wmll = (0.5 * l[1] + l[2] + l[3]) / 2.5;
         assert!((m.wmll - wmll).abs() < 1e-14);

@@ -29,8 +29,14 @@ impl Block {
     pub fn fits(&self, grid: &Grid) -> bool {
         self.rows > 0
             && self.cols > 0
-            && self.row.checked_add(self.rows).is_some_and(|e| e <= grid.rows)
-            && self.col.checked_add(self.cols).is_some_and(|e| e <= grid.cols)
+            && self
+                .row
+                .checked_add(self.rows)
+                .is_some_and(|e| e <= grid.rows)
+            && self
+                .col
+                .checked_add(self.cols)
+                .is_some_and(|e| e <= grid.cols)
     }
 }
 
@@ -87,7 +93,7 @@ impl SensorModel {
         let edge = |fov_deg: f64| {
             let e = (2.0 * altitude_m * (fov_deg.to_radians() / 2.0).tan() / resolution_m).ceil();
             let e = e.max(1.0) as usize;
-            if e % 2 == 0 { e + 1 } else { e }
+            if e.is_multiple_of(2) { e + 1 } else { e }
         };
         (edge(self.fov_y_deg), edge(self.fov_x_deg))
     }
@@ -177,7 +183,11 @@ mod tests {
     fn variances_match_the_notes() {
         let (_, s) = paper();
         for (h, v) in [(1.0, 0.00906), (8.66, 0.041153), (26.0, 0.04972)] {
-            assert!((s.variance(h) - v).abs() < 5e-6, "h = {h}: {}", s.variance(h));
+            assert!(
+                (s.variance(h) - v).abs() < 5e-6,
+                "h = {h}: {}",
+                s.variance(h)
+            );
         }
     }
 

@@ -1,0 +1,10 @@
+//! The planning core of terrain-ipp (Section V of Popovic et al., IROS 2017): polynomial
+//! trajectories, the informative objective, the lattice and its greedy search, CMA-ES, the
+//! coverage baseline, and one replan combining them.
+
+pub mod cmaes;
+pub mod coverage;
+pub mod lattice;
+pub mod objective;
+pub mod planner;
+pub mod trajectory;

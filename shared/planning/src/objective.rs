@@ -1,0 +1,637 @@
+//! The informative objective of a candidate plan (Eqs. ipp_problem and info_objective).
+//!
+//! A plan's value is the reduction of Tr(P) (optionally only over "interesting" cells, those whose
+//! mean is >= mu_th) after predicting every measurement along it, divided by max(T, 1/f) ("rate"),
+//! or multiplied by e^(-lambda T) ("exponential", RIG-tree's form).
+//!
+//! Exact and fast: the predicted covariance does not depend on measured values, and fusing a plan's
+//! measurements one by one equals one batch update with all of them. Identical blocks seen more than
+//! once carry the same row of H, so they merge exactly into one row whose information 1/r is the sum
+//! of theirs. With the M unique rows H' and their noise R':
+//!
+//!   gain = tr_I(P H'^T S^-1 H' P) = tr(S^-1 C),  S = H' P H'^T + R',  C = H' Q H'^T,
+//!
+//! where Q = P D_I P (D_I selects the interesting cells) is computed once per replan. An evaluation
+//! then costs about M^3 / 2 instead of n^2 per predicted measurement.
+
+use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Accum, MatMut, MatRef, Par, Side};
+use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
+use terrain_mapping::{Block, Grid, SensorModel};
+
+/// How a plan's information gain and its duration combine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ObjectiveKind {
+    /// gain / max(T, 1/f).
+    Rate,
+    /// gain * e^(-lambda T).
+    Exponential { lambda_per_s: f64 },
+}
+
+/// An axis-aligned box in (x, y, altitude), metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+impl Bounds {
+    pub fn contains(&self, p: [f64; 3]) -> bool {
+        (0..3).all(|k| p[k] >= self.min[k] && p[k] <= self.max[k])
+    }
+
+    pub fn clamp(&self, p: [f64; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|k| p[k].clamp(self.min[k], self.max[k]))
+    }
+
+    /// Tolerance of the feasibility check, metres: a polynomial that touches a bound at a waypoint
+    /// may step a rounding error past it.
+    pub const SLACK_M: f64 = 1e-9;
+
+    fn contains_with_slack(&self, p: [f64; 3]) -> bool {
+        (0..3).all(|k| p[k] >= self.min[k] - Self::SLACK_M && p[k] <= self.max[k] + Self::SLACK_M)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectiveOptions {
+    pub kind: ObjectiveKind,
+    /// mu_th: count only cells whose mean is >= this. None: the whole trace.
+    pub threshold: Option<f64>,
+    /// Plans with more measurements are rejected (the paper's limit of 10).
+    pub max_measurements: usize,
+    pub camera_rate_hz: f64,
+    pub bounds: Bounds,
+    /// Spacing of the samples that check a plan stays inside `bounds`, seconds.
+    pub bounds_check_dt_s: f64,
+}
+
+/// Why a plan was rejected.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rejection {
+    TooManyMeasurements(usize),
+    /// Time and position of the first sample outside the bounds.
+    OutOfBounds {
+        t_s: f64,
+        position: [f64; 3],
+    },
+    Trajectory(TrajectoryError),
+}
+
+/// The value of one candidate plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    /// The objective to maximise; -inf when rejected.
+    pub value: f64,
+    pub gain: f64,
+    pub duration_s: f64,
+    pub measurements: usize,
+    pub rejection: Option<Rejection>,
+}
+
+impl Evaluation {
+    fn rejected(r: Rejection, duration_s: f64, measurements: usize) -> Self {
+        Self {
+            value: f64::NEG_INFINITY,
+            gain: 0.0,
+            duration_s,
+            measurements,
+            rejection: Some(r),
+        }
+    }
+
+    pub fn feasible(&self) -> bool {
+        self.rejection.is_none()
+    }
+}
+
+/// How C = H' Q H'^T is obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GainMethod {
+    /// Precompute Q = P D_I P (n x n) once; evaluations gather from it. Best for many evaluations
+    /// on maps up to a few thousand cells.
+    Gram,
+    /// C = F^T F with F = rows I of P H'^T, per evaluation; no n x n precomputation.
+    Direct,
+}
+
+/// A read-only view of a map snapshot: geometry, mean and covariance (n x n, symmetric).
+#[derive(Debug, Clone, Copy)]
+pub struct MapView<'a> {
+    pub grid: Grid,
+    pub mean: &'a [f64],
+    pub cov: &'a [f64],
+}
+
+/// Everything one replan needs to score candidates, built once from a map snapshot. Shared by
+/// reference across worker threads; each evaluation is single-threaded.
+pub struct Evaluator<'a> {
+    pub grid: Grid,
+    pub sensor: &'a SensorModel,
+    /// n x n symmetric covariance of the snapshot.
+    pub cov: &'a [f64],
+    pub options: ObjectiveOptions,
+    pub trajectory: TrajectoryOptions,
+    /// Indices of the cells the gain counts.
+    interesting: Vec<usize>,
+    method: GainMethod,
+    /// P D_I P when `method == Gram`.
+    q: Vec<f64>,
+}
+
+impl<'a> Evaluator<'a> {
+    /// Prepares a replan on a snapshot (mean and covariance). The threshold set is taken from this
+    /// mean, as the authors' objective does.
+    pub fn new(
+        map: MapView<'a>,
+        sensor: &'a SensorModel,
+        options: ObjectiveOptions,
+        trajectory: TrajectoryOptions,
+        method: GainMethod,
+        par: Par,
+    ) -> Self {
+        let MapView { grid, mean, cov } = map;
+        let n = grid.cells();
+        assert_eq!(cov.len(), n * n, "covariance is not n x n");
+        assert_eq!(mean.len(), n, "mean has the wrong length");
+        let interesting: Vec<usize> = match options.threshold {
+            Some(th) => (0..n).filter(|&i| mean[i] >= th).collect(),
+            None => (0..n).collect(),
+        };
+        let q = match method {
+            GainMethod::Gram => gram(cov, n, &interesting, par),
+            GainMethod::Direct => Vec::new(),
+        };
+        Self {
+            grid,
+            sensor,
+            cov,
+            options,
+            trajectory,
+            interesting,
+            method,
+            q,
+        }
+    }
+
+    /// Cells the gain counts.
+    pub fn interesting_cells(&self) -> &[usize] {
+        &self.interesting
+    }
+
+    /// Sum of the snapshot's variances over the counted cells.
+    pub fn counted_trace(&self) -> f64 {
+        let n = self.grid.cells();
+        self.interesting.iter().map(|&i| self.cov[i * n + i]).sum()
+    }
+
+    /// The measurement sites of a trajectory: every 1/f from its t = 0.
+    pub fn sites(&self, traj: &Trajectory) -> Result<Vec<(f64, [f64; 3])>, TrajectoryError> {
+        traj.sample(1.0 / self.options.camera_rate_hz)
+    }
+
+    /// Blocks and noise of a capture at p.
+    pub fn observations(&self, p: [f64; 3]) -> Vec<(Block, f64)> {
+        let var = self.sensor.variance(p[2]);
+        self.sensor
+            .capture_blocks(&self.grid, p[0], p[1], p[2])
+            .into_iter()
+            .map(|b| (b, var))
+            .collect()
+    }
+
+    /// The gain of capturing at every site, exactly, by merged batch.
+    pub fn gain(&self, sites: &[[f64; 3]]) -> f64 {
+        let mut obs = Vec::new();
+        for &p in sites {
+            obs.extend(self.observations(p));
+        }
+        self.batch_gain(&obs)
+    }
+
+    /// The same gain the slow way: copy P, fuse each site in turn, compare traces.
+    pub fn gain_naive(&self, sites: &[[f64; 3]]) -> f64 {
+        let n = self.grid.cells();
+        let mut p = self.cov.to_vec();
+        let mut ws = Workspace::default();
+        for &s in sites {
+            let obs = self.observations(s);
+            if predict_covariance_in_place(&self.grid, &mut p, &obs, &mut ws, Par::Seq).is_err() {
+                return f64::NAN;
+            }
+        }
+        self.interesting
+            .iter()
+            .map(|&i| self.cov[i * n + i] - p[i * n + i])
+            .sum()
+    }
+
+    /// tr_I reduction of one batch update with these observations (any order, duplicates fine).
+    pub fn batch_gain(&self, obs: &[(Block, f64)]) -> f64 {
+        let q = match self.method {
+            GainMethod::Gram => Some(self.q.as_slice()),
+            GainMethod::Direct => None,
+        };
+        batch_gain(&self.grid, self.cov, q, &self.interesting, obs)
+    }
+
+    /// Scores a plan through these waypoints (the first is the UAV's position).
+    pub fn evaluate(&self, waypoints: &[[f64; 3]]) -> Evaluation {
+        match Trajectory::through(waypoints, &self.trajectory) {
+            Ok(t) => self.evaluate_trajectory(&t),
+            Err(e) => Evaluation::rejected(Rejection::Trajectory(e), 0.0, 0),
+        }
+    }
+
+    /// Scores a given trajectory.
+    pub fn evaluate_trajectory(&self, traj: &Trajectory) -> Evaluation {
+        let duration = traj.duration();
+        let sites = match self.sites(traj) {
+            Ok(s) => s,
+            Err(e) => return Evaluation::rejected(Rejection::Trajectory(e), duration, 0),
+        };
+        if sites.len() > self.options.max_measurements {
+            return Evaluation::rejected(
+                Rejection::TooManyMeasurements(sites.len()),
+                duration,
+                sites.len(),
+            );
+        }
+        if let Some(r) = self.bounds_violation(traj) {
+            return Evaluation::rejected(r, duration, sites.len());
+        }
+        let points: Vec<[f64; 3]> = sites.iter().map(|s| s.1).collect();
+        let gain = self.gain(&points);
+        Evaluation {
+            value: self.combine(gain, duration),
+            gain,
+            duration_s: duration,
+            measurements: points.len(),
+            rejection: None,
+        }
+    }
+
+    /// Gain and duration into the objective.
+    pub fn combine(&self, gain: f64, duration_s: f64) -> f64 {
+        match self.options.kind {
+            ObjectiveKind::Rate => gain / duration_s.max(1.0 / self.options.camera_rate_hz),
+            ObjectiveKind::Exponential { lambda_per_s } => {
+                gain * (-lambda_per_s * duration_s).exp()
+            }
+        }
+    }
+
+    /// The first sample (every `bounds_check_dt_s`, plus the end) outside the bounds.
+    pub fn bounds_violation(&self, traj: &Trajectory) -> Option<Rejection> {
+        let b = &self.options.bounds;
+        let dt = self.options.bounds_check_dt_s;
+        let steps = (traj.duration() / dt).ceil() as usize;
+        (0..=steps).find_map(|k| {
+            let t = (k as f64 * dt).min(traj.duration());
+            let p = traj.position(t);
+            (!b.contains_with_slack(p)).then_some(Rejection::OutOfBounds {
+                t_s: t,
+                position: p,
+            })
+        })
+    }
+}
+
+/// The tr_I reduction of one batch update of `cov` with these observations (any order, duplicates
+/// merged exactly). With `q = Some(P D_I P)` the gain gathers from it; otherwise it forms
+/// F^T F from P H'^T directly.
+pub fn batch_gain(
+    grid: &Grid,
+    cov: &[f64],
+    q: Option<&[f64]>,
+    interesting: &[usize],
+    obs: &[(Block, f64)],
+) -> f64 {
+    let n = grid.cells();
+    // Merge identical blocks: information adds.
+    let mut items: Vec<(Block, f64)> = obs.iter().map(|&(b, r)| (b, 1.0 / r)).collect();
+    items.sort_unstable_by_key(|a| a.0);
+    let mut rows: Vec<(Block, f64)> = Vec::with_capacity(items.len());
+    for (b, info) in items {
+        match rows.last_mut() {
+            Some(last) if last.0 == b => last.1 += info,
+            _ => rows.push((b, info)),
+        }
+    }
+    let m = rows.len();
+    if m == 0 || interesting.is_empty() {
+        return 0.0;
+    }
+    let blocks: Vec<(Vec<usize>, f64)> = rows
+        .iter()
+        .map(|(b, _)| {
+            let cells: Vec<usize> = b.indices(grid).collect();
+            let w = 1.0 / cells.len() as f64;
+            (cells, w)
+        })
+        .collect();
+
+    // G = P H'^T (n x m) and S = H' G + R'.
+    let g = gather_columns(cov, n, &blocks);
+    let mut s = project_rows(&g, n, &blocks);
+    for (j, (_, info)) in rows.iter().enumerate() {
+        s[j + j * m] += 1.0 / info;
+    }
+    symmetrise(&mut s, m);
+
+    let c = match q {
+        Some(q) => {
+            let t = gather_columns(q, n, &blocks);
+            let mut c = project_rows(&t, n, &blocks);
+            symmetrise(&mut c, m);
+            c
+        }
+        None => {
+            let k = interesting.len();
+            let mut f = vec![0.0; k * m];
+            for j in 0..m {
+                let col = &g[j * n..(j + 1) * n];
+                for (r, &i) in interesting.iter().enumerate() {
+                    f[r + j * k] = col[i];
+                }
+            }
+            let fm = MatRef::from_column_major_slice(&f, k, m);
+            let mut c = vec![0.0; m * m];
+            faer::linalg::matmul::matmul(
+                MatMut::from_column_major_slice_mut(&mut c, m, m),
+                Accum::Replace,
+                fm.transpose(),
+                fm,
+                1.0,
+                Par::Seq,
+            );
+            c
+        }
+    };
+
+    let sm = MatRef::from_column_major_slice(&s, m, m);
+    let Ok(llt) = sm.llt(Side::Lower) else {
+        return f64::NAN;
+    };
+    let sinv = llt.inverse();
+    let mut gain = 0.0;
+    for j in 0..m {
+        for i in 0..m {
+            gain += sinv[(i, j)] * c[i + j * m];
+        }
+    }
+    gain
+}
+
+/// Q = P D_I P: column j of Q is sum over i in I of P[:, i] P[i, j].
+fn gram(cov: &[f64], n: usize, interesting: &[usize], par: Par) -> Vec<f64> {
+    let k = interesting.len();
+    // A = P[:, I] (n x k); Q = A A^T.
+    let mut a = vec![0.0; n * k];
+    for (c, &i) in interesting.iter().enumerate() {
+        a[c * n..(c + 1) * n].copy_from_slice(&cov[i * n..(i + 1) * n]);
+    }
+    let am = MatRef::from_column_major_slice(&a, n, k);
+    let mut q = vec![0.0; n * n];
+    faer::linalg::matmul::matmul(
+        MatMut::from_column_major_slice_mut(&mut q, n, n),
+        Accum::Replace,
+        am,
+        am.transpose(),
+        1.0,
+        par,
+    );
+    symmetrise(&mut q, n);
+    q
+}
+
+/// X H'^T for a symmetric n x n X: column j averages X's columns over block j.
+fn gather_columns(x: &[f64], n: usize, blocks: &[(Vec<usize>, f64)]) -> Vec<f64> {
+    let mut out = vec![0.0; n * blocks.len()];
+    for (j, (cells, w)) in blocks.iter().enumerate() {
+        let dst = &mut out[j * n..(j + 1) * n];
+        for &c in cells {
+            for (d, s) in dst.iter_mut().zip(&x[c * n..(c + 1) * n]) {
+                *d += s;
+            }
+        }
+        for d in dst.iter_mut() {
+            *d *= w;
+        }
+    }
+    out
+}
+
+/// H' Y for Y = X H'^T (n x m): entry (i, j) averages column j over block i.
+fn project_rows(y: &[f64], n: usize, blocks: &[(Vec<usize>, f64)]) -> Vec<f64> {
+    let m = blocks.len();
+    let mut out = vec![0.0; m * m];
+    for j in 0..m {
+        let col = &y[j * n..(j + 1) * n];
+        for (i, (cells, w)) in blocks.iter().enumerate() {
+            out[i + j * m] = w * cells.iter().map(|&c| col[c]).sum::<f64>();
+        }
+    }
+    out
+}
+
+fn symmetrise(a: &mut [f64], m: usize) {
+    for j in 0..m {
+        for i in j + 1..m {
+            let v = 0.5 * (a[i + j * m] + a[j + i * m]);
+            a[i + j * m] = v;
+            a[j + i * m] = v;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use terrain_config::Config;
+    use terrain_mapping::prior_map;
+
+    fn setup(threshold: Option<f64>) -> (Grid, SensorModel, Vec<f64>, Vec<f64>) {
+        let c = Config::paper_sim();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let sensor = SensorModel::from_config(&c.sensor);
+        // Give the map some structure so the threshold set is a real subset.
+        let blocks = sensor.capture_blocks(&map.grid, 4.0, -3.0, 12.0);
+        let batch: Vec<_> = blocks
+            .iter()
+            .enumerate()
+            .map(|(k, &block)| terrain_mapping::Measurement {
+                block,
+                value: if k % 3 == 0 { 0.1 } else { 0.8 },
+                variance: sensor.variance(12.0),
+            })
+            .collect();
+        map.fuse(&batch).unwrap();
+        let _ = threshold;
+        (map.grid, sensor, map.mean, map.cov)
+    }
+
+    fn options(threshold: Option<f64>) -> ObjectiveOptions {
+        ObjectiveOptions {
+            kind: ObjectiveKind::Rate,
+            threshold,
+            max_measurements: 10,
+            camera_rate_hz: 0.15,
+            bounds: Bounds {
+                min: [-15.0, -15.0, 1.0],
+                max: [15.0, 15.0, 26.0],
+            },
+            bounds_check_dt_s: 0.1,
+        }
+    }
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / b.abs().max(1e-300)
+    }
+
+    #[test]
+    fn fast_gain_equals_naive_sequential_fusion() {
+        for threshold in [None, Some(0.55)] {
+            let (grid, sensor, mean, cov) = setup(threshold);
+            for method in [GainMethod::Gram, GainMethod::Direct] {
+                let ev = Evaluator::new(
+                    MapView {
+                        grid,
+                        mean: &mean,
+                        cov: &cov,
+                    },
+                    &sensor,
+                    options(threshold),
+                    TrajectoryOptions::PAPER,
+                    method,
+                    Par::Seq,
+                );
+                if threshold.is_some() {
+                    let k = ev.interesting_cells().len();
+                    assert!(k > 0 && k < grid.cells(), "threshold set has {k} cells");
+                }
+                let site_sets: Vec<Vec<[f64; 3]>> = vec![
+                    vec![[7.5, 7.5, 8.66]],
+                    // Repeats of one site merge; clipped footprints at the corner; all envelopes.
+                    vec![[0.0, 0.0, 25.0], [0.0, 0.0, 25.0], [-14.0, -14.0, 3.0]],
+                    vec![
+                        [1.0, 2.0, 17.0],
+                        [1.3, 2.2, 17.0],
+                        [-5.0, 6.0, 9.0],
+                        [12.0, -12.0, 1.0],
+                        [1.0, 2.0, 17.0],
+                    ],
+                    (0..10)
+                        .map(|k| [-12.0 + 2.5 * k as f64, 3.0 - k as f64, 2.0 + 2.4 * k as f64])
+                        .collect(),
+                ];
+                for sites in &site_sets {
+                    let fast = ev.gain(sites);
+                    let naive = ev.gain_naive(sites);
+                    assert!(
+                        rel(fast, naive) < 1e-9,
+                        "{method:?} {threshold:?} {sites:?}: fast {fast} naive {naive}"
+                    );
+                    assert!(fast > 0.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn parity_single_capture_gain() {
+        let c = Config::paper_sim();
+        let map = prior_map(&c, Par::Seq).unwrap();
+        let sensor = SensorModel::from_config(&c.sensor);
+        let ev = Evaluator::new(
+            MapView {
+                grid: map.grid,
+                mean: &map.mean,
+                cov: &map.cov,
+            },
+            &sensor,
+            options(None),
+            TrajectoryOptions::PAPER,
+            GainMethod::Gram,
+            Par::Seq,
+        );
+        let g = ev.gain(&[[7.5, 7.5, 8.66]]);
+        assert!((g - (387.3199 - 331.8561)).abs() < 2e-3, "gain {g}");
+    }
+
+    #[test]
+    fn rate_objective_and_rejections() {
+        let (grid, sensor, mean, cov) = setup(None);
+        let mut opts = options(None);
+        let ev = Evaluator::new(
+            MapView {
+                grid,
+                mean: &mean,
+                cov: &cov,
+            },
+            &sensor,
+            opts.clone(),
+            TrajectoryOptions::PAPER,
+            GainMethod::Gram,
+            Par::Seq,
+        );
+        let e = ev.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0], [-6.0, -6.0, 20.0]]);
+        assert!(e.feasible(), "{e:?}");
+        let sites = e.measurements;
+        assert!(sites >= 1);
+        assert!((e.value - e.gain / e.duration_s.max(1.0 / 0.15)).abs() < 1e-12);
+
+        // Too long: a tour of the corners takes far more than 10 measurements at 0.15 Hz.
+        opts.max_measurements = 2;
+        let ev2 = Evaluator::new(
+            MapView {
+                grid,
+                mean: &mean,
+                cov: &cov,
+            },
+            &sensor,
+            opts.clone(),
+            TrajectoryOptions::PAPER,
+            GainMethod::Gram,
+            Par::Seq,
+        );
+        let long = ev2.evaluate(&[
+            [7.5, 7.5, 8.66],
+            [-14.0, -14.0, 5.0],
+            [14.0, -14.0, 5.0],
+            [14.0, 14.0, 5.0],
+        ]);
+        assert!(matches!(
+            long.rejection,
+            Some(Rejection::TooManyMeasurements(_))
+        ));
+        assert_eq!(long.value, f64::NEG_INFINITY);
+
+        // Out of bounds: a waypoint beyond the box.
+        let out = ev.evaluate(&[[7.5, 7.5, 8.66], [16.0, 0.0, 8.0]]);
+        assert!(
+            matches!(out.rejection, Some(Rejection::OutOfBounds { .. })),
+            "{out:?}"
+        );
+
+        let exp = ObjectiveOptions {
+            kind: ObjectiveKind::Exponential { lambda_per_s: 0.01 },
+            ..options(None)
+        };
+        let ev3 = Evaluator::new(
+            MapView {
+                grid,
+                mean: &mean,
+                cov: &cov,
+            },
+            &sensor,
+            exp,
+            TrajectoryOptions::PAPER,
+            GainMethod::Gram,
+            Par::Seq,
+        );
+        let e3 = ev3.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0]]);
+        assert!((e3.value - e3.gain * (-0.01 * e3.duration_s).exp()).abs() < 1e-12);
+    }
+}

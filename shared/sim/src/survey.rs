@@ -1,0 +1,181 @@
+//! `terrain-ipp survey`: fuse a user's own flight plan (a list of capture poses) over a simulated
+//! ground truth and write the run directory.
+
+use crate::camera::Camera;
+use crate::ground_truth::GroundTruth;
+use crate::io::{IoError, Pose};
+use crate::rundir::{RunDir, RunDirError, RunLog, metrics_json};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use terrain_config::Config;
+use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, metrics, prior_map};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SurveyError {
+    #[error("{path} line {line}: {field} = {value} is outside the flight bounds [{lo}, {hi}]")]
+    PoseOutOfBounds {
+        path: PathBuf,
+        line: usize,
+        field: &'static str,
+        value: f64,
+        lo: f64,
+        hi: f64,
+    },
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error(transparent)]
+    RunDir(#[from] RunDirError),
+    #[error("figure: {0}")]
+    Figure(#[from] crate::figures::FigureError),
+    #[error("GP prior: {0}")]
+    Prior(#[from] PriorError),
+    #[error("capture {frame}: {source}")]
+    Fusion { frame: usize, source: FusionError },
+}
+
+/// What a finished survey reports.
+#[derive(Debug, Clone)]
+pub struct SurveyReport {
+    pub out: PathBuf,
+    pub frames: usize,
+    pub measurements: usize,
+    pub final_metrics: metrics::MapMetrics,
+    pub prior_build_s: f64,
+}
+
+/// Every pose must lie within the flight bounds; checked before anything is written.
+pub fn check_poses(config: &Config, poses: &[Pose], path: &Path) -> Result<(), SurveyError> {
+    let f = &config.flight;
+    for p in poses {
+        for (field, value, lo, hi) in [
+            ("x", p.x_m, f.x_min_m, f.x_max_m),
+            ("y", p.y_m, f.y_min_m, f.y_max_m),
+            ("altitude", p.altitude_m, f.altitude_min_m, f.altitude_max_m),
+        ] {
+            if !(value >= lo && value <= hi) {
+                return Err(SurveyError::PoseOutOfBounds {
+                    path: path.to_path_buf(),
+                    line: p.line,
+                    field,
+                    value,
+                    lo,
+                    hi,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Runs a survey. Inputs are validated first; the run directory appears only when complete.
+pub fn run(
+    config: &Config,
+    poses: &[Pose],
+    poses_path: &Path,
+    seed: u64,
+    out: &Path,
+    progress: &mut dyn FnMut(&str),
+) -> Result<SurveyReport, SurveyError> {
+    check_poses(config, poses, poses_path)?;
+    let truth = GroundTruth::from_config(config, seed)?;
+    let run = RunDir::create(out)?;
+    match survey_into(config, poses, seed, &truth, &run, progress) {
+        Ok(mut report) => {
+            report.out = run.finish()?;
+            Ok(report)
+        }
+        Err(e) => {
+            run.discard();
+            Err(e)
+        }
+    }
+}
+
+fn survey_into(
+    config: &Config,
+    poses: &[Pose],
+    seed: u64,
+    truth: &GroundTruth,
+    run: &RunDir,
+    progress: &mut dyn FnMut(&str),
+) -> Result<SurveyReport, SurveyError> {
+    let t0 = Instant::now();
+    let mut map: GaussianMap = prior_map(config, Par::Seq)?;
+    let prior_build_s = t0.elapsed().as_secs_f64();
+    let grid = map.grid;
+    let threshold = config.metrics.interesting_threshold;
+    let prior_metrics = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
+    progress(&format!(
+        "prior built in {prior_build_s:.2} s: {} cells, Tr(P0) = {:.4}",
+        grid.cells(),
+        prior_metrics.trace
+    ));
+
+    let mut camera = Camera::new(
+        SensorModel::from_config(&config.sensor),
+        config.sensor.noise_model,
+        seed,
+    );
+    let mut log = RunLog::new();
+    let mut fusion_s = Vec::with_capacity(poses.len());
+    let mut measurements = 0;
+    for (k, p) in poses.iter().enumerate() {
+        let t_s = p.t_s.unwrap_or(k as f64 / config.flight.camera_rate_hz);
+        let batch = camera.capture(&grid, &truth.values, p.x_m, p.y_m, p.altitude_m);
+        let t = Instant::now();
+        map.fuse(&batch)
+            .map_err(|source| SurveyError::Fusion { frame: k, source })?;
+        fusion_s.push(t.elapsed().as_secs_f64());
+        measurements += batch.len();
+        let m = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
+        log.frame(k as u64, t_s, (p.x_m, p.y_m, p.altitude_m), &batch, m);
+        progress(&format!(
+            "capture {k:>3} at ({:6.2}, {:6.2}, {:5.2}) m, t = {t_s:6.1} s: {:>3} measurements, Tr(P) = {:9.4}, RMSE = {:.4}",
+            p.x_m,
+            p.y_m,
+            p.altitude_m,
+            batch.len(),
+            m.trace,
+            m.rmse
+        ));
+    }
+    let final_metrics = log.metrics.last().map(|(_, m)| *m).unwrap_or(prior_metrics);
+
+    let n = grid.cells();
+    run.write_text("config.toml", &config.to_toml_string())?;
+    run.write_npy("ground_truth.npy", grid.rows, grid.cols, &truth.values)?;
+    run.write_npy("map_mean.npy", grid.rows, grid.cols, &map.mean)?;
+    run.write_npy("map_cov.npy", n, n, &map.cov)?;
+    run.write_text("measurements.csv", &log.measurements_csv)?;
+    run.write_text("metrics.csv", &log.metrics_csv)?;
+    crate::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
+
+    let total: f64 = fusion_s.iter().sum();
+    let summary = serde_json::json!({
+        "command": "survey",
+        "seed": seed,
+        "ground_truth": truth.description,
+        "cluster_radius_cells": truth.cluster_radius_cells,
+        "grid": { "rows": grid.rows, "cols": grid.cols, "resolution_m": grid.resolution_m,
+                  "origin_x_m": grid.origin_x_m, "origin_y_m": grid.origin_y_m },
+        "frames": poses.len(),
+        "measurements": measurements,
+        "prior": metrics_json(&prior_metrics),
+        "final": metrics_json(&final_metrics),
+        "timings": {
+            "prior_build_s": prior_build_s,
+            "fusion_update_s": fusion_s,
+            "fusion_total_s": total,
+            "fusion_mean_s": if fusion_s.is_empty() { 0.0 } else { total / fusion_s.len() as f64 },
+            "fusion_max_s": fusion_s.iter().cloned().fold(0.0, f64::max),
+        },
+    });
+    run.write_text("summary.json", &format!("{summary:#}\n"))?;
+    Ok(SurveyReport {
+        out: PathBuf::new(),
+        frames: poses.len(),
+        measurements,
+        final_metrics,
+        prior_build_s,
+    })
+}

@@ -1,0 +1,326 @@
+//! End-to-end tests of the `terrain-ipp` binary: survey, check-config and their input errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("terrain-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn read_npy(path: &Path) -> (Vec<u64>, Vec<f64>) {
+    let bytes = std::fs::read(path).unwrap();
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    let shape = npy.shape().to_vec();
+    (shape, npy.into_vec::<f64>().unwrap())
+}
+
+#[test]
+fn survey_writes_a_complete_run_directory() {
+    let d = scratch("survey");
+    let out = d.join("run");
+    let o = bin()
+        .args(["survey", "--config"])
+        .arg(root().join("configs/paper-sim.toml"))
+        .arg("--poses")
+        .arg(root().join("configs/poses/grid-3x3.csv"))
+        .args(["--seed", "3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    for f in [
+        "config.toml",
+        "ground_truth.npy",
+        "measurements.csv",
+        "map_mean.npy",
+        "map_cov.npy",
+        "metrics.csv",
+        "summary.json",
+        "ground_truth.png",
+        "map_mean.png",
+        "map_variance.png",
+    ] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    let (shape, mean) = read_npy(&out.join("map_mean.npy"));
+    assert_eq!(shape, vec![40, 40]);
+    assert!(mean.iter().all(|v| v.is_finite()));
+    let (shape, cov) = read_npy(&out.join("map_cov.npy"));
+    assert_eq!(shape, vec![1600, 1600]);
+    let trace: f64 = (0..1600).map(|i| cov[i * 1600 + i]).sum();
+    assert!(trace < 387.3199 && trace > 0.0);
+
+    let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    let rows: Vec<&str> = metrics.lines().collect();
+    assert_eq!(rows[0], "t_s,trace,trace_interesting,rmse,wrmse,mll,wmll");
+    assert_eq!(rows.len(), 1 + 9, "one row per capture");
+    // The trace only falls as captures are fused.
+    let traces: Vec<f64> = rows[1..]
+        .iter()
+        .map(|r| r.split(',').nth(1).unwrap().parse().unwrap())
+        .collect();
+    assert!(traces.windows(2).all(|w| w[1] < w[0]));
+    assert!((traces.last().unwrap() - trace).abs() < 1e-9);
+
+    let meas = std::fs::read_to_string(out.join("measurements.csv")).unwrap();
+    let mut lines = meas.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "frame,t_s,x_m,y_m,altitude_m,row,col,block_rows,block_cols,value,variance"
+    );
+    let body: Vec<&str> = lines.collect();
+    // Each 8.66 m footprint is 15 x 15 cells; the corner and edge ones are clipped.
+    assert!(
+        body.len() > 9 * 150 && body.len() <= 9 * 225,
+        "{}",
+        body.len()
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 9);
+    assert_eq!(
+        summary["measurements"].as_u64().unwrap() as usize,
+        body.len()
+    );
+    assert_eq!(
+        summary["timings"]["fusion_update_s"]
+            .as_array()
+            .unwrap()
+            .len(),
+        9
+    );
+    assert!((summary["prior"]["trace"].as_f64().unwrap() - 387.3199).abs() < 1e-3);
+    // The resolved config loads back as a config.
+    let c = bin()
+        .arg("check-config")
+        .arg(out.join("config.toml"))
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", stderr(&c));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn same_seed_same_run() {
+    let d = scratch("determinism");
+    let run = |name: &str| {
+        let out = d.join(name);
+        let o = bin()
+            .arg("survey")
+            .arg("--poses")
+            .arg(root().join("configs/poses/grid-3x3.csv"))
+            .args(["--seed", "5", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        out
+    };
+    let (a, b) = (run("a"), run("b"));
+    for f in [
+        "map_mean.npy",
+        "map_cov.npy",
+        "metrics.csv",
+        "measurements.csv",
+        "ground_truth.npy",
+    ] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// Runs survey with an edited paper config and/or poses; expects failure, a one-line error with
+/// all `needles`, and no run directory.
+fn expect_rejected(config_edit: Option<(&str, &str)>, poses: Option<&str>, needles: &[&str]) {
+    let d = scratch(&format!(
+        "bad-{}",
+        needles
+            .join("-")
+            .replace(['`', ' ', '/', '.', '[', ']'], "")
+    ));
+    let mut cfg = std::fs::read_to_string(root().join("configs/paper-sim.toml")).unwrap();
+    if let Some((from, to)) = config_edit {
+        assert!(
+            cfg.contains(from),
+            "test edit target {from:?} not in preset"
+        );
+        cfg = cfg.replacen(from, to, 1);
+    }
+    std::fs::write(d.join("c.toml"), cfg).unwrap();
+    std::fs::write(
+        d.join("p.csv"),
+        poses.unwrap_or("x,y,altitude\n0,0,8.66\n5,5,12\n"),
+    )
+    .unwrap();
+    let out = d.join("run");
+    let o = bin()
+        .arg("survey")
+        .arg("--config")
+        .arg(d.join("c.toml"))
+        .arg("--poses")
+        .arg(d.join("p.csv"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected a one-line error, got:\n{err}");
+    for n in needles {
+        assert!(lines[0].contains(n), "error {:?} lacks {n:?}", lines[0]);
+    }
+    assert!(!out.exists(), "a rejected run must write nothing");
+    let leftovers: Vec<_> = std::fs::read_dir(&d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn config_with_unknown_key_is_rejected() {
+    expect_rejected(
+        Some(("[sensor]\n", "[sensor]\nfov_z_deg = 40.0\n")),
+        None,
+        &["fov_z_deg", "[sensor]", "c.toml:"],
+    );
+}
+
+#[test]
+fn negative_resolution_is_rejected() {
+    expect_rejected(
+        Some(("resolution_m = 0.75", "resolution_m = -0.75")),
+        None,
+        &["grid.resolution_m", "-0.75"],
+    );
+}
+
+#[test]
+fn field_of_view_of_180_is_rejected() {
+    expect_rejected(
+        Some(("fov_x_deg = 60.0", "fov_x_deg = 180.0")),
+        None,
+        &["sensor.fov_x_deg", "180"],
+    );
+}
+
+#[test]
+fn envelopes_out_of_order_are_rejected() {
+    expect_rejected(
+        Some((
+            "[[sensor.envelopes]]\nabove_altitude_m = 10.0\ndownsample = 2\n",
+            "[[sensor.envelopes]]\nabove_altitude_m = 10.0\ndownsample = 2\n\n[[sensor.envelopes]]\nabove_altitude_m = 4.0\ndownsample = 4\n",
+        )),
+        None,
+        &["sensor.envelopes[1].above_altitude_m", "4"],
+    );
+}
+
+#[test]
+fn poses_missing_a_column_are_rejected() {
+    expect_rejected(
+        None,
+        Some("x,altitude\n0,8.66\n"),
+        &["p.csv", "missing column `y`"],
+    );
+}
+
+#[test]
+fn poses_with_nan_are_rejected() {
+    expect_rejected(
+        None,
+        Some("x,y,altitude\n0,0,8.66\n1,NaN,8.66\n"),
+        &["p.csv", "line 3", "`y`", "NaN"],
+    );
+}
+
+#[test]
+fn pose_outside_the_map_is_rejected() {
+    expect_rejected(
+        None,
+        Some("x,y,altitude\n0,0,8.66\n16.5,0,8.66\n"),
+        &["p.csv line 3", "x = 16.5", "[-15, 15]"],
+    );
+}
+
+#[test]
+fn check_config_prints_the_resolved_config() {
+    for preset in ["paper-sim", "paper-indoor", "quick"] {
+        let o = bin()
+            .arg("check-config")
+            .arg(root().join(format!("configs/{preset}.toml")))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{preset}: {}", stderr(&o));
+        let text = String::from_utf8(o.stdout).unwrap();
+        assert!(
+            text.contains("[grid]") && text.contains("resolution_m"),
+            "{text}"
+        );
+    }
+    let d = scratch("check");
+    std::fs::write(d.join("bad.toml"), "[grid]\nrows = 4\n").unwrap();
+    let o = bin()
+        .arg("check-config")
+        .arg(d.join("bad.toml"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("missing field"), "{}", stderr(&o));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn run_directory_loads_in_numpy() {
+    let d = scratch("numpy");
+    let out = d.join("run");
+    std::fs::write(d.join("p.csv"), "x,y,altitude\n0,0,4\n-4,3,8\n5,-5,2\n").unwrap();
+    let o = bin()
+        .arg("survey")
+        .arg("--config")
+        .arg(root().join("configs/quick.toml"))
+        .arg("--poses")
+        .arg(d.join("p.csv"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    // scripts/test.sh installs numpy; without it this fails rather than passing vacuously.
+    let py = Command::new("python3")
+        .arg(root().join("scripts/check_rundir.py"))
+        .arg(&out)
+        .output()
+        .expect("python3 is needed: run the suite through scripts/test.sh");
+    assert!(
+        py.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&py.stdout),
+        stderr(&py)
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
