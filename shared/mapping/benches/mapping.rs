@@ -1,6 +1,8 @@
 //! Mapping benchmarks: prior build at n = 1600 and 6400; one fusion update at n = 1600 for a
-//! 15 x 15 capture at 8.66 m (m = 225) and a 2 x 2-block capture at 25 m (m = 400).
-//! Single-threaded (`Par::Seq`) unless the name says otherwise.
+//! 15 x 15 capture at 8.66 m (m = 225), a 2 x 2-block capture at 25 m (m = 400) and, for
+//! comparison with the reference figure, a 13 x 13 capture at 7.5 m (m = 169). Single-threaded
+//! (`Par::Seq`). "fuse" is a frame into a map that is fusing a stream (the lazily mirrored
+//! storage); "fuse+snapshot" adds writing the full symmetric covariance out, as a snapshot does.
 //!
 //! Run: `cargo bench -p terrain-mapping --bench mapping`
 
@@ -45,7 +47,7 @@ fn fusion(c: &mut Criterion) {
         envelopes: vec![(10.0, 2)],
     };
     let mut g = c.benchmark_group("fusion_update_n1600");
-    for (label, h) in [("m225_8.66m", 8.66), ("m400_25m", 25.0)] {
+    for (label, h) in [("m169_7.5m", 7.5), ("m225_8.66m", 8.66), ("m400_25m", 25.0)] {
         let batch: Vec<Measurement> = sensor
             .capture_blocks(&gr, 0.0, 0.0, h)
             .into_iter()
@@ -55,11 +57,24 @@ fn fusion(c: &mut Criterion) {
                 variance: sensor.variance(h),
             })
             .collect();
-        let base = GaussianMap::new(gr, 0.5, p.clone());
-        g.bench_function(BenchmarkId::new("seq", label), |b| {
+        let mut base = GaussianMap::new(gr, 0.5, p.clone());
+        // One frame first, so the benchmark sees a map in the middle of a stream.
+        base.fuse(&batch).unwrap();
+        g.bench_function(BenchmarkId::new("fuse", label), |b| {
             b.iter_batched_ref(
                 || base.clone(),
                 |map| map.fuse(black_box(&batch)).unwrap(),
+                criterion::BatchSize::LargeInput,
+            )
+        });
+        let mut out = vec![0.0; gr.cells() * gr.cells()];
+        g.bench_function(BenchmarkId::new("fuse+snapshot", label), |b| {
+            b.iter_batched_ref(
+                || base.clone(),
+                |map| {
+                    map.fuse(black_box(&batch)).unwrap();
+                    map.covariance_into(&mut out);
+                },
                 criterion::BatchSize::LargeInput,
             )
         });

@@ -99,8 +99,19 @@ fn validate_observation(
     Ok(())
 }
 
+/// Which parts of a column-major covariance buffer hold valid values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Storage {
+    /// Both triangles (the matrix is exactly symmetric).
+    Full,
+    /// The lower triangle with the diagonal; the strict upper triangle is stale.
+    Lower,
+}
+
 /// One KF update of `cov` (n x n, symmetric, dense) and optionally `mean` with a batch.
 /// `values` is Some exactly when `mean` is. Validation happens first; on any error nothing changes.
+/// `input` says what `cov` holds; `output` what it must hold afterwards (`Lower` skips the
+/// mirroring pass, for owners that mirror lazily).
 fn kalman_update<O: Observation>(
     grid: &Grid,
     cov: &mut [f64],
@@ -108,6 +119,8 @@ fn kalman_update<O: Observation>(
     obs: &[O],
     ws: &mut Workspace,
     par: Par,
+    input: Storage,
+    output: Storage,
 ) -> Result<(), FusionError> {
     let n = grid.cells();
     assert_eq!(cov.len(), n * n, "covariance is not n x n");
@@ -119,8 +132,8 @@ fn kalman_update<O: Observation>(
         return Ok(());
     }
 
-    // P H^T, column j = weighted sum of P's columns over block j (P is symmetric, so its columns
-    // are its rows and both are contiguous).
+    // P H^T, column j = weighted sum of P's columns over block j. Column c is contiguous; with
+    // only the lower triangle valid, its rows above c are read from row c instead.
     ws.pht.clear();
     ws.pht.resize(n * m, 0.0);
     for (j, o) in obs.iter().enumerate() {
@@ -128,8 +141,16 @@ fn kalman_update<O: Observation>(
         let w = 1.0 / b.cells() as f64;
         let dst = &mut ws.pht[j * n..(j + 1) * n];
         for c in b.indices(grid) {
-            let src = &cov[c * n..(c + 1) * n];
-            for (d, s) in dst.iter_mut().zip(src) {
+            let (start, col) = match input {
+                Storage::Full => (0, &cov[c * n..(c + 1) * n]),
+                Storage::Lower => {
+                    for (r, d) in dst[..c].iter_mut().enumerate() {
+                        *d += w * cov[c + r * n];
+                    }
+                    (c, &cov[c * n + c..(c + 1) * n])
+                }
+            };
+            for (d, s) in dst[start..].iter_mut().zip(col) {
                 *d += w * s;
             }
         }
@@ -189,7 +210,20 @@ fn kalman_update<O: Observation>(
         faer::linalg::matmul::matmul(mu, Accum::Add, w, y, 1.0, par);
     }
 
-    symmetric_downdate(cov, n, w, &mut ws.tile, par);
+    match output {
+        Storage::Full => symmetric_downdate(cov, n, w, &mut ws.tile, par),
+        Storage::Lower => faer::linalg::matmul::triangular::matmul(
+            MatMut::from_column_major_slice_mut(cov, n, n),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            w,
+            BlockStructure::Rectangular,
+            w.transpose(),
+            BlockStructure::Rectangular,
+            -1.0,
+            par,
+        ),
+    }
     Ok(())
 }
 
@@ -280,12 +314,17 @@ pub fn mirror_lower(a: &mut [f64], n: usize) {
 }
 
 /// The map: a Gaussian over every cell, mean and dense covariance.
+///
+/// Fusion keeps only the covariance's lower triangle current and mirrors it when someone asks
+/// for the whole matrix ([`GaussianMap::covariance`], [`GaussianMap::covariance_into`]): a
+/// stream of frames between snapshots pays for one mirroring pass, not one per frame.
 #[derive(Debug, Clone)]
 pub struct GaussianMap {
     pub grid: Grid,
     pub mean: Vec<f64>,
-    /// n x n, symmetric; row-major and column-major orders coincide.
-    pub cov: Vec<f64>,
+    /// n x n column-major; exactly symmetric when `upper_stale` is false.
+    cov: Vec<f64>,
+    upper_stale: bool,
     /// Batches fused so far.
     pub frames_fused: u64,
     /// Measurements fused so far.
@@ -303,6 +342,7 @@ impl GaussianMap {
             grid,
             mean: vec![prior_mean; n],
             cov: prior_cov,
+            upper_stale: false,
             frames_fused: 0,
             measurements_fused: 0,
             par: Par::Seq,
@@ -320,6 +360,26 @@ impl GaussianMap {
         self.grid.cells()
     }
 
+    /// The full covariance (n x n, symmetric; row-major and column-major orders coincide).
+    pub fn covariance(&mut self) -> &[f64] {
+        if self.upper_stale {
+            mirror_lower(&mut self.cov, self.grid.cells());
+            self.upper_stale = false;
+        }
+        &self.cov
+    }
+
+    /// Copies the full covariance into `dst` (n x n), mirroring on the way if needed: how a
+    /// snapshot is written without touching the map.
+    pub fn covariance_into(&self, dst: &mut [f64]) {
+        let n = self.grid.cells();
+        assert_eq!(dst.len(), n * n, "destination is not n x n");
+        dst.copy_from_slice(&self.cov);
+        if self.upper_stale {
+            mirror_lower(dst, n);
+        }
+    }
+
     /// Variance of every cell (the covariance diagonal).
     pub fn variances(&self) -> Vec<f64> {
         let n = self.cells();
@@ -335,6 +395,7 @@ impl GaussianMap {
     pub fn fuse(&mut self, batch: &[Measurement]) -> Result<(), FusionError> {
         validate(&self.grid, batch)?;
         let values: Vec<f64> = batch.iter().map(|m| m.value).collect();
+        let (input, output) = self.plan_storage(batch);
         kalman_update(
             &self.grid,
             &mut self.cov,
@@ -342,7 +403,10 @@ impl GaussianMap {
             batch,
             &mut self.ws,
             self.par,
+            input,
+            output,
         )?;
+        self.upper_stale = output == Storage::Lower;
         self.frames_fused += 1;
         self.measurements_fused += batch.len() as u64;
         Ok(())
@@ -351,7 +415,41 @@ impl GaussianMap {
     /// Covariance-only update, for planning: what P would become after observing these blocks.
     /// The covariance does not depend on the measured values.
     pub fn predict_covariance<O: Observation>(&mut self, obs: &[O]) -> Result<(), FusionError> {
-        kalman_update(&self.grid, &mut self.cov, None, obs, &mut self.ws, self.par)
+        let (input, output) = self.plan_storage(obs);
+        kalman_update(
+            &self.grid,
+            &mut self.cov,
+            None,
+            obs,
+            &mut self.ws,
+            self.par,
+            input,
+            output,
+        )?;
+        self.upper_stale = output == Storage::Lower;
+        Ok(())
+    }
+
+    /// Small batches (under a quarter of the map's cells) read a stale upper triangle directly
+    /// and update only the lower one: no mirroring pass at all. Large batches touch almost every
+    /// column, so the map is mirrored first and updated in full by the tiled symmetric downdate,
+    /// which is faster than faer's triangular product at that size (measured in the benchmarks).
+    fn plan_storage<O: Observation>(&mut self, obs: &[O]) -> (Storage, Storage) {
+        let n = self.grid.cells();
+        let cells: usize = obs.iter().map(|o| o.block().cells()).sum();
+        if cells * 4 <= n {
+            let input = if self.upper_stale {
+                Storage::Lower
+            } else {
+                Storage::Full
+            };
+            return (input, Storage::Lower);
+        }
+        if self.upper_stale {
+            mirror_lower(&mut self.cov, n);
+            self.upper_stale = false;
+        }
+        (Storage::Full, Storage::Full)
     }
 }
 
@@ -363,7 +461,7 @@ pub fn predict_covariance_in_place<O: Observation>(
     ws: &mut Workspace,
     par: Par,
 ) -> Result<(), FusionError> {
-    kalman_update(grid, cov, None, obs, ws, par)
+    kalman_update(grid, cov, None, obs, ws, par, Storage::Full, Storage::Full)
 }
 
 #[cfg(test)]
@@ -419,7 +517,8 @@ mod tests {
                 0.0
             }
         });
-        let p = MatRef::from_column_major_slice(&map.cov, n, n);
+        let full = map.clone().covariance().to_vec();
+        let p = MatRef::from_column_major_slice(&full, n, n);
         let pht = p * h.transpose();
         let mut s = &h * &pht;
         for i in 0..m {
@@ -485,7 +584,7 @@ mod tests {
         let mut map = map0.clone();
         map.fuse(&batch).unwrap();
         assert!(max_diff(&map.mean, &want_mu) < 1e-9);
-        assert!(max_diff(&map.cov, &want_p) < 1e-9);
+        assert!(max_diff(map.covariance(), &want_p) < 1e-9);
     }
 
     #[test]
@@ -504,7 +603,7 @@ mod tests {
         let mut batch = map0.clone();
         batch.fuse(&all).unwrap();
         assert!(max_diff(&seq.mean, &batch.mean) < 1e-9);
-        assert!(max_diff(&seq.cov, &batch.cov) < 1e-9);
+        assert!(max_diff(seq.covariance(), batch.covariance()) < 1e-9);
     }
 
     #[test]
@@ -516,7 +615,7 @@ mod tests {
         let mut predicted = map0.clone();
         let obs: Vec<(Block, f64)> = batch.iter().map(|m| (m.block, m.variance)).collect();
         predicted.predict_covariance(&obs).unwrap();
-        assert_eq!(predicted.cov, fused.cov);
+        assert_eq!(predicted.covariance(), fused.covariance());
         assert_eq!(predicted.mean, map0.mean);
     }
 
@@ -552,14 +651,18 @@ mod tests {
             map.fuse(&batch).unwrap();
         }
         let n = map.cells();
+        let mut copy = vec![0.0; n * n];
+        map.covariance_into(&mut copy);
+        let cov = map.covariance();
+        assert_eq!(cov, &copy[..]);
         for i in 0..n {
-            assert!(map.cov[i * n + i] > 0.0);
+            assert!(cov[i * n + i] > 0.0);
             for j in 0..n {
-                assert_eq!(map.cov[i * n + j], map.cov[j * n + i]);
+                assert_eq!(cov[i * n + j], cov[j * n + i]);
             }
         }
         assert!(
-            MatRef::from_column_major_slice(&map.cov, n, n)
+            MatRef::from_column_major_slice(cov, n, n)
                 .llt(Side::Lower)
                 .is_ok()
         );
@@ -571,7 +674,11 @@ mod tests {
         let (mut map, s) = paper_map();
         let good = capture(&map, &s, 0.0, 0.0, 5.0, 0.5);
         map.fuse(&good).unwrap();
-        let before = (map.mean.clone(), map.cov.clone(), map.frames_fused);
+        let before = (
+            map.mean.clone(),
+            map.covariance().to_vec(),
+            map.frames_fused,
+        );
         let mut bad = good.clone();
         bad[3].value = f64::NAN;
         assert!(matches!(
@@ -591,7 +698,7 @@ mod tests {
             Err(FusionError::BlockOutOfRange { index: 0, .. })
         ));
         assert_eq!(map.mean, before.0);
-        assert_eq!(map.cov, before.1);
+        assert_eq!(map.covariance(), &before.1[..]);
         assert_eq!(map.frames_fused, before.2);
     }
 

@@ -155,14 +155,15 @@ mod tests {
     #[test]
     fn greedy_picks_the_best_rate_point_first() {
         let c = Config::paper_sim();
-        let map = prior_map(&c, Par::Seq).unwrap();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
         let (g, s, b) = paper();
         let lattice = build_lattice(&g, &s, &b, &[1.0, 9.0, 17.0, 25.0], 16);
         let all: Vec<usize> = (0..g.cells()).collect();
         let inputs = GreedyInputs {
             grid: g,
             sensor: &s,
-            cov: &map.cov,
+            cov: &cov,
             counted: &all,
             kind: ObjectiveKind::Rate,
             max_speed_mps: 5.0,
@@ -176,16 +177,16 @@ mod tests {
         let n = g.cells();
         let mut best = (f64::NEG_INFINITY, [0.0; 3]);
         for p in &lattice {
-            let mut cov = map.cov.clone();
+            let mut cov2 = cov.clone();
             let var = s.variance(p[2]);
             let obs: Vec<_> = s
                 .capture_blocks(&g, p[0], p[1], p[2])
                 .into_iter()
                 .map(|bl| (bl, var))
                 .collect();
-            predict_covariance_in_place(&g, &mut cov, &obs, &mut Workspace::default(), Par::Seq)
+            predict_covariance_in_place(&g, &mut cov2, &obs, &mut Workspace::default(), Par::Seq)
                 .unwrap();
-            let gain: f64 = (0..n).map(|i| map.cov[i * n + i] - cov[i * n + i]).sum();
+            let gain: f64 = (0..n).map(|i| cov[i * n + i] - cov2[i * n + i]).sum();
             let v = gain / (dist(start, *p) / 5.0).max(1.0 / 0.15);
             if v > best.0 {
                 best = (v, *p);

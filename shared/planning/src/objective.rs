@@ -469,7 +469,8 @@ mod tests {
             .collect();
         map.fuse(&batch).unwrap();
         let _ = threshold;
-        (map.grid, sensor, map.mean, map.cov)
+        let cov = map.covariance().to_vec();
+        (map.grid, sensor, map.mean, cov)
     }
 
     fn options(threshold: Option<f64>) -> ObjectiveOptions {
@@ -542,13 +543,14 @@ mod tests {
     #[test]
     fn parity_single_capture_gain() {
         let c = Config::paper_sim();
-        let map = prior_map(&c, Par::Seq).unwrap();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
         let sensor = SensorModel::from_config(&c.sensor);
         let ev = Evaluator::new(
             MapView {
                 grid: map.grid,
                 mean: &map.mean,
-                cov: &map.cov,
+                cov: &cov,
             },
             &sensor,
             options(None),

@@ -272,7 +272,8 @@ mod tests {
     #[test]
     fn cmaes_plan_is_feasible_and_no_worse_than_the_lattice() {
         let c = Config::paper_sim();
-        let map = prior_map(&c, Par::Seq).unwrap();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
         let sensor = SensorModel::from_config(&c.sensor);
         let b = Bounds {
             min: [-15.0, -15.0, 1.0],
@@ -283,7 +284,7 @@ mod tests {
         let view = MapView {
             grid: map.grid,
             mean: &map.mean,
-            cov: &map.cov,
+            cov: &cov,
         };
         let start = [7.5, 7.5, 8.66];
         let p = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
@@ -314,7 +315,8 @@ mod tests {
     #[test]
     fn infeasible_lattice_falls_back_to_a_feasible_plan() {
         let c = Config::paper_sim();
-        let map = prior_map(&c, Par::Seq).unwrap();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
         let sensor = SensorModel::from_config(&c.sensor);
         // Only points at the lowest altitude: interior waypoints there make the polynomial dip
         // below the bound.
@@ -328,7 +330,7 @@ mod tests {
         let view = MapView {
             grid: map.grid,
             mean: &map.mean,
-            cov: &map.cov,
+            cov: &cov,
         };
         let p = replan(Refiner::None, &s, view, &sensor, [0.0, 0.0, 1.0], 1).unwrap();
         assert!(p.evaluation.feasible());
