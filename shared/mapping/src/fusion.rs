@@ -119,8 +119,7 @@ fn kalman_update<O: Observation>(
     obs: &[O],
     ws: &mut Workspace,
     par: Par,
-    input: Storage,
-    output: Storage,
+    (input, output): (Storage, Storage),
 ) -> Result<(), FusionError> {
     let n = grid.cells();
     assert_eq!(cov.len(), n * n, "covariance is not n x n");
@@ -403,8 +402,7 @@ impl GaussianMap {
             batch,
             &mut self.ws,
             self.par,
-            input,
-            output,
+            (input, output),
         )?;
         self.upper_stale = output == Storage::Lower;
         self.frames_fused += 1;
@@ -423,8 +421,7 @@ impl GaussianMap {
             obs,
             &mut self.ws,
             self.par,
-            input,
-            output,
+            (input, output),
         )?;
         self.upper_stale = output == Storage::Lower;
         Ok(())
@@ -461,7 +458,15 @@ pub fn predict_covariance_in_place<O: Observation>(
     ws: &mut Workspace,
     par: Par,
 ) -> Result<(), FusionError> {
-    kalman_update(grid, cov, None, obs, ws, par, Storage::Full, Storage::Full)
+    kalman_update(
+        grid,
+        cov,
+        None,
+        obs,
+        ws,
+        par,
+        (Storage::Full, Storage::Full),
+    )
 }
 
 #[cfg(test)]
