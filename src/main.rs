@@ -59,6 +59,30 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Fly a simulated mission in one process: replan, fly, capture, fuse until the budget is spent.
+    Sim {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Planner: cmaes (lattice search refined by CMA-ES, the paper's method), lattice (search
+        /// only) or coverage (the lawnmower baseline).
+        #[arg(long, default_value = "cmaes")]
+        planner: String,
+        /// Seed of the ground truth, the camera noise and the planner.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Override the flight-time budget (seconds).
+        #[arg(long, allow_negative_numbers = true)]
+        budget_s: Option<f64>,
+        /// Override the start position `x,y,altitude` (metres).
+        #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+        start: Option<Vec<f64>>,
+        /// Worker threads of the optimiser (0: all cores); results do not depend on it.
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Run directory to write. Default: runs/sim-<planner>-<seed>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
     TrainGp {
         /// Cell size of the maps, metres.
@@ -139,12 +163,76 @@ fn run(cli: Cli) -> Result<()> {
             println!("run directory: {}", report.out.display());
             Ok(())
         }
+        Command::Sim {
+            config,
+            planner,
+            seed,
+            budget_s,
+            start,
+            threads,
+            out,
+        } => {
+            let planner: terrain_sim::mission::PlannerChoice = planner
+                .parse()
+                .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
+            let mut cfg = config.load()?;
+            if let Some(b) = budget_s {
+                cfg.flight.budget_s = b;
+            }
+            if let Some(s) = start {
+                if s.len() != 3 {
+                    anyhow::bail!(
+                        "--start: expected x,y,altitude (3 numbers), got {} values",
+                        s.len()
+                    );
+                }
+                cfg.flight.start_x_m = s[0];
+                cfg.flight.start_y_m = s[1];
+                cfg.flight.start_altitude_m = s[2];
+            }
+            if let Some(t) = threads {
+                cfg.cmaes.threads = t;
+            }
+            // Overrides go through the same validation as the file.
+            cfg.validate()?;
+            let out =
+                out.unwrap_or_else(|| PathBuf::from(format!("runs/sim-{}-{seed}", planner.name())));
+            let report = terrain_sim::mission::run(&cfg, planner, seed, &out, &mut |line| {
+                tracing::info!("{line}")
+            })?;
+            print_sim_report(&report);
+            Ok(())
+        }
         Command::TrainGp {
             resolution_m,
             kernel,
             maps,
         } => train_gp(resolution_m, kernel.into(), &maps),
     }
+}
+
+fn print_sim_report(r: &terrain_sim::mission::SimReport) {
+    let o = &r.outcome;
+    println!(
+        "sim {}: seed {}, {} plans, {} captures, {:.1} s flown, {} objective evaluations",
+        o.planner.name(),
+        o.seed,
+        o.plans.len(),
+        o.log.metrics.len(),
+        o.mission_time_s,
+        o.plans.iter().map(|p| p.evaluations).sum::<usize>()
+    );
+    println!(
+        "{:<14} {:>10} {:>8} {:>8} {:>8} {:>8}",
+        "", "Tr(P)", "RMSE", "WRMSE", "MLL", "WMLL"
+    );
+    for (label, m) in [("final", &r.final_metrics), ("time-averaged", &r.averaged)] {
+        println!(
+            "{label:<14} {:>10.3} {:>8.4} {:>8.4} {:>8.3} {:>8.3}",
+            m.trace, m.rmse, m.wrmse, m.mll, m.wmll
+        );
+    }
+    println!("run directory: {}", r.out.display());
 }
 
 fn train_gp(resolution_m: f64, kind: KernelKind, paths: &[PathBuf]) -> Result<()> {

@@ -229,6 +229,16 @@ pub struct PlanningConfig {
     pub lattice_points_lowest: usize,
     /// Spacing of the samples that keep a plan inside the flight bounds.
     pub bounds_check_dt_s: f64,
+    /// Arithmetic of the planner's gain evaluations.
+    pub objective_precision: Precision,
+}
+
+/// Floating-point precision of the planner's objective.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    F64,
+    F32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -256,6 +256,7 @@ mod tests {
                     max: [15.0, 15.0, 26.0],
                 },
                 bounds_check_dt_s: 0.1,
+                precision: crate::objective::Precision::F64,
             },
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,

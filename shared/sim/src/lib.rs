@@ -5,6 +5,7 @@ pub mod camera;
 pub mod figures;
 pub mod ground_truth;
 pub mod io;
+pub mod mission;
 pub mod report;
 pub mod rundir;
 pub mod survey;

@@ -1,8 +1,15 @@
-//! Figures of a run directory: ground truth, map mean and map variance with the captures.
+//! Figures of a run directory: ground truth, map mean and map variance with the captures, and
+//! for simulated missions the flown path in 3-D, the altitude profile, the metric curves and the
+//! map's evolution (the paper's Fig. 5 and Fig. 6).
 
-use crate::figures::{Colormap, FigureError, Hatch, MapSpec, map_png};
+use crate::figures::{
+    Colormap, FigureError, Flight3dSpec, Hatch, Legend, LinePlotSpec, MapSpec, Panel, Series,
+    flight_3d_png, line_plot_png, map_png, panels_png,
+};
+use crate::mission::MissionOutcome;
 use crate::rundir::{RunDir, RunLog};
 use terrain_config::Config;
+use terrain_mapping::metrics::MapMetrics;
 use terrain_mapping::{GaussianMap, Grid};
 
 /// Writes `ground_truth.png`, `map_mean.png` and `map_variance.png` (capture positions marked,
@@ -59,4 +66,558 @@ pub fn map_figures(
         },
     )?;
     Ok(())
+}
+
+/// Writes the figures of a simulated mission into the run directory:
+///
+/// - `path_3d.png`: the flown path in 3-D over the final map mean (on the ground plane), with the
+///   capture sites and the final position, inside the flight bounds;
+/// - `altitude.png`: altitude against mission time with the captures marked;
+/// - `metrics.png`: Tr(P) (log scale, with the trace over the interesting cells dashed), RMSE,
+///   WRMSE and MLL against mission time as zero-order-hold steps;
+/// - `map_evolution.png`: the map mean (top, hatched below mu_th, path and captures so far) and
+///   variance (bottom, one colour range) after the first and the middle capture and at the end,
+///   with the ground truth in a fourth column.
+///
+/// Degenerate missions still get figures where there is something to draw: with one or two
+/// captures the first and middle columns of the map evolution coincide and are drawn once;
+/// without captures the metric curves show the prior (a dot if the mission did not last) and the
+/// map evolution shows the final map (the prior) alone; without any flown path or capture
+/// `altitude.png` is not written, and `path_3d.png` shows the map alone.
+pub fn mission_figures(
+    run: &RunDir,
+    config: &Config,
+    outcome: &crate::mission::MissionOutcome,
+) -> Result<(), FigureError> {
+    let t_end = mission_end(outcome);
+    path_3d(run, config, outcome, t_end)?;
+    altitude(run, config, outcome)?;
+    metrics_figure(run, config, outcome, t_end)?;
+    map_evolution(run, config, outcome, t_end)?;
+    Ok(())
+}
+
+/// When the mission ended: the reported mission time, or later if the path or captures go on.
+fn mission_end(o: &MissionOutcome) -> f64 {
+    let last_path = o.trajectory.last().map_or(0.0, |s| s.0);
+    let last_capture = o.log.captures.last().map_or(0.0, |c| c.0);
+    [o.mission_time_s, last_path, last_capture]
+        .into_iter()
+        .filter(|t| t.is_finite())
+        .fold(0.0, f64::max)
+}
+
+/// The time axis of the mission figures: 0 to the budget (or to the end, if it ran over).
+fn time_axis(config: &Config, t_end: f64) -> Option<(f64, f64)> {
+    let hi = config.flight.budget_s.max(t_end);
+    (hi.is_finite() && hi > 0.0).then_some((0.0, hi))
+}
+
+/// The horizontal box of the 3-D view: the flight bounds, widened to the map if it is larger.
+fn horizontal_bounds(config: &Config, grid: &Grid) -> (f64, f64, f64, f64) {
+    let f = &config.flight;
+    if grid.cells() == 0 {
+        return (f.x_min_m, f.x_max_m, f.y_min_m, f.y_max_m);
+    }
+    let (x0, x1, y0, y1) = grid.extent();
+    (
+        f.x_min_m.min(x0),
+        f.x_max_m.max(x1),
+        f.y_min_m.min(y0),
+        f.y_max_m.max(y1),
+    )
+}
+
+/// `path_3d.png`: the flown path and capture sites above the final map mean.
+fn path_3d(
+    run: &RunDir,
+    config: &Config,
+    o: &MissionOutcome,
+    t_end: f64,
+) -> Result<(), FigureError> {
+    let f = &config.flight;
+    let path: Vec<[f64; 3]> = o.trajectory.iter().map(|s| s.1).collect();
+    let spec = Flight3dSpec {
+        title: format!(
+            "{} mission: flown path over the final map mean (t = {t_end:.1} s)",
+            o.planner.name()
+        ),
+        legend: [
+            "flown path (grey: its shadow)".into(),
+            format!("captures ({})", o.log.captures.len()),
+            "final position".into(),
+        ],
+        colorbar_label: "map mean".into(),
+        colormap: Colormap::BrownGreen,
+        range: Some((0.0, 1.0)),
+        bounds: Some(horizontal_bounds(config, &o.map.grid)),
+        z_range: Some((f.altitude_min_m.min(0.0), f.altitude_max_m)),
+        points: o.log.captures.iter().map(|c| [c.1, c.2, c.3]).collect(),
+        position: path.last().copied(),
+        path,
+        ..Flight3dSpec::default()
+    };
+    flight_3d_png(&run.file("path_3d.png"), &o.map.grid, &o.map.mean, &spec)
+}
+
+/// `altitude.png`: altitude against mission time, captures marked. Not written when there is
+/// neither a flown path nor a capture.
+fn altitude(run: &RunDir, config: &Config, o: &MissionOutcome) -> Result<(), FigureError> {
+    let f = &config.flight;
+    let curve: Vec<(f64, f64)> = o.trajectory.iter().map(|s| (s.0, s.1[2])).collect();
+    let captures: Vec<(f64, f64)> = o.log.captures.iter().map(|c| (c.0, c.3)).collect();
+    if curve.is_empty() && captures.is_empty() {
+        return Ok(());
+    }
+    let y_range = (f.altitude_min_m, f.altitude_max_m);
+    let spec = LinePlotSpec {
+        title: format!("Altitude ({} mission)", o.planner.name()),
+        y_label: "altitude [m]".into(),
+        x_range: time_axis(config, mission_end(o)),
+        y_range: (y_range.0 < y_range.1).then_some(y_range),
+        legend: Legend::UpperRight,
+        points: captures,
+        points_label: "captures".into(),
+        ..LinePlotSpec::default()
+    };
+    let series = if curve.is_empty() {
+        Vec::new()
+    } else {
+        vec![Series::new("flown path", 0, curve)]
+    };
+    line_plot_png(&run.file("altitude.png"), &spec, &series)
+}
+
+/// A zero-order-hold (step) curve through time-ordered samples, held to `t_end`.
+fn steps(samples: &[(f64, f64)], t_end: f64) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(2 * samples.len() + 1);
+    for (i, &(t, v)) in samples.iter().enumerate() {
+        out.push((t, v));
+        match samples.get(i + 1) {
+            Some(&(next, _)) => out.push((next, v)),
+            None if t_end > t => out.push((t_end, v)),
+            None => {}
+        }
+    }
+    out
+}
+
+/// `metrics.png`: the four metric curves of the paper's Fig. 5, one panel each.
+fn metrics_figure(
+    run: &RunDir,
+    config: &Config,
+    o: &MissionOutcome,
+    t_end: f64,
+) -> Result<(), FigureError> {
+    let captures = &o.log.metrics;
+    let prior = (0.0, o.prior_metrics);
+    // The prior is the map until the first capture; Tr(P) starts there unless a capture at
+    // t = 0 already gives its first value. Without captures every curve is the prior.
+    let starts_at_zero = captures.first().is_some_and(|(t, _)| t.abs() < 1e-9);
+    let with_prior: Vec<(f64, MapMetrics)> = std::iter::once(prior)
+        .filter(|_| !starts_at_zero)
+        .chain(captures.iter().copied())
+        .collect();
+    let others: &[(f64, MapMetrics)] = if captures.is_empty() {
+        std::slice::from_ref(&prior)
+    } else {
+        captures
+    };
+    let curve = |samples: &[(f64, MapMetrics)], pick: fn(&MapMetrics) -> f64| {
+        let s: Vec<(f64, f64)> = samples.iter().map(|(t, m)| (*t, pick(m))).collect();
+        steps(&s, t_end)
+    };
+    let x_range = time_axis(config, t_end);
+    // A curve of a single point (a mission that ended where it began) would be invisible as a
+    // line, so it is also marked with a dot.
+    let panel_spec = |title: &str, y_label: &str, log_y: bool, curve: &[(f64, f64)]| LinePlotSpec {
+        title: title.into(),
+        y_label: y_label.into(),
+        log_y,
+        x_range,
+        legend: Legend::Hidden,
+        points: if curve.len() < 2 {
+            curve.to_vec()
+        } else {
+            Vec::new()
+        },
+        ..LinePlotSpec::default()
+    };
+    let all = curve(&with_prior, |m| m.trace);
+    let trace_spec = LinePlotSpec {
+        legend: Legend::UpperRight,
+        ..panel_spec("Map uncertainty (log scale)", "Tr(P)", true, &all)
+    };
+    let mut trace = vec![Series::new("all cells", 0, all)];
+    let interesting = curve(&with_prior, |m| m.trace_interesting);
+    if interesting.iter().any(|p| p.1 > 0.0 && p.1.is_finite()) {
+        trace.push(
+            Series::new(
+                format!(
+                    "cells with mean >= {}",
+                    config.metrics.interesting_threshold
+                ),
+                1,
+                interesting,
+            )
+            .dashed(),
+        );
+    }
+    let rmse = [Series::new("RMSE", 0, curve(others, |m| m.rmse))];
+    let rmse_spec = panel_spec("Map error", "RMSE", false, &rmse[0].points);
+    let wrmse = [Series::new("WRMSE", 0, curve(others, |m| m.wrmse))];
+    let wrmse_spec = panel_spec(
+        "Map error, weighted to interesting cells",
+        "WRMSE",
+        false,
+        &wrmse[0].points,
+    );
+    let mll = [Series::new("MLL", 0, curve(others, |m| m.mll))];
+    let mll_spec = panel_spec("Mean log loss", "MLL", false, &mll[0].points);
+    let panels = [
+        Panel::Line {
+            spec: &trace_spec,
+            series: &trace,
+        },
+        Panel::Line {
+            spec: &rmse_spec,
+            series: &rmse,
+        },
+        Panel::Line {
+            spec: &wrmse_spec,
+            series: &wrmse,
+        },
+        Panel::Line {
+            spec: &mll_spec,
+            series: &mll,
+        },
+    ];
+    panels_png(&run.file("metrics.png"), 2, (720, 440), &panels)
+}
+
+/// One column of the map-evolution figure.
+struct Snapshot<'a> {
+    title: String,
+    mean: &'a [f64],
+    variances: std::borrow::Cow<'a, [f64]>,
+    /// Flown path up to the snapshot, (x, y).
+    path: Vec<(f64, f64)>,
+    /// Capture positions up to the snapshot, (x, y).
+    captures: Vec<(f64, f64)>,
+}
+
+/// The flown path up to time `t`, ending exactly at `last` if given (the UAV's position then).
+fn path_until(o: &MissionOutcome, t: f64, last: Option<(f64, f64)>) -> Vec<(f64, f64)> {
+    let mut path: Vec<(f64, f64)> = o
+        .trajectory
+        .iter()
+        .take_while(|s| s.0 <= t + 1e-9)
+        .map(|s| (s.1[0], s.1[1]))
+        .collect();
+    if let Some(p) = last {
+        path.push(p);
+    }
+    path
+}
+
+/// `map_evolution.png`: as the paper's Fig. 6, the map after the first capture, after the middle
+/// one and at the end (mean above, variance below), and the ground truth.
+fn map_evolution(
+    run: &RunDir,
+    config: &Config,
+    o: &MissionOutcome,
+    t_end: f64,
+) -> Result<(), FigureError> {
+    let threshold = config.metrics.interesting_threshold;
+    let captures_until = |t: f64| -> Vec<(f64, f64)> {
+        o.log
+            .captures
+            .iter()
+            .filter(|c| c.0 <= t + 1e-9)
+            .map(|c| (c.1, c.2))
+            .collect()
+    };
+    let mut columns: Vec<Snapshot<'_>> = Vec::new();
+    let n = o.frames.len();
+    // The first and the middle capture (one column when they coincide), then the end.
+    let mut picked = if n == 0 {
+        Vec::new()
+    } else {
+        vec![0, (n - 1) / 2]
+    };
+    picked.dedup();
+    for k in picked {
+        let frame = &o.frames[k];
+        let here = o.log.captures.get(k).map(|c| (c.1, c.2));
+        let which = if k == 0 { "first" } else { "middle" };
+        columns.push(Snapshot {
+            title: format!("t = {:.1} s, after the {which} capture", frame.t_s),
+            mean: &frame.mean,
+            variances: std::borrow::Cow::Borrowed(&frame.variances),
+            path: path_until(o, frame.t_s, here),
+            captures: captures_until(frame.t_s),
+        });
+    }
+    columns.push(Snapshot {
+        title: if n == 0 {
+            format!("t = {t_end:.1} s, no captures")
+        } else {
+            format!(
+                "t = {t_end:.1} s, end ({n} capture{})",
+                if n == 1 { "" } else { "s" }
+            )
+        },
+        mean: &o.map.mean,
+        variances: std::borrow::Cow::Owned(o.map.variances()),
+        path: path_until(o, t_end, None),
+        captures: captures_until(t_end),
+    });
+
+    // One variance colour range for all columns so they compare.
+    let variance_range = columns
+        .iter()
+        .flat_map(|c| c.variances.iter().copied())
+        .filter(|v| v.is_finite())
+        .fold(None, |acc: Option<(f64, f64)>, v| match acc {
+            None => Some((v, v)),
+            Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
+        })
+        .filter(|(lo, hi)| hi > lo);
+    let mean_specs: Vec<MapSpec> = columns
+        .iter()
+        .map(|c| MapSpec {
+            title: format!("Mean, {}", c.title),
+            colorbar_label: "map mean".into(),
+            colormap: Colormap::BrownGreen,
+            range: Some((0.0, 1.0)),
+            points: c.captures.clone(),
+            path: c.path.clone(),
+            hatch: Some(Hatch {
+                threshold,
+                values: None,
+            }),
+            ..MapSpec::default()
+        })
+        .collect();
+    let variance_specs: Vec<MapSpec> = columns
+        .iter()
+        .map(|c| MapSpec {
+            title: format!("Variance, {}", c.title),
+            colorbar_label: "variance".into(),
+            colormap: Colormap::Viridis,
+            range: variance_range,
+            ..MapSpec::default()
+        })
+        .collect();
+    let truth_spec = MapSpec {
+        title: format!("Ground truth (hatched: < {threshold})"),
+        colorbar_label: "value".into(),
+        colormap: Colormap::BrownGreen,
+        range: Some((0.0, 1.0)),
+        hatch: Some(Hatch {
+            threshold,
+            values: None,
+        }),
+        ..MapSpec::default()
+    };
+    let grid = &o.map.grid;
+    let mut panels: Vec<Panel<'_>> = columns
+        .iter()
+        .zip(&mean_specs)
+        .map(|(c, spec)| Panel::Map {
+            grid,
+            values: c.mean,
+            spec,
+        })
+        .collect();
+    panels.push(Panel::Map {
+        grid,
+        values: &o.truth.values,
+        spec: &truth_spec,
+    });
+    panels.extend(
+        columns
+            .iter()
+            .zip(&variance_specs)
+            .map(|(c, spec)| Panel::Map {
+                grid,
+                values: &c.variances,
+                spec,
+            }),
+    );
+    panels.push(Panel::Blank);
+    panels_png(
+        &run.file("map_evolution.png"),
+        columns.len() + 1,
+        (560, 480),
+        &panels,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mission::{PlannerChoice, fly};
+    use std::path::{Path, PathBuf};
+
+    /// A scratch folder under the system temp dir, removed when dropped.
+    struct Scratch(PathBuf);
+
+    impl Scratch {
+        fn new(name: &str) -> Self {
+            let dir =
+                std::env::temp_dir().join(format!("terrain-report-{}-{name}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            Self(dir)
+        }
+    }
+
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    fn quick() -> Config {
+        Config::from_toml_str(include_str!("../../../configs/quick.toml"), "quick").unwrap()
+    }
+
+    /// Decodes an 8-bit RGB PNG: (width, height, number of distinct colours).
+    fn decode(path: &Path) -> (u32, u32, usize) {
+        let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+        let mut reader = png::Decoder::new(file).read_info().unwrap();
+        let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut rgb).unwrap();
+        assert_eq!(info.color_type, png::ColorType::Rgb);
+        assert_eq!(info.bit_depth, png::BitDepth::Eight);
+        rgb.truncate(info.buffer_size());
+        let colours: std::collections::HashSet<&[u8]> = rgb.chunks_exact(3).collect();
+        (info.width, info.height, colours.len())
+    }
+
+    /// Checks a figure's size and that it is far from a single colour.
+    fn check(run: &RunDir, name: &str, size: (u32, u32)) {
+        let (w, h, colours) = decode(&run.file(name));
+        assert_eq!((w, h), size, "{name}");
+        assert!(colours > 20, "{name} has only {colours} colours");
+    }
+
+    /// Copies the figures to `$MISSION_FIGURES_DIR/<tag>-<name>` for eyeballing, if it is set.
+    fn keep(run: &RunDir, tag: &str) {
+        let Some(dir) = std::env::var_os("MISSION_FIGURES_DIR").map(PathBuf::from) else {
+            return;
+        };
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in FIGURES {
+            let from = run.file(name);
+            if from.exists() {
+                std::fs::copy(&from, dir.join(format!("{tag}-{name}"))).unwrap();
+            }
+        }
+    }
+
+    const FIGURES: [&str; 4] = [
+        "path_3d.png",
+        "altitude.png",
+        "metrics.png",
+        "map_evolution.png",
+    ];
+
+    #[test]
+    fn a_lattice_mission_gives_four_valid_figures() {
+        let config = quick();
+        let outcome = fly(&config, PlannerChoice::Lattice, 3, &mut |_| {}).unwrap();
+        assert!(
+            outcome.frames.len() >= 3,
+            "the quick mission should capture a few frames"
+        );
+        let scratch = Scratch::new("full");
+        let run = RunDir::create(&scratch.0.join("run")).unwrap();
+        mission_figures(&run, &config, &outcome).unwrap();
+        keep(&run, "lattice");
+        check(&run, "path_3d.png", (1000, 800));
+        check(&run, "altitude.png", (900, 500));
+        check(&run, "metrics.png", (1440, 880));
+        check(&run, "map_evolution.png", (4 * 560, 2 * 480));
+        run.discard();
+    }
+
+    /// Flies a quick mission, keeps only its first `k` captures (and the path up to the last of
+    /// them, none at all for `k` = 0), writes the figures and checks them.
+    fn short_mission(k: usize) {
+        let config = quick();
+        let mut o = fly(&config, PlannerChoice::Lattice, 5, &mut |_| {}).unwrap();
+        o.frames.truncate(k);
+        o.log.captures.truncate(k);
+        o.log.metrics.truncate(k);
+        let t = o.log.captures.last().map_or(0.0, |c| c.0);
+        o.trajectory.retain(|s| k > 0 && s.0 <= t);
+        o.mission_time_s = t;
+        let scratch = Scratch::new(&format!("short{k}"));
+        let run = RunDir::create(&scratch.0.join("run")).unwrap();
+        mission_figures(&run, &config, &o).unwrap();
+        keep(&run, &format!("short{k}"));
+        check(&run, "path_3d.png", (1000, 800));
+        check(&run, "metrics.png", (1440, 880));
+        // Two frames: first (= middle) and end; one frame: first and end; none: the end alone;
+        // plus the ground truth.
+        let columns = if k == 0 { 2 } else { 3 };
+        check(&run, "map_evolution.png", (columns * 560, 2 * 480));
+        if k == 0 {
+            assert!(
+                !run.file("altitude.png").exists(),
+                "no path and no captures: no altitude figure"
+            );
+        } else {
+            check(&run, "altitude.png", (900, 500));
+        }
+        run.discard();
+    }
+
+    #[test]
+    fn a_two_capture_mission_gives_figures() {
+        short_mission(2);
+    }
+
+    #[test]
+    fn a_one_capture_mission_gives_figures() {
+        short_mission(1);
+    }
+
+    #[test]
+    fn a_mission_without_captures_or_path_gives_figures() {
+        short_mission(0);
+    }
+
+    #[test]
+    fn steps_hold_each_value_until_the_next_sample() {
+        let s = steps(&[(0.0, 3.0), (2.0, 1.0)], 5.0);
+        assert_eq!(s, vec![(0.0, 3.0), (2.0, 3.0), (2.0, 1.0), (5.0, 1.0)]);
+        assert_eq!(steps(&[(5.0, 1.0)], 5.0), vec![(5.0, 1.0)]);
+        assert!(steps(&[], 1.0).is_empty());
+    }
+
+    /// Flies the paper's set-up (40 x 40 map, 200 s) and writes its mission figures to
+    /// `$MISSION_FIGURES_DIR` (default: a folder in the temp dir) for eyeballing:
+    /// `cargo test -p terrain-sim --lib report -- --ignored`.
+    #[test]
+    #[ignore = "flies the paper-sized mission and writes sample figures for manual inspection"]
+    fn render_paper_samples() {
+        let dir = std::env::var_os("MISSION_FIGURES_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| std::env::temp_dir().join("terrain-mission-figures"));
+        let config =
+            Config::from_toml_str(include_str!("../../../configs/paper-sim.toml"), "paper-sim")
+                .unwrap();
+        let outcome = fly(&config, PlannerChoice::Lattice, 1, &mut |_| {}).unwrap();
+        let scratch = Scratch::new("paper");
+        let run = RunDir::create(&scratch.0.join("run")).unwrap();
+        mission_figures(&run, &config, &outcome).unwrap();
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in FIGURES {
+            std::fs::copy(run.file(name), dir.join(format!("paper-{name}"))).unwrap();
+        }
+        run.discard();
+    }
 }

@@ -1,0 +1,203 @@
+//! Planner benchmarks.
+//!
+//! - `objective/*`: one evaluation of the informative objective on a fixed set of feasible
+//!   5-waypoint plans (drawn once with a fixed seed), fast batch gain in f64 and f32 against the
+//!   naive copy-and-fuse-each-capture reference, at n = 1600 (the paper map) and n = 6400.
+//! - `replan/paper_cmaes`: one full replan with the paper's settings (lattice search, then CMA-ES
+//!   with population 25 for 45 iterations, all cores) on the prior map at n = 1600.
+//!
+//! Run: `cargo bench -p terrain-planning --bench objective`
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::hint::black_box;
+use terrain_config::Config;
+use terrain_mapping::{Par, SensorModel, prior_map};
+use terrain_planning::lattice::build_lattice;
+use terrain_planning::objective::{
+    Bounds, Evaluator, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
+};
+use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
+use terrain_planning::trajectory::{Trajectory, TrajectoryOptions};
+
+fn config(side: usize) -> Config {
+    let mut c = Config::paper_sim();
+    // Same cells, a bigger field for n = 6400.
+    let half = side as f64 * 0.75 / 2.0;
+    c.grid.rows = side;
+    c.grid.cols = side;
+    c.grid.origin_x_m = -half + 0.75;
+    c.grid.origin_y_m = -half + 0.75;
+    c.flight.x_min_m = -half;
+    c.flight.x_max_m = half;
+    c.flight.y_min_m = -half;
+    c.flight.y_max_m = half;
+    c
+}
+
+fn options(c: &Config, precision: Precision) -> ObjectiveOptions {
+    let f = &c.flight;
+    ObjectiveOptions {
+        kind: ObjectiveKind::Rate,
+        threshold: Some(0.4),
+        max_measurements: 10,
+        camera_rate_hz: f.camera_rate_hz,
+        bounds: Bounds {
+            min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
+            max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
+        },
+        bounds_check_dt_s: 0.1,
+        precision,
+    }
+}
+
+/// Feasible random plans from the paper's start, seeded.
+fn plans(c: &Config, ev: &Evaluator<'_>, count: usize) -> Vec<Vec<[f64; 3]>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(2017);
+    let f = &c.flight;
+    let start = [f.start_x_m, f.start_y_m, f.start_altitude_m];
+    let mut out = Vec::new();
+    while out.len() < count {
+        let mut w = vec![start];
+        let mut last = start;
+        for _ in 0..4 {
+            // Steps of a few metres, as CMA-ES proposes around a lattice path.
+            let p = [
+                (last[0] + rng.random_range(-8.0..8.0)).clamp(f.x_min_m, f.x_max_m),
+                (last[1] + rng.random_range(-8.0..8.0)).clamp(f.y_min_m, f.y_max_m),
+                rng.random_range(2.0..f.altitude_max_m),
+            ];
+            w.push(p);
+            last = p;
+        }
+        if ev.evaluate(&w).feasible() {
+            out.push(w);
+        }
+    }
+    out
+}
+
+fn objective(c: &mut Criterion) {
+    let mut g = c.benchmark_group("objective");
+    g.sample_size(10);
+    for side in [40usize, 80] {
+        let cfg = config(side);
+        let mut map = prior_map(&cfg, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
+        let sensor = SensorModel::from_config(&cfg.sensor);
+        let view = MapView {
+            grid: map.grid,
+            mean: &map.mean,
+            cov: &cov,
+        };
+        let n = map.grid.cells();
+        let method = if n <= 4096 {
+            GainMethod::Gram
+        } else {
+            GainMethod::Direct
+        };
+        let f64_ev = Evaluator::new(
+            view,
+            &sensor,
+            options(&cfg, Precision::F64),
+            TrajectoryOptions::PAPER,
+            method,
+            Par::Seq,
+        );
+        let f32_ev = Evaluator::new(
+            view,
+            &sensor,
+            options(&cfg, Precision::F32),
+            TrajectoryOptions::PAPER,
+            method,
+            Par::Seq,
+        );
+        let set = plans(&cfg, &f64_ev, 8);
+        let sites: Vec<Vec<[f64; 3]>> = set
+            .iter()
+            .map(|w| {
+                let t = Trajectory::through(w, &TrajectoryOptions::PAPER).unwrap();
+                f64_ev.sites(&t).unwrap().into_iter().map(|s| s.1).collect()
+            })
+            .collect();
+        g.bench_function(BenchmarkId::new("fast_f64_per_8_plans", n), |b| {
+            b.iter(|| {
+                set.iter()
+                    .map(|w| f64_ev.evaluate(black_box(w)).value)
+                    .sum::<f64>()
+            })
+        });
+        g.bench_function(BenchmarkId::new("fast_f32_per_8_plans", n), |b| {
+            b.iter(|| {
+                set.iter()
+                    .map(|w| f32_ev.evaluate(black_box(w)).value)
+                    .sum::<f64>()
+            })
+        });
+        g.bench_function(BenchmarkId::new("naive_per_8_plans", n), |b| {
+            b.iter(|| {
+                sites
+                    .iter()
+                    .map(|s| f64_ev.gain_naive(black_box(s)))
+                    .sum::<f64>()
+            })
+        });
+    }
+    g.finish();
+}
+
+fn full_replan(c: &mut Criterion) {
+    let cfg = Config::paper_sim();
+    let mut map = prior_map(&cfg, Par::Seq).unwrap();
+    let cov = map.covariance().to_vec();
+    let sensor = SensorModel::from_config(&cfg.sensor);
+    let f = &cfg.flight;
+    let bounds = Bounds {
+        min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
+        max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
+    };
+    let mut g = c.benchmark_group("replan");
+    g.sample_size(10);
+    for (label, precision) in [
+        ("paper_cmaes_f32", Precision::F32),
+        ("paper_cmaes_f64", Precision::F64),
+    ] {
+        let settings = ReplanSettings {
+            waypoints: 5,
+            lattice: build_lattice(&map.grid, &sensor, &bounds, &[1.0, 9.0, 17.0, 25.0], 16),
+            objective: options(&cfg, precision),
+            trajectory: TrajectoryOptions::PAPER,
+            lattice_uses_threshold: false,
+            cmaes: CmaesSettings {
+                population: 25,
+                max_iterations: 45,
+                step_m: [3.0, 3.0, 4.0],
+                threads: 0,
+            },
+            gain_method: GainMethod::Gram,
+        };
+        let view = MapView {
+            grid: map.grid,
+            mean: &map.mean,
+            cov: &cov,
+        };
+        g.bench_function(label, |b| {
+            b.iter(|| {
+                replan(
+                    Refiner::Cmaes,
+                    &settings,
+                    view,
+                    &sensor,
+                    [7.5, 7.5, 8.66],
+                    1,
+                )
+                .unwrap()
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, objective, full_replan);
+criterion_main!(benches);
