@@ -88,7 +88,7 @@ pub fn greedy_search(
         let prev = path[path.len() - 1];
         let mut best: Option<(usize, f64)> = None;
         for (i, p) in lattice.iter().enumerate() {
-            let gain = batch_gain(&inputs.grid, &cov, None, inputs.counted, &obs[i]);
+            let gain = batch_gain(&inputs.grid, &cov, inputs.counted, &obs[i]);
             let travel = dist(prev, *p) / inputs.max_speed_mps;
             let value = match inputs.kind {
                 ObjectiveKind::Rate => gain / travel.max(1.0 / inputs.camera_rate_hz),

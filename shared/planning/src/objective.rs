@@ -13,10 +13,17 @@
 //!
 //! where Q = P D_I P (D_I selects the interesting cells) is computed once per replan. An evaluation
 //! then costs about M^3 / 2 instead of n^2 per predicted measurement.
+//!
+//! Every candidate of one replan starts at the UAV's position and captures there at t = 0, so that
+//! capture is common to all of them. [`Evaluator::with_start`] fuses it once into P (and Q) per
+//! replan; an evaluation then only factorises the rows of its other captures. Sequential fusion
+//! equals batch fusion, so this stays exact, and with M the rows of a typical plan shrinking by a
+//! footprint the M^3 cost roughly halves.
 
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use faer::linalg::solvers::DenseSolveCore;
 use faer::{Accum, MatMut, MatRef, Par, Side};
+use terrain_mapping::FusionError;
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
 use terrain_mapping::{Block, Grid, SensorModel};
 
@@ -144,12 +151,68 @@ pub struct Evaluator<'a> {
     pub trajectory: TrajectoryOptions,
     /// Indices of the cells the gain counts.
     interesting: Vec<usize>,
-    method: GainMethod,
-    /// P D_I P when `method == Gram` (f64 precision).
-    q: Vec<f64>,
-    /// P and P D_I P in f32 (f32 precision).
-    cov32: Vec<f32>,
-    q32: Vec<f32>,
+    /// The snapshot prepared for the gain (not built by [`Evaluator::with_start`], whose
+    /// evaluations that do not begin at the start use the direct f64 gain on `cov`).
+    prepared: Option<Prepared>,
+    start: Option<Conditioned>,
+}
+
+/// The snapshot with the capture at the replan's start already fused in.
+struct Conditioned {
+    site: [f64; 3],
+    /// tr_I reduction of that capture alone.
+    gain0: f64,
+    prepared: Prepared,
+}
+
+/// One covariance P made ready for the fast gain, by method and precision.
+enum Prepared {
+    /// P and Q = P D_I P interleaved entry by entry, so one gather reads both.
+    Gram64(Vec<[f64; 2]>),
+    Gram32(Vec<[f32; 2]>),
+    Direct64(Vec<f64>),
+    Direct32(Vec<f32>),
+}
+
+impl Prepared {
+    fn new(
+        cov: Vec<f64>,
+        n: usize,
+        interesting: &[usize],
+        method: GainMethod,
+        precision: Precision,
+        par: Par,
+    ) -> Self {
+        match (method, precision) {
+            (GainMethod::Gram, precision) => {
+                let q = gram(&cov, n, interesting, par);
+                match precision {
+                    Precision::F64 => {
+                        Self::Gram64(cov.into_iter().zip(q).map(|(p, q)| [p, q]).collect())
+                    }
+                    Precision::F32 => Self::Gram32(
+                        cov.into_iter()
+                            .zip(q)
+                            .map(|(p, q)| [p as f32, q as f32])
+                            .collect(),
+                    ),
+                }
+            }
+            (GainMethod::Direct, Precision::F64) => Self::Direct64(cov),
+            (GainMethod::Direct, Precision::F32) => {
+                Self::Direct32(cov.into_iter().map(|v| v as f32).collect())
+            }
+        }
+    }
+
+    fn gain(&self, grid: &Grid, interesting: &[usize], obs: &[(Block, f64)]) -> f64 {
+        match self {
+            Self::Gram64(pq) => batch_gain_gram(grid, pq, interesting, obs),
+            Self::Gram32(pq) => batch_gain_gram(grid, pq, interesting, obs),
+            Self::Direct64(p) => batch_gain(grid, p, interesting, obs),
+            Self::Direct32(p) => batch_gain(grid, p, interesting, obs),
+        }
+    }
 }
 
 impl<'a> Evaluator<'a> {
@@ -163,6 +226,57 @@ impl<'a> Evaluator<'a> {
         method: GainMethod,
         par: Par,
     ) -> Self {
+        let mut ev = Self::bare(map, sensor, options, trajectory);
+        // Direct in f64 reads the snapshot itself.
+        if !(method == GainMethod::Direct && ev.options.precision == Precision::F64) {
+            ev.prepared = Some(Prepared::new(
+                ev.cov.to_vec(),
+                ev.grid.cells(),
+                &ev.interesting,
+                method,
+                ev.options.precision,
+                par,
+            ));
+        }
+        ev
+    }
+
+    /// As [`Evaluator::new`], for plans that all start (and so capture first) at `start`: that
+    /// capture is fused once here, so each evaluation only pays for the plan's other captures.
+    pub fn with_start(
+        map: MapView<'a>,
+        sensor: &'a SensorModel,
+        options: ObjectiveOptions,
+        trajectory: TrajectoryOptions,
+        method: GainMethod,
+        start: [f64; 3],
+        par: Par,
+    ) -> Result<Self, FusionError> {
+        let mut ev = Self::bare(map, sensor, options, trajectory);
+        let n = ev.grid.cells();
+        let mut p1 = ev.cov.to_vec();
+        let obs = ev.observations(start);
+        predict_covariance_in_place(&ev.grid, &mut p1, &obs, &mut Workspace::default(), par)?;
+        let gain0 = ev
+            .interesting
+            .iter()
+            .map(|&i| ev.cov[i * n + i] - p1[i * n + i])
+            .sum();
+        let prepared = Prepared::new(p1, n, &ev.interesting, method, ev.options.precision, par);
+        ev.start = Some(Conditioned {
+            site: start,
+            gain0,
+            prepared,
+        });
+        Ok(ev)
+    }
+
+    fn bare(
+        map: MapView<'a>,
+        sensor: &'a SensorModel,
+        options: ObjectiveOptions,
+        trajectory: TrajectoryOptions,
+    ) -> Self {
         let MapView { grid, mean, cov } = map;
         let n = grid.cells();
         assert_eq!(cov.len(), n * n, "covariance is not n x n");
@@ -171,18 +285,6 @@ impl<'a> Evaluator<'a> {
             Some(th) => (0..n).filter(|&i| mean[i] >= th).collect(),
             None => (0..n).collect(),
         };
-        let mut q = match method {
-            GainMethod::Gram => gram(cov, n, &interesting, par),
-            GainMethod::Direct => Vec::new(),
-        };
-        let (cov32, q32) = match options.precision {
-            Precision::F64 => (Vec::new(), Vec::new()),
-            Precision::F32 => {
-                let q32 = q.iter().map(|&v| v as f32).collect();
-                q = Vec::new();
-                (cov.iter().map(|&v| v as f32).collect(), q32)
-            }
-        };
         Self {
             grid,
             sensor,
@@ -190,10 +292,8 @@ impl<'a> Evaluator<'a> {
             options,
             trajectory,
             interesting,
-            method,
-            q,
-            cov32,
-            q32,
+            prepared: None,
+            start: None,
         }
     }
 
@@ -225,11 +325,20 @@ impl<'a> Evaluator<'a> {
 
     /// The gain of capturing at every site, exactly, by merged batch.
     pub fn gain(&self, sites: &[[f64; 3]]) -> f64 {
-        let mut obs = Vec::new();
-        for &p in sites {
-            obs.extend(self.observations(p));
+        let observe = |sites: &[[f64; 3]]| -> Vec<(Block, f64)> {
+            sites.iter().flat_map(|&p| self.observations(p)).collect()
+        };
+        match (&self.start, sites.split_first()) {
+            // Within rounding of the start: a trajectory evaluated at t = 0.
+            (Some(c), Some((first, rest)))
+                if (0..3).all(|k| (first[k] - c.site[k]).abs() <= 1e-9) =>
+            {
+                c.gain0
+                    + c.prepared
+                        .gain(&self.grid, &self.interesting, &observe(rest))
+            }
+            _ => self.batch_gain(&observe(sites)),
         }
-        self.batch_gain(&obs)
     }
 
     /// The same gain the slow way: copy P, fuse each site in turn, compare traces.
@@ -249,24 +358,12 @@ impl<'a> Evaluator<'a> {
             .sum()
     }
 
-    /// tr_I reduction of one batch update with these observations (any order, duplicates fine).
+    /// tr_I reduction of one batch update of the snapshot with these observations (any order,
+    /// duplicates fine).
     pub fn batch_gain(&self, obs: &[(Block, f64)]) -> f64 {
-        let gram = self.method == GainMethod::Gram;
-        match self.options.precision {
-            Precision::F64 => batch_gain(
-                &self.grid,
-                self.cov,
-                gram.then_some(self.q.as_slice()),
-                &self.interesting,
-                obs,
-            ),
-            Precision::F32 => batch_gain(
-                &self.grid,
-                &self.cov32,
-                gram.then_some(self.q32.as_slice()),
-                &self.interesting,
-                obs,
-            ),
+        match &self.prepared {
+            Some(p) => p.gain(&self.grid, &self.interesting, obs),
+            None => batch_gain(&self.grid, self.cov, &self.interesting, obs),
         }
     }
 
@@ -367,18 +464,8 @@ impl GainScalar for f32 {
     }
 }
 
-/// The tr_I reduction of one batch update of `cov` with these observations (any order, duplicates
-/// merged exactly). With `q = Some(P D_I P)` the gain gathers from it; otherwise it forms
-/// F^T F from P H'^T directly.
-pub fn batch_gain<T: GainScalar>(
-    grid: &Grid,
-    cov: &[T],
-    q: Option<&[T]>,
-    interesting: &[usize],
-    obs: &[(Block, f64)],
-) -> f64 {
-    let n = grid.cells();
-    // Merge identical blocks: information adds.
+/// Merges identical blocks (information adds): the unique rows of H' and their information.
+fn merge_rows(obs: &[(Block, f64)]) -> Vec<(Block, f64)> {
     let mut items: Vec<(Block, f64)> = obs.iter().map(|&(b, r)| (b, 1.0 / r)).collect();
     items.sort_unstable_by_key(|a| a.0);
     let mut rows: Vec<(Block, f64)> = Vec::with_capacity(items.len());
@@ -388,72 +475,207 @@ pub fn batch_gain<T: GainScalar>(
             _ => rows.push((b, info)),
         }
     }
+    rows
+}
+
+/// The tr_I reduction of one batch update of `cov` with these observations (any order, duplicates
+/// merged exactly), with C = F^T F formed from F, the interesting rows of P H'^T.
+pub fn batch_gain<T: GainScalar>(
+    grid: &Grid,
+    cov: &[T],
+    interesting: &[usize],
+    obs: &[(Block, f64)],
+) -> f64 {
+    let n = grid.cells();
+    let rows = merge_rows(obs);
     let m = rows.len();
     if m == 0 || interesting.is_empty() {
         return 0.0;
     }
-    let blocks: Vec<(Vec<usize>, T)> = rows
-        .iter()
-        .map(|(b, _)| {
-            let cells: Vec<usize> = b.indices(grid).collect();
-            let w = T::of(1.0 / cells.len() as f64);
-            (cells, w)
-        })
-        .collect();
+    let h = BlockRows::new(grid, &rows);
+    let mut s = vec![T::of(0.0); m * m];
+    h.project_lower(n, cov, &mut s);
+    let k = interesting.len();
+    let mut f = vec![T::of(0.0); k * m];
+    for (j, (cells, w)) in h.cells.iter().zip(&h.weights).enumerate() {
+        let dst = &mut f[j * k..(j + 1) * k];
+        for &b in cells {
+            let col = &cov[b * n..(b + 1) * n];
+            for (d, &i) in dst.iter_mut().zip(interesting) {
+                *d += col[i];
+            }
+        }
+        for d in dst.iter_mut() {
+            *d *= *w;
+        }
+    }
+    let fm = MatRef::from_column_major_slice(&f, k, m);
+    let mut c = vec![T::of(0.0); m * m];
+    faer::linalg::matmul::matmul(
+        MatMut::from_column_major_slice_mut(&mut c, m, m),
+        Accum::Replace,
+        fm.transpose(),
+        fm,
+        T::of(1.0),
+        Par::Seq,
+    );
+    trace_of_solve(s, &c, &rows)
+}
 
-    // G = P H'^T (n x m) and S = H' G + R'.
-    let g = gather_columns(cov, n, &blocks);
-    let mut s = project_rows(&g, n, &blocks);
+/// As [`batch_gain`], with C = H' Q H'^T gathered from Q = P D_I P, stored interleaved with P.
+pub fn batch_gain_gram<T: GainScalar>(
+    grid: &Grid,
+    pq: &[[T; 2]],
+    interesting: &[usize],
+    obs: &[(Block, f64)],
+) -> f64 {
+    let n = grid.cells();
+    let rows = merge_rows(obs);
+    let m = rows.len();
+    if m == 0 || interesting.is_empty() {
+        return 0.0;
+    }
+    let h = BlockRows::new(grid, &rows);
+    let mut s = vec![T::of(0.0); m * m];
+    let mut c = vec![T::of(0.0); m * m];
+    h.project_lower_pair(n, pq, &mut s, &mut c);
+    trace_of_solve(s, &c, &rows)
+}
+
+/// tr(S^-1 C) for S = (lower of) H' P H'^T plus the rows' noise, and C symmetric (its lower
+/// triangle is read).
+fn trace_of_solve<T: GainScalar>(mut s: Vec<T>, c: &[T], rows: &[(Block, f64)]) -> f64 {
+    let m = rows.len();
     for (j, (_, info)) in rows.iter().enumerate() {
         s[j + j * m] += T::of(1.0 / info);
     }
-    symmetrise(&mut s, m);
-
-    let c = match q {
-        Some(q) => {
-            let t = gather_columns(q, n, &blocks);
-            let mut c = project_rows(&t, n, &blocks);
-            symmetrise(&mut c, m);
-            c
-        }
-        None => {
-            let k = interesting.len();
-            let mut f = vec![T::of(0.0); k * m];
-            for j in 0..m {
-                let col = &g[j * n..(j + 1) * n];
-                for (r, &i) in interesting.iter().enumerate() {
-                    f[r + j * k] = col[i];
-                }
-            }
-            let fm = MatRef::from_column_major_slice(&f, k, m);
-            let mut c = vec![T::of(0.0); m * m];
-            faer::linalg::matmul::matmul(
-                MatMut::from_column_major_slice_mut(&mut c, m, m),
-                Accum::Replace,
-                fm.transpose(),
-                fm,
-                T::of(1.0),
-                Par::Seq,
-            );
-            c
-        }
-    };
-
     let sm = MatRef::from_column_major_slice(&s, m, m);
     let Ok(llt) = sm.llt(Side::Lower) else {
         return f64::NAN;
     };
     let sinv = llt.inverse();
-    // Accumulate in f64 whatever T is: the sum has m^2 terms.
+    // Over the lower triangles (both symmetric), accumulated in f64 whatever T is: the sum has
+    // m^2 terms.
     let mut gain = 0.0;
     for j in 0..m {
-        let mut col = 0.0;
-        for i in 0..m {
-            col += (sinv[(i, j)] * c[i + j * m]).to_f64();
+        let sc = sinv.col(j).try_as_col_major().expect("contiguous column");
+        let sc = &sc.as_slice()[j..];
+        let cc = &c[j * m + j..(j + 1) * m];
+        let mut col = T::of(0.0);
+        for (a, b) in sc[1..].iter().zip(&cc[1..]) {
+            col += *a * *b;
         }
-        gain += col;
+        gain += 2.0 * col.to_f64() + (sc[0] * cc[0]).to_f64();
     }
     gain
+}
+
+/// The rows of H' as cell lists with their weights, and U, the sorted cells they cover.
+struct BlockRows<T> {
+    cells: Vec<Vec<usize>>,
+    weights: Vec<T>,
+    /// Number of cells covered.
+    covered: usize,
+    /// For each row, the positions of its cells among the covered cells.
+    local: Vec<Vec<usize>>,
+    /// The covered cells as runs of consecutive cells (start cell, length): rectangles cover
+    /// runs along grid rows, so the gathers below are contiguous, vectorised copies.
+    runs: Vec<(usize, usize)>,
+}
+
+impl<T: GainScalar> BlockRows<T> {
+    fn new(grid: &Grid, rows: &[(Block, f64)]) -> Self {
+        let cells: Vec<Vec<usize>> = rows
+            .iter()
+            .map(|(b, _)| b.indices(grid).collect())
+            .collect();
+        let weights = cells.iter().map(|c| T::of(1.0 / c.len() as f64)).collect();
+        let mut covered: Vec<usize> = cells.iter().flatten().copied().collect();
+        covered.sort_unstable();
+        covered.dedup();
+        let local = cells
+            .iter()
+            .map(|c| {
+                c.iter()
+                    .map(|x| covered.binary_search(x).expect("covered holds every cell"))
+                    .collect()
+            })
+            .collect();
+        let mut runs: Vec<(usize, usize)> = Vec::new();
+        for &c in &covered {
+            match runs.last_mut() {
+                Some((start, len)) if *start + *len == c => *len += 1,
+                _ => runs.push((c, 1)),
+            }
+        }
+        Self {
+            cells,
+            weights,
+            covered: covered.len(),
+            local,
+            runs,
+        }
+    }
+
+    /// Writes the lower triangle of H' X H'^T (column-major m x m) for symmetric n x n X into
+    /// `out`, reading X only at the covered rows of the rows' columns.
+    fn project_lower(&self, n: usize, x: &[T], out: &mut [T]) {
+        let m = self.cells.len();
+        // t = X[U, :] h_j, one column j at a time (stays in L1).
+        let mut t = vec![T::of(0.0); self.covered];
+        for j in 0..m {
+            t.fill(T::of(0.0));
+            for &b in &self.cells[j] {
+                let col = &x[b * n..(b + 1) * n];
+                let mut off = 0;
+                for &(start, len) in &self.runs {
+                    for (d, v) in t[off..off + len].iter_mut().zip(&col[start..start + len]) {
+                        *d += *v;
+                    }
+                    off += len;
+                }
+            }
+            let wj = self.weights[j];
+            for i in j..m {
+                let mut acc = T::of(0.0);
+                for &a in &self.local[i] {
+                    acc += t[a];
+                }
+                out[i + j * m] = self.weights[i] * wj * acc;
+            }
+        }
+    }
+
+    /// [`BlockRows::project_lower`] for P and Q at once from their interleaved entries.
+    fn project_lower_pair(&self, n: usize, pq: &[[T; 2]], s: &mut [T], c: &mut [T]) {
+        let m = self.cells.len();
+        let mut t = vec![[T::of(0.0); 2]; self.covered];
+        for j in 0..m {
+            t.fill([T::of(0.0); 2]);
+            for &b in &self.cells[j] {
+                let x = &pq[b * n..(b + 1) * n];
+                let mut off = 0;
+                for &(start, len) in &self.runs {
+                    for (d, v) in t[off..off + len].iter_mut().zip(&x[start..start + len]) {
+                        d[0] += v[0];
+                        d[1] += v[1];
+                    }
+                    off += len;
+                }
+            }
+            let wj = self.weights[j];
+            for i in j..m {
+                let (mut a0, mut a1) = (T::of(0.0), T::of(0.0));
+                for &a in &self.local[i] {
+                    a0 += t[a][0];
+                    a1 += t[a][1];
+                }
+                let w = self.weights[i] * wj;
+                s[i + j * m] = w * a0;
+                c[i + j * m] = w * a1;
+            }
+        }
+    }
 }
 
 /// Q = P D_I P: column j of Q is sum over i in I of P[:, i] P[i, j].
@@ -478,44 +700,10 @@ fn gram(cov: &[f64], n: usize, interesting: &[usize], par: Par) -> Vec<f64> {
     q
 }
 
-/// X H'^T for a symmetric n x n X: column j averages X's columns over block j.
-fn gather_columns<T: GainScalar>(x: &[T], n: usize, blocks: &[(Vec<usize>, T)]) -> Vec<T> {
-    let mut out = vec![T::of(0.0); n * blocks.len()];
-    for (j, (cells, w)) in blocks.iter().enumerate() {
-        let dst = &mut out[j * n..(j + 1) * n];
-        for &c in cells {
-            for (d, s) in dst.iter_mut().zip(&x[c * n..(c + 1) * n]) {
-                *d += s;
-            }
-        }
-        for d in dst.iter_mut() {
-            *d *= *w;
-        }
-    }
-    out
-}
-
-/// H' Y for Y = X H'^T (n x m): entry (i, j) averages column j over block i.
-fn project_rows<T: GainScalar>(y: &[T], n: usize, blocks: &[(Vec<usize>, T)]) -> Vec<T> {
-    let m = blocks.len();
-    let mut out = vec![T::of(0.0); m * m];
-    for j in 0..m {
-        let col = &y[j * n..(j + 1) * n];
-        for (i, (cells, w)) in blocks.iter().enumerate() {
-            let mut acc = T::of(0.0);
-            for &c in cells {
-                acc += col[c];
-            }
-            out[i + j * m] = *w * acc;
-        }
-    }
-    out
-}
-
-fn symmetrise<T: GainScalar>(a: &mut [T], m: usize) {
+fn symmetrise(a: &mut [f64], m: usize) {
     for j in 0..m {
         for i in j + 1..m {
-            let v = T::of(0.5) * (a[i + j * m] + a[j + i * m]);
+            let v = 0.5 * (a[i + j * m] + a[j + i * m]);
             a[i + j * m] = v;
             a[j + i * m] = v;
         }
@@ -613,6 +801,60 @@ mod tests {
                     );
                     assert!(fast > 0.0);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn start_conditioned_gain_equals_naive() {
+        let (grid, sensor, mean, cov) = setup(Some(0.55));
+        let start = [4.0, -3.0, 8.66];
+        for precision in [Precision::F64, Precision::F32] {
+            for method in [GainMethod::Gram, GainMethod::Direct] {
+                let ev = Evaluator::with_start(
+                    MapView {
+                        grid,
+                        mean: &mean,
+                        cov: &cov,
+                    },
+                    &sensor,
+                    ObjectiveOptions {
+                        precision,
+                        ..options(Some(0.55))
+                    },
+                    TrajectoryOptions::PAPER,
+                    method,
+                    start,
+                    Par::Seq,
+                )
+                .unwrap();
+                let tol = if precision == Precision::F64 {
+                    1e-9
+                } else {
+                    1e-4
+                };
+                let site_sets: Vec<Vec<[f64; 3]>> = vec![
+                    vec![start],
+                    vec![start, start, [0.0, 0.0, 25.0]],
+                    vec![
+                        start,
+                        [1.0, 2.0, 17.0],
+                        [-5.0, 6.0, 3.0],
+                        [12.0, -12.0, 1.0],
+                    ],
+                    // Not starting at the start: the unconditioned fallback.
+                    vec![[1.0, 2.0, 17.0], start],
+                ];
+                for sites in &site_sets {
+                    let (fast, naive) = (ev.gain(sites), ev.gain_naive(sites));
+                    assert!(
+                        rel(fast, naive) < tol,
+                        "{precision:?} {method:?} {sites:?}: fast {fast} naive {naive}"
+                    );
+                }
+                // A plan through waypoints from the start takes the conditioned path.
+                let e = ev.evaluate(&[start, [0.0, 0.0, 12.0], [-6.0, -6.0, 20.0]]);
+                assert!(e.feasible(), "{e:?}");
             }
         }
     }

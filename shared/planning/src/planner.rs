@@ -76,18 +76,27 @@ pub fn replan(
     seed: u64,
 ) -> Result<Plan, PlanError> {
     let t0 = Instant::now();
-    let evaluator = Evaluator::new(
-        map,
-        sensor,
-        settings.objective.clone(),
-        settings.trajectory,
-        if refiner == Refiner::None {
-            GainMethod::Direct
-        } else {
-            settings.gain_method
-        },
-        Par::Seq,
-    );
+    // Lattice-only scores one plan: no per-replan precomputation pays off.
+    let evaluator = if refiner == Refiner::None {
+        Evaluator::new(
+            map,
+            sensor,
+            settings.objective.clone(),
+            settings.trajectory,
+            GainMethod::Direct,
+            Par::Seq,
+        )
+    } else {
+        Evaluator::with_start(
+            map,
+            sensor,
+            settings.objective.clone(),
+            settings.trajectory,
+            settings.gain_method,
+            start,
+            Par::Seq,
+        )?
+    };
     let precompute_s = t0.elapsed().as_secs_f64();
 
     let t1 = Instant::now();

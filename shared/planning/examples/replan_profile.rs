@@ -1,0 +1,75 @@
+//! One paper-setting replan on the prior map, with its time split (precompute, lattice, CMA-ES).
+//! Run: `cargo run --release -p terrain-planning --example replan_profile` (`THREADS=N` sets the
+//! CMA-ES worker threads; default all cores).
+use terrain_config::Config;
+use terrain_mapping::{Par, SensorModel, prior_map};
+use terrain_planning::lattice::build_lattice;
+use terrain_planning::objective::{
+    Bounds, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
+};
+use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
+use terrain_planning::trajectory::TrajectoryOptions;
+
+fn main() {
+    let cfg = Config::paper_sim();
+    let mut map = prior_map(&cfg, Par::Seq).unwrap();
+    let cov = map.covariance().to_vec();
+    let sensor = SensorModel::from_config(&cfg.sensor);
+    let f = &cfg.flight;
+    let bounds = Bounds {
+        min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
+        max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
+    };
+    let settings = ReplanSettings {
+        waypoints: 5,
+        lattice: build_lattice(&map.grid, &sensor, &bounds, &[1.0, 9.0, 17.0, 25.0], 16),
+        objective: ObjectiveOptions {
+            kind: ObjectiveKind::Rate,
+            threshold: Some(0.4),
+            max_measurements: 10,
+            camera_rate_hz: f.camera_rate_hz,
+            bounds,
+            bounds_check_dt_s: 0.1,
+            precision: Precision::F32,
+        },
+        trajectory: TrajectoryOptions::PAPER,
+        lattice_uses_threshold: false,
+        cmaes: CmaesSettings {
+            population: 25,
+            max_iterations: 45,
+            step_m: [3.0, 3.0, 4.0],
+            threads: std::env::var("THREADS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0),
+        },
+        gain_method: GainMethod::Gram,
+    };
+    let view = MapView {
+        grid: map.grid,
+        mean: &map.mean,
+        cov: &cov,
+    };
+    for _ in 0..2 {
+        let t = std::time::Instant::now();
+        let p = replan(
+            Refiner::Cmaes,
+            &settings,
+            view,
+            &sensor,
+            [7.5, 7.5, 8.66],
+            1,
+        )
+        .unwrap();
+        println!(
+            "total {:.3} s: precompute {:.3} s, lattice {:.3} s, cmaes {:.3} s ({} evaluations); plan {} measurements, {:.1} s",
+            t.elapsed().as_secs_f64(),
+            p.precompute_s,
+            p.lattice_s,
+            p.optimise_s,
+            p.evaluations,
+            p.evaluation.measurements,
+            p.evaluation.duration_s
+        );
+    }
+}
