@@ -83,6 +83,31 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Fly a simulated mission through the multi-process pipeline: ingest, fusion, planner,
+    /// executor and recorder as separate OS processes over iceoryx2 shared memory.
+    Mission {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// lockstep: deterministic, the same results as `sim`; realtime: wall clock times
+        /// --speed, planning time charged to the budget.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        clock: ClockArg,
+        /// Realtime speed factor (mission seconds per wall second).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Planner: cmaes, lattice or coverage (as for `sim`).
+        #[arg(long, default_value = "cmaes")]
+        planner: String,
+        /// Seed of the ground truth, the camera noise and the planner.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Override the flight-time budget (seconds).
+        #[arg(long, allow_negative_numbers = true)]
+        budget_s: Option<f64>,
+        /// Run directory to write. Default: runs/mission-<planner>-<seed>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
     TrainGp {
         /// Cell size of the maps, metres.
@@ -95,6 +120,12 @@ enum Command {
         #[arg(required = true)]
         maps: Vec<PathBuf>,
     },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum ClockArg {
+    Lockstep,
+    Realtime,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -115,11 +146,48 @@ impl From<KernelArg> for KernelKind {
 }
 
 fn main() {
+    // `terrain-ipp process ROLE ARGS...` runs one pipeline process (how the launcher starts the
+    // built-in ones, so a fresh build needs no other binary); its arguments are the process's own.
+    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if args.get(1).is_some_and(|a| a == "process") {
+        std::process::exit(run_process(&args[2..]));
+    }
     let cli = Cli::parse();
     init_tracing(&cli.log_level);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+fn run_process(args: &[std::ffi::OsString]) -> i32 {
+    use terrain_processes as p;
+    let Some(role) = args.first().and_then(|r| r.to_str()) else {
+        eprintln!("usage: terrain-ipp process <ingest|fusion|planner|executor|recorder> [ARGS]...");
+        return 2;
+    };
+    let argv = std::iter::once(std::ffi::OsString::from(format!("terrain-{role}")))
+        .chain(args[1..].iter().cloned());
+    let code = match role {
+        "ingest" => p::ingest::main_from(argv),
+        "fusion" => p::fusion::main_from(argv),
+        "planner" => p::planner::main_from(argv),
+        "executor" => p::executor::main_from(argv),
+        "recorder" => p::recorder::main_from(argv),
+        other => {
+            eprintln!(
+                "error: unknown process `{other}`; expected one of ingest, fusion, planner, executor, recorder"
+            );
+            return 2;
+        }
+    };
+    // ExitCode has no accessor; the processes use 0, 1 and 130.
+    if code == std::process::ExitCode::SUCCESS {
+        0
+    } else if code == std::process::ExitCode::from(130) {
+        130
+    } else {
+        1
     }
 }
 
@@ -136,6 +204,7 @@ fn init_tracing(level: &str) {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let cli_log_level = cli.log_level.clone();
     match cli.command {
         Command::CheckConfig { file } => {
             let config = Config::load(&file)?;
@@ -203,6 +272,46 @@ fn run(cli: Cli) -> Result<()> {
             print_sim_report(&report);
             Ok(())
         }
+        Command::Mission {
+            config,
+            clock,
+            speed,
+            planner,
+            seed,
+            budget_s,
+            out,
+        } => {
+            let planner: terrain_sim::mission::PlannerChoice = planner
+                .parse()
+                .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
+            if !(speed.is_finite() && speed > 0.0) {
+                bail!("--speed = {speed}: must be finite and > 0");
+            }
+            let mut cfg = config.load()?;
+            if let Some(b) = budget_s {
+                cfg.flight.budget_s = b;
+            }
+            cfg.validate()?;
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(format!("runs/mission-{}-{seed}", planner.name()))
+            });
+            let args = terrain_processes::launcher::MissionArgs {
+                config: cfg,
+                clock: match clock {
+                    ClockArg::Lockstep => terrain_processes::common::Clock::Lockstep,
+                    ClockArg::Realtime => terrain_processes::common::Clock::Realtime,
+                },
+                speed,
+                planner,
+                seed,
+                out,
+                log_level: cli_log_level.clone(),
+                self_exe: std::env::current_exe().context("locate the terrain-ipp executable")?,
+            };
+            let report = terrain_processes::launcher::run_mission(&args)?;
+            print_mission_report(&report.out)?;
+            Ok(())
+        }
         Command::TrainGp {
             resolution_m,
             kernel,
@@ -233,6 +342,40 @@ fn print_sim_report(r: &terrain_sim::mission::SimReport) {
         );
     }
     println!("run directory: {}", r.out.display());
+}
+
+fn print_mission_report(out: &Path) -> Result<()> {
+    let path = out.join("summary.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let s: serde_json::Value = serde_json::from_str(&text)?;
+    println!(
+        "mission {} ({} clock): seed {}, {} plans, {} captures, {:.1} s flown",
+        s["planner"].as_str().unwrap_or("?"),
+        s["clock"].as_str().unwrap_or("?"),
+        s["seed"],
+        s["plans"],
+        s["frames"],
+        s["mission_time_s"].as_f64().unwrap_or(f64::NAN)
+    );
+    println!(
+        "{:<14} {:>10} {:>8} {:>8} {:>8} {:>8}",
+        "", "Tr(P)", "RMSE", "WRMSE", "MLL", "WMLL"
+    );
+    for (label, key) in [("final", "final"), ("time-averaged", "time_averaged")] {
+        let m = &s[key];
+        let f = |k: &str| m[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{label:<14} {:>10.3} {:>8.4} {:>8.4} {:>8.3} {:>8.3}",
+            f("trace"),
+            f("rmse"),
+            f("wrmse"),
+            f("mll"),
+            f("wmll")
+        );
+    }
+    println!("run directory: {}", out.display());
+    Ok(())
 }
 
 fn train_gp(resolution_m: f64, kind: KernelKind, paths: &[PathBuf]) -> Result<()> {

@@ -59,6 +59,47 @@ pub struct Config {
     pub planning: PlanningConfig,
     pub cmaes: CmaesConfig,
     pub coverage: CoverageConfig,
+    /// The multi-process pipeline (`terrain-ipp mission`); all keys optional.
+    #[serde(default)]
+    pub pipeline: PipelineConfig,
+}
+
+/// Process roles of the pipeline, the keys of `pipeline.commands`.
+pub const PROCESS_ROLES: &[&str] = &["ingest", "fusion", "planner", "executor", "recorder"];
+
+/// The pipeline's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// How long each process sleeps between polls of its services, milliseconds.
+    #[serde(default = "default_poll_ms")]
+    pub poll_ms: f64,
+    /// How long the launcher and the executor wait for every process to come up, seconds.
+    #[serde(default = "default_startup_timeout_s")]
+    pub startup_timeout_s: f64,
+    /// Replacement command lines by role (`planner = ["my-planner", "--fast"]`); the launcher
+    /// appends the standard arguments (`--config`, `--domain`, `--seed`, ...). Absent roles run
+    /// the built-in process.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub commands: std::collections::BTreeMap<String, Vec<String>>,
+}
+
+fn default_poll_ms() -> f64 {
+    1.0
+}
+
+fn default_startup_timeout_s() -> f64 {
+    60.0
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            poll_ms: default_poll_ms(),
+            startup_timeout_s: default_startup_timeout_s(),
+            commands: Default::default(),
+        }
+    }
 }
 
 /// Regular grid over the field. Cells are row-major (`index = row * cols + col`); columns run
@@ -325,6 +366,31 @@ impl Config {
 
     /// Cross-field and range rules.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let pl = &self.pipeline;
+        if !(pl.poll_ms > 0.0 && pl.poll_ms <= 1000.0) {
+            return Err(ConfigError::invalid(
+                "pipeline.poll_ms",
+                pl.poll_ms,
+                "must be in (0, 1000] milliseconds",
+            ));
+        }
+        positive("pipeline.startup_timeout_s", pl.startup_timeout_s)?;
+        for (role, cmd) in &pl.commands {
+            if !PROCESS_ROLES.contains(&role.as_str()) {
+                return Err(ConfigError::invalid(
+                    &format!("pipeline.commands.{role}"),
+                    format!("{cmd:?}"),
+                    "unknown process; expected one of ingest, fusion, planner, executor, recorder",
+                ));
+            }
+            if cmd.first().is_none_or(|c| c.trim().is_empty()) {
+                return Err(ConfigError::invalid(
+                    &format!("pipeline.commands.{role}"),
+                    format!("{cmd:?}"),
+                    "must name a program",
+                ));
+            }
+        }
         let g = &self.grid;
         positive_count("grid.rows", g.rows)?;
         positive_count("grid.cols", g.cols)?;
@@ -647,6 +713,8 @@ fn parse_error(e: &toml::de::Error, text: &str, origin: &str) -> ConfigError {
 mod tests {
     use super::*;
 
+    const QUICK_FOR_TESTS: &str = include_str!("../../../configs/quick.toml");
+
     fn with(edit: impl Fn(&str) -> String) -> Result<Config, ConfigError> {
         Config::from_toml_str(&edit(PAPER_SIM_TOML), "test.toml")
     }
@@ -675,6 +743,23 @@ mod tests {
             e.to_string(),
             "config key `grid.resolution_m` = -0.75: must be a finite number > 0"
         );
+    }
+
+    #[test]
+    fn pipeline_keys_are_checked() {
+        let e = with(|t| t.replace("poll_ms = 1.0", "poll_ms = 0.0")).unwrap_err();
+        assert!(e.to_string().contains("`pipeline.poll_ms` = 0"), "{e}");
+        let e = with(|t| format!("{t}\n[pipeline.commands]\nmapper = [\"x\"]\n")).unwrap_err();
+        assert!(e.to_string().contains("`pipeline.commands.mapper`"), "{e}");
+        let e = with(|t| format!("{t}\n[pipeline.commands]\nplanner = []\n")).unwrap_err();
+        assert!(e.to_string().contains("must name a program"), "{e}");
+        let c =
+            with(|t| format!("{t}\n[pipeline.commands]\nplanner = [\"my-planner\", \"--fast\"]\n"))
+                .unwrap();
+        assert_eq!(c.pipeline.commands["planner"], ["my-planner", "--fast"]);
+        // Configs without a [pipeline] table get the defaults.
+        let quick = Config::from_toml_str(QUICK_FOR_TESTS, "quick").unwrap();
+        assert_eq!(quick.pipeline, PipelineConfig::default());
     }
 
     #[test]

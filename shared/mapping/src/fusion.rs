@@ -368,6 +368,12 @@ impl GaussianMap {
         &self.cov
     }
 
+    /// Mean and full covariance together (mirroring first if needed), e.g. to write a snapshot.
+    pub fn mean_and_covariance(&mut self) -> (&[f64], &[f64]) {
+        self.covariance();
+        (&self.mean, &self.cov)
+    }
+
     /// Copies the full covariance into `dst` (n x n), mirroring on the way if needed: how a
     /// snapshot is written without touching the map.
     pub fn covariance_into(&self, dst: &mut [f64]) {

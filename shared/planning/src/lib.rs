@@ -2,9 +2,12 @@
 //! trajectories, the informative objective, the lattice and its greedy search, CMA-ES, the
 //! coverage baseline, and one replan combining them.
 
+pub mod bayes_opt;
 pub mod cmaes;
 pub mod coverage;
+pub mod interior_point;
 pub mod lattice;
 pub mod objective;
 pub mod planner;
+pub mod rigtree;
 pub mod trajectory;

@@ -543,7 +543,8 @@ pub fn run(
 ) -> Result<SimReport, MissionError> {
     let run = RunDir::create(out)?;
     let result = fly(config, planner, seed, progress).and_then(|mut outcome| {
-        let (final_metrics, averaged) = write_run(&run, config, &mut outcome)?;
+        let (final_metrics, averaged) =
+            write_outcome(&run, config, &mut outcome, "sim", serde_json::Value::Null)?;
         Ok((outcome, final_metrics, averaged))
     });
     match result {
@@ -560,10 +561,15 @@ pub fn run(
     }
 }
 
-fn write_run(
+/// Writes a mission's run directory (everything but `processes.json`); `command` names what
+/// produced it in `summary.json`, whose top level also takes the keys of `extra` (an object).
+/// Returns the final and time-averaged metrics.
+pub fn write_outcome(
     run: &RunDir,
     config: &Config,
     o: &mut MissionOutcome,
+    command: &str,
+    extra: serde_json::Value,
 ) -> Result<(MapMetrics, MapMetrics), MissionError> {
     let grid = o.map.grid;
     let n = grid.cells();
@@ -604,8 +610,8 @@ fn write_run(
             })
         })
         .collect();
-    let summary = serde_json::json!({
-        "command": "sim",
+    let mut summary = serde_json::json!({
+        "command": command,
         "planner": o.planner.name(),
         "seed": o.seed,
         "ground_truth": o.truth.description,
@@ -628,6 +634,9 @@ fn write_run(
             "evaluations_total": o.plans.iter().map(|p| p.evaluations).sum::<usize>(),
         },
     });
+    if let (Some(dst), serde_json::Value::Object(src)) = (summary.as_object_mut(), extra) {
+        dst.extend(src);
+    }
     run.write_text("summary.json", &format!("{summary:#}\n"))?;
     Ok((final_metrics, averaged))
 }

@@ -1,0 +1,4 @@
+//! The executor process; `--help` lists its services and flags.
+fn main() -> std::process::ExitCode {
+    terrain_processes::executor::main_from(std::env::args_os())
+}

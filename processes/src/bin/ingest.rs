@@ -1,0 +1,4 @@
+//! The ingest process; `--help` lists its services and flags.
+fn main() -> std::process::ExitCode {
+    terrain_processes::ingest::main_from(std::env::args_os())
+}

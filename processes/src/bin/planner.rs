@@ -1,0 +1,4 @@
+//! The planner process; `--help` lists its services and flags.
+fn main() -> std::process::ExitCode {
+    terrain_processes::planner::main_from(std::env::args_os())
+}

@@ -1,0 +1,4 @@
+//! The recorder process; `--help` lists its services and flags.
+fn main() -> std::process::ExitCode {
+    terrain_processes::recorder::main_from(std::env::args_os())
+}

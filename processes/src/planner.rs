@@ -1,0 +1,242 @@
+//! **planner**: answers each plan request with a plan made on a map snapshot read in place from
+//! shared memory (no copy: the objective's `MapView` borrows the sample's slice while the
+//! CMA-ES population is evaluated on all cores).
+//!
+//! Subscribes `plan_request`, `snapshot`, `status`; publishes `plan`.
+
+use crate::common::{Clock, CommonArgs, Outcome, exit_code, init_tracing};
+use clap::Parser;
+use std::ffi::OsString;
+use std::process::ExitCode;
+use std::time::Instant;
+use terrain_config::Config;
+use terrain_mapping::{Grid, SensorModel};
+use terrain_msgs::bus::{Bus, MAX_PLAN_VALUES, Sub, Svc, slice_publisher, subscriber};
+use terrain_msgs::{
+    PlanHeader, PlanParts, PlanRequest, SnapshotHeader, check_contract, decode_snapshot,
+    encode_plan, status,
+};
+use terrain_planning::objective::MapView;
+use terrain_planning::planner::{Refiner, replan};
+use terrain_planning::trajectory::Trajectory;
+use terrain_sim::mission::{PlannerChoice, coverage_plan, plan_seed, replan_settings};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "terrain-planner",
+    about = "Pipeline process: plans on the newest map snapshot (lattice, CMA-ES or coverage)",
+    long_about = "Subscribes `terrain-ipp/v1/plan_request`, `terrain-ipp/v1/snapshot` and \
+                  `terrain-ipp/v1/status`; publishes `terrain-ipp/v1/plan` (PlanHeader + \
+                  waypoints, lattice waypoints, segment durations, coefficients). In lockstep a \
+                  request is answered on the first snapshot that includes every frame it asks \
+                  for; in realtime on the newest snapshot. A snapshot of the wrong size or \
+                  contract is refused and counted; the planner waits for a good one."
+)]
+pub struct PlannerArgs {
+    #[command(flatten)]
+    pub common: CommonArgs,
+    #[arg(long, default_value = "cmaes", value_parser = parse_planner)]
+    pub planner: PlannerChoice,
+}
+
+fn parse_planner(s: &str) -> Result<PlannerChoice, String> {
+    s.parse()
+}
+
+pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
+    let args = PlannerArgs::parse_from(args);
+    init_tracing("planner", &args.common.log_level);
+    exit_code(
+        "planner",
+        args.common.load_config().and_then(|c| run(&args, &c)),
+    )
+}
+
+type Snapshot = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
+
+/// Keeps the newest snapshot that passes the contract checks.
+struct Latest {
+    sub: Sub<[f64], SnapshotHeader>,
+    sample: Option<Snapshot>,
+    refused: u64,
+}
+
+impl Latest {
+    fn refresh(&mut self, grid: &Grid) -> anyhow::Result<()> {
+        while let Some(s) = self.sub.receive()? {
+            match decode_snapshot(s.user_header(), s.payload(), grid) {
+                Ok(_) => self.sample = Some(s),
+                Err(e) => {
+                    self.refused += 1;
+                    tracing::error!("planner: refused snapshot: {e}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn covers(&self, frames: u64) -> bool {
+        self.sample.as_ref().is_some_and(|s| {
+            let h = s.user_header();
+            h.frames_fused + h.rejected_batches >= frames
+        })
+    }
+}
+
+pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let common = &args.common;
+    let bus = Bus::new(&common.domain, "planner")?;
+    let poll = common.poll(config);
+    let grid = Grid::from_config(&config.grid);
+    let sensor = SensorModel::from_config(&config.sensor);
+    let settings = replan_settings(config, &grid, &sensor);
+    let requests = subscriber(&bus.plan_requests()?, "plan_request")?;
+    let status_sub = subscriber(&bus.status()?, "status")?;
+    let plans = slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?;
+    let mut latest = Latest {
+        sub: subscriber(&bus.snapshots()?, "snapshot")?,
+        sample: None,
+        refused: 0,
+    };
+    let mut pending: Option<(PlanRequest, Instant)> = None;
+    loop {
+        while let Some(s) = status_sub.receive()? {
+            if s.payload().kind == status::DONE {
+                tracing::info!(
+                    "planner: mission over, {} snapshots refused",
+                    latest.refused
+                );
+                return Ok(Outcome::Done);
+            }
+        }
+        while let Some(r) = requests.receive()? {
+            let r = *r.payload();
+            match check_contract("plan request", r.contract) {
+                Ok(()) => pending = Some((r, Instant::now())),
+                Err(e) => tracing::error!("planner: refused request: {e}"),
+            }
+        }
+        latest.refresh(&grid)?;
+        let ready = match (&pending, common.clock) {
+            (Some((r, _)), Clock::Lockstep) => latest.covers(r.frames_required),
+            (Some(_), Clock::Realtime) => latest.sample.is_some(),
+            (None, _) => false,
+        };
+        if ready && let Some((request, received)) = pending.take() {
+            let snapshot = latest.sample.as_ref().expect("ready implies a snapshot");
+            let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
+            let version = snapshot.user_header().version;
+            let view = MapView { grid, mean, cov };
+            let (mut header, payload, duration) = make_plan(
+                config,
+                args.planner,
+                &settings,
+                view,
+                &sensor,
+                &request,
+                common.seed,
+                version,
+            )?;
+            // What fusion published meanwhile.
+            latest.refresh(&grid)?;
+            header.snapshot_newest = latest
+                .sample
+                .as_ref()
+                .map_or(version, |s| s.user_header().version);
+            header.planning_s = received.elapsed().as_secs_f64();
+            let mut sample = plans.loan_slice_uninit(payload.len())?;
+            *sample.user_header_mut() = header;
+            sample.write_from_slice(&payload).send()?;
+            tracing::info!(
+                "planner: plan {}: {} waypoints, {duration:.1} s, {} evaluations in {:.2} s (snapshot {version}, newest {})",
+                header.plan,
+                header.waypoints,
+                header.evaluations,
+                header.planning_s,
+                header.snapshot_newest
+            );
+            continue;
+        }
+        if !bus.wait(poll) {
+            return Ok(Outcome::Interrupted);
+        }
+    }
+}
+
+/// A plan for a request: its header (timings of planning itself filled in) and payload, and
+/// its duration.
+#[allow(clippy::too_many_arguments)]
+fn make_plan(
+    config: &Config,
+    planner: PlannerChoice,
+    settings: &terrain_planning::planner::ReplanSettings,
+    view: MapView<'_>,
+    sensor: &SensorModel,
+    request: &PlanRequest,
+    seed: u64,
+    snapshot_version: u64,
+) -> anyhow::Result<(PlanHeader, Vec<f64>, f64)> {
+    let index = request.plan as usize;
+    let mut header = PlanHeader {
+        plan: request.plan,
+        snapshot_version,
+        ..PlanHeader::default()
+    };
+    let (waypoints, lattice_waypoints, trajectory): (Vec<[f64; 3]>, Vec<[f64; 3]>, Trajectory) =
+        match planner {
+            PlannerChoice::Coverage => {
+                let t0 = Instant::now();
+                let traj = coverage_plan(config)?;
+                header.last = 1;
+                header.optimise_s = t0.elapsed().as_secs_f64();
+                let wp = vec![traj.position(0.0), traj.position(traj.duration())];
+                (wp, Vec::new(), traj)
+            }
+            PlannerChoice::Cmaes | PlannerChoice::Lattice => {
+                let refiner = if planner == PlannerChoice::Cmaes {
+                    Refiner::Cmaes
+                } else {
+                    Refiner::None
+                };
+                let plan = replan(
+                    refiner,
+                    settings,
+                    view,
+                    sensor,
+                    request.start,
+                    plan_seed(seed, index),
+                )?;
+                header.evaluations = plan.evaluations as u64;
+                header.lattice_evaluations = plan.lattice_evaluations as u64;
+                header.objective = plan.evaluation.value;
+                header.lattice_objective = plan.lattice_evaluation.value;
+                header.gain = plan.evaluation.gain;
+                header.precompute_s = plan.precompute_s;
+                header.lattice_s = plan.lattice_s;
+                header.optimise_s = plan.optimise_s;
+                if let Some(note) = &plan.fallback {
+                    header.set_note(note);
+                }
+                (plan.waypoints, plan.lattice_waypoints, plan.trajectory)
+            }
+        };
+    let parts = PlanParts {
+        waypoints,
+        lattice_waypoints,
+        durations_s: trajectory.segment_durations().to_vec(),
+        coefficients: trajectory.coefficients().to_vec(),
+    };
+    header.waypoints = parts.waypoints.len() as u64;
+    header.lattice_waypoints = parts.lattice_waypoints.len() as u64;
+    header.segments = trajectory.segment_count() as u64;
+    header.coeffs = trajectory.coeffs_per_axis() as u64;
+    header.derivative = trajectory.cost_derivative() as u64;
+    let payload = encode_plan(&parts);
+    if payload.len() > MAX_PLAN_VALUES {
+        anyhow::bail!(
+            "plan {index}: {} values do not fit the plan service's {MAX_PLAN_VALUES}",
+            payload.len()
+        );
+    }
+    Ok((header, payload, trajectory.duration()))
+}

@@ -1,0 +1,262 @@
+//! Thin iceoryx2 helpers: a node in a mission's domain, and one opener per service so every
+//! process asks for exactly the same quality of service (iceoryx2 refuses to open a service
+//! whose settings disagree with its creator's).
+//!
+//! QoS: the streams that must not lose anything (captures, measurement batches, frame reports,
+//! plan requests, plans, status) have safe overflow off, publishers that retry until delivered,
+//! and buffers far larger than one plan's worth of frames. The snapshot service has safe
+//! overflow on, history 1 and a one-sample buffer: a slow planner always gets the newest map and
+//! can never hold fusion back.
+
+use crate::{
+    BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, SnapshotHeader, StatusEvent,
+    WireMeasurement, service,
+};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::PortFactory as _;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use std::fmt::Debug;
+use std::time::Duration;
+
+pub type Svc = ipc::Service;
+pub type Pub<P, H = ()> = Publisher<Svc, P, H>;
+pub type Sub<P, H = ()> = Subscriber<Svc, P, H>;
+
+/// An iceoryx2 failure, with what was being done.
+#[derive(Debug, thiserror::Error)]
+#[error("iceoryx2: {context}: {detail}")]
+pub struct BusError {
+    pub context: String,
+    pub detail: String,
+}
+
+fn err<E: Debug>(context: impl Into<String>) -> impl FnOnce(E) -> BusError {
+    let context = context.into();
+    move |e| BusError {
+        context,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Largest plan payload (f64 values): waypoints, lattice, durations and coefficients.
+pub const MAX_PLAN_VALUES: usize = 1 << 16;
+/// Frames a non-overflowing stream buffers per subscriber.
+pub const STREAM_BUFFER: usize = 256;
+/// Processes that may subscribe to one service (the stress tool adds planners).
+pub const MAX_SUBSCRIBERS: usize = 16;
+
+/// The iceoryx2 configuration of a domain: every file of the domain starts with its prefix, so
+/// missions and tests never see each other and their leftovers are easy to find.
+pub fn domain_config(domain: &str) -> Result<Config, BusError> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(format!("{domain}_").as_bytes())
+        .map_err(err(format!("domain `{domain}`")))?;
+    Ok(config)
+}
+
+/// Opens a non-overflowing stream service with the project's settings.
+macro_rules! stream {
+    ($bus:expr, $payload:ty, $header:ty, $name:expr) => {{
+        let name: &str = $name;
+        $bus.node
+            .service_builder(&name.try_into().map_err(err(format!("service `{name}`")))?)
+            .publish_subscribe::<$payload>()
+            .user_header::<$header>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(STREAM_BUFFER)
+            .history_size(0)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_publishers(4)
+            .max_nodes(MAX_SUBSCRIBERS + 8)
+            .open_or_create()
+            .map_err(err(format!("open service `{name}`")))
+    }};
+}
+
+/// A process's node in a domain.
+pub struct Bus {
+    pub node: Node<Svc>,
+    pub domain: String,
+}
+
+impl Bus {
+    pub fn new(domain: &str, name: &str) -> Result<Self, BusError> {
+        let config = domain_config(domain)?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(err(format!("node name `{name}`")))?)
+            .config(&config)
+            .create::<Svc>()
+            .map_err(err(format!("node `{name}` in domain `{domain}`")))?;
+        // A process that crashed earlier in this domain left files behind: remove them.
+        node.try_cleanup_dead_nodes();
+        Ok(Self {
+            node,
+            domain: domain.to_string(),
+        })
+    }
+
+    /// Sleeps one cycle; false once SIGINT or SIGTERM arrived.
+    pub fn wait(&self, cycle: Duration) -> bool {
+        self.node.wait(cycle).is_ok()
+    }
+
+    pub fn captures(&self) -> Result<PortFactory<Svc, CaptureEvent, ()>, BusError> {
+        stream!(self, CaptureEvent, (), service::CAPTURE)
+    }
+
+    pub fn measurements(
+        &self,
+    ) -> Result<PortFactory<Svc, [WireMeasurement], BatchHeader>, BusError> {
+        stream!(self, [WireMeasurement], BatchHeader, service::MEASUREMENTS)
+    }
+
+    pub fn frames(&self) -> Result<PortFactory<Svc, [f64], FrameHeader>, BusError> {
+        stream!(self, [f64], FrameHeader, service::FRAMES)
+    }
+
+    pub fn plan_requests(&self) -> Result<PortFactory<Svc, PlanRequest, ()>, BusError> {
+        stream!(self, PlanRequest, (), service::PLAN_REQUEST)
+    }
+
+    pub fn plans(&self) -> Result<PortFactory<Svc, [f64], PlanHeader>, BusError> {
+        stream!(self, [f64], PlanHeader, service::PLAN)
+    }
+
+    pub fn status(&self) -> Result<PortFactory<Svc, StatusEvent, ()>, BusError> {
+        stream!(self, StatusEvent, (), service::STATUS)
+    }
+
+    pub fn snapshots(&self) -> Result<PortFactory<Svc, [f64], SnapshotHeader>, BusError> {
+        let name = service::SNAPSHOT;
+        self.node
+            .service_builder(&name.try_into().map_err(err(format!("service `{name}`")))?)
+            .publish_subscribe::<[f64]>()
+            .user_header::<SnapshotHeader>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(1)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_publishers(2)
+            .max_nodes(MAX_SUBSCRIBERS + 8)
+            .open_or_create()
+            .map_err(err(format!("open service `{name}`")))
+    }
+}
+
+/// A publisher of a non-overflowing stream: retries until every subscriber has room.
+pub fn stream_publisher<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    factory: &PortFactory<Svc, P, H>,
+    what: &str,
+) -> Result<Pub<P, H>, BusError> {
+    factory
+        .publisher_builder()
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(err(format!("{what} publisher")))
+}
+
+/// A slice publisher sized for `max_len` elements, allocated once (Static): a larger sample is
+/// an error, never a reallocation mid-mission.
+pub fn slice_publisher<P: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+    factory: &PortFactory<Svc, [P], H>,
+    what: &str,
+    max_len: usize,
+    retry: bool,
+) -> Result<Pub<[P], H>, BusError> {
+    factory
+        .publisher_builder()
+        .initial_max_slice_len(max_len)
+        .allocation_strategy(AllocationStrategy::Static)
+        .backpressure_strategy(if retry {
+            BackpressureStrategy::RetryUntilDelivered
+        } else {
+            BackpressureStrategy::DiscardData
+        })
+        .create()
+        .map_err(err(format!("{what} publisher (max {max_len} elements)")))
+}
+
+pub fn subscriber<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    factory: &PortFactory<Svc, P, H>,
+    what: &str,
+) -> Result<Sub<P, H>, BusError> {
+    factory
+        .subscriber_builder()
+        .create()
+        .map_err(err(format!("{what} subscriber")))
+}
+
+/// Number of subscribers connected to a service.
+pub fn subscribers<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    factory: &PortFactory<Svc, P, H>,
+) -> usize {
+    factory.dynamic_config().number_of_subscribers()
+}
+
+/// Removes what dead nodes of a domain left behind (after a process was killed); returns how
+/// many nodes were cleaned.
+pub fn cleanup_domain(domain: &str) -> Result<usize, BusError> {
+    let config = domain_config(domain)?;
+    let mut cleaned = 0;
+    Node::<Svc>::list(&config, |state| {
+        if let NodeState::Dead(dead) = state
+            && dead.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(err(format!("list nodes of domain `{domain}`")))?;
+    Ok(cleaned)
+}
+
+/// Files of a domain left in the iceoryx2 directories (shared memory and the node/service
+/// registry), for checking that a mission cleaned up after itself.
+pub fn domain_files(domain: &str) -> Vec<std::path::PathBuf> {
+    let prefix = format!("{domain}_");
+    let mut out = Vec::new();
+    let mut roots = vec![std::path::PathBuf::from("/dev/shm")];
+    if let Ok(c) = domain_config(domain) {
+        roots.push(std::path::PathBuf::from(c.global.root_path().to_string()));
+    }
+    roots.push(std::path::PathBuf::from("/tmp/iceoryx2"));
+    for root in roots {
+        let mut stack = vec![root];
+        while let Some(dir) = stack.pop() {
+            let Ok(entries) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            for e in entries.flatten() {
+                let path = e.path();
+                if path.is_dir() {
+                    stack.push(path);
+                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    out.push(path);
+                }
+            }
+        }
+    }
+    out.sort();
+    out.dedup();
+    out
+}
+
+/// Ends a domain once none of its processes runs any more: cleans dead nodes, then removes the
+/// domain's global management segment, a node counter iceoryx2 keeps on purpose (it never owns
+/// or deletes it). Returns the files that were still there besides that segment: stale
+/// resources, which a clean shutdown never leaves.
+pub fn close_domain(domain: &str) -> Vec<std::path::PathBuf> {
+    let _ = cleanup_domain(domain);
+    let mut stale = Vec::new();
+    for f in domain_files(domain) {
+        let name = f.file_name().map(|n| n.to_string_lossy().into_owned());
+        if !name.is_some_and(|n| n.ends_with(".global_mgmt")) {
+            stale.push(f.clone());
+        }
+        let _ = std::fs::remove_file(&f);
+    }
+    stale
+}

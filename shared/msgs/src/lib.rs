@@ -1,0 +1,610 @@
+//! The pipeline's IPC contract: the payloads its processes exchange over iceoryx2 shared memory,
+//! the service names, and the contract version; plus [`bus`], the one place where services are
+//! opened, so every process (and every swapped-in replacement built on this crate) uses the same
+//! quality-of-service settings.
+//!
+//! Every payload is `#[repr(C)]`, `ZeroCopySend`, named with an explicit `#[type_name]`, and its
+//! header carries [`CONTRACT_VERSION`]: a process built from another contract is refused at the
+//! first message with an error naming both versions.
+//!
+//! | service | payload | publisher -> subscribers |
+//! |---|---|---|
+//! | `capture` | [`CaptureEvent`] | executor -> ingest |
+//! | `measurements` | [`BatchHeader`] + `[WireMeasurement]` | ingest -> fusion, recorder |
+//! | `frames` | [`FrameHeader`] + `[f64]` (mean, variances) | fusion -> recorder |
+//! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major) | fusion -> planner, executor, recorder |
+//! | `plan_request` | [`PlanRequest`] | executor -> planner |
+//! | `plan` | [`PlanHeader`] + `[f64]` (waypoints, lattice waypoints, segment durations, coefficients) | planner -> executor, recorder |
+//! | `status` | [`StatusEvent`] | executor -> everyone |
+
+pub mod bus;
+
+use iceoryx2::prelude::ZeroCopySend;
+use terrain_mapping::{Block, Grid, Measurement};
+
+/// Bumped whenever a payload's layout or meaning changes.
+pub const CONTRACT_VERSION: u32 = 1;
+
+/// Service names, under one root that includes the contract version.
+pub mod service {
+    pub const ROOT: &str = "terrain-ipp/v1";
+    pub const CAPTURE: &str = "terrain-ipp/v1/capture";
+    pub const MEASUREMENTS: &str = "terrain-ipp/v1/measurements";
+    pub const FRAMES: &str = "terrain-ipp/v1/frames";
+    pub const SNAPSHOT: &str = "terrain-ipp/v1/snapshot";
+    pub const PLAN_REQUEST: &str = "terrain-ipp/v1/plan_request";
+    pub const PLAN: &str = "terrain-ipp/v1/plan";
+    pub const STATUS: &str = "terrain-ipp/v1/status";
+}
+
+/// A capture the executor asks for: the camera fires at `pose` at mission time `t_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::CaptureEvent")]
+pub struct CaptureEvent {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// Frame number, 0, 1, ... in capture order.
+    pub frame: u64,
+    /// Plan during which the capture is taken.
+    pub plan: u64,
+    pub t_s: f64,
+    /// x, y, altitude (m).
+    pub pose: [f64; 3],
+}
+
+/// Header of one measurement batch (one camera frame).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::BatchHeader")]
+pub struct BatchHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub frame: u64,
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    /// Must equal the payload's length.
+    pub count: u64,
+}
+
+/// One measurement: a block of cells (lowest row and column, extent), its value and variance.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::WireMeasurement")]
+pub struct WireMeasurement {
+    pub row: u32,
+    pub col: u32,
+    pub rows: u32,
+    pub cols: u32,
+    pub value: f64,
+    pub variance: f64,
+}
+
+impl From<&Measurement> for WireMeasurement {
+    fn from(m: &Measurement) -> Self {
+        Self {
+            row: m.block.row as u32,
+            col: m.block.col as u32,
+            rows: m.block.rows as u32,
+            cols: m.block.cols as u32,
+            value: m.value,
+            variance: m.variance,
+        }
+    }
+}
+
+/// Header of a fused frame's report to the recorder; payload: mean (n) then variances (n).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::FrameHeader")]
+pub struct FrameHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub frame: u64,
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    /// Wall time of the Kalman update (s).
+    pub update_s: f64,
+    pub cells: u64,
+}
+
+/// Header of a map snapshot; payload: mean (n) then the full covariance (n x n, row-major).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::SnapshotHeader")]
+pub struct SnapshotHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// 0 for the prior, +1 per published snapshot.
+    pub version: u64,
+    pub frames_fused: u64,
+    /// Mission time of the last fused frame (0 for the prior).
+    pub t_s: f64,
+    pub rows: u64,
+    pub cols: u64,
+    pub resolution_m: f64,
+    pub origin_m: [f64; 2],
+    /// Batches fusion refused so far.
+    pub rejected_batches: u64,
+    /// Wall time fusion took to build the prior (s).
+    pub prior_build_s: f64,
+}
+
+/// The executor asks for plan `plan` from `start` once `frames_required` frames are fused.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::PlanRequest")]
+pub struct PlanRequest {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub plan: u64,
+    pub t_s: f64,
+    pub start: [f64; 3],
+    pub frames_required: u64,
+    pub remaining_budget_s: f64,
+}
+
+/// Length of [`PlanHeader::note`].
+pub const NOTE_BYTES: usize = 120;
+
+/// Header of a plan; payload: waypoints (3 w), lattice waypoints (3 l), segment durations (s),
+/// polynomial coefficients (s x 3 x coeffs, normalised time, as `Trajectory::coefficients`).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::PlanHeader")]
+pub struct PlanHeader {
+    pub contract: u32,
+    /// 1: the mission ends with this plan (a coverage pattern spends the budget at once).
+    pub last: u32,
+    pub plan: u64,
+    pub waypoints: u64,
+    pub lattice_waypoints: u64,
+    pub segments: u64,
+    pub coeffs: u64,
+    pub derivative: u64,
+    /// Snapshot the plan was made on.
+    pub snapshot_version: u64,
+    /// Newest snapshot fusion had published when the plan was finished: larger than
+    /// `snapshot_version` when the map moved on while the planner was evaluating.
+    pub snapshot_newest: u64,
+    pub evaluations: u64,
+    pub lattice_evaluations: u64,
+    pub objective: f64,
+    pub lattice_objective: f64,
+    pub gain: f64,
+    pub precompute_s: f64,
+    pub lattice_s: f64,
+    pub optimise_s: f64,
+    /// Wall time from request to publication (s).
+    pub planning_s: f64,
+    /// Set when a fallback plan was flown: why (UTF-8, zero-padded).
+    pub note: [u8; NOTE_BYTES],
+}
+
+impl Default for PlanHeader {
+    fn default() -> Self {
+        Self {
+            contract: CONTRACT_VERSION,
+            last: 0,
+            plan: 0,
+            waypoints: 0,
+            lattice_waypoints: 0,
+            segments: 0,
+            coeffs: 0,
+            derivative: 0,
+            snapshot_version: 0,
+            snapshot_newest: 0,
+            evaluations: 0,
+            lattice_evaluations: 0,
+            objective: f64::NAN,
+            lattice_objective: f64::NAN,
+            gain: f64::NAN,
+            precompute_s: 0.0,
+            lattice_s: 0.0,
+            optimise_s: 0.0,
+            planning_s: 0.0,
+            note: [0; NOTE_BYTES],
+        }
+    }
+}
+
+impl PlanHeader {
+    /// Payload length the header announces.
+    pub fn payload_len(&self) -> usize {
+        let s = self.segments as usize;
+        3 * (self.waypoints as usize + self.lattice_waypoints as usize)
+            + s
+            + s * 3 * self.coeffs as usize
+    }
+
+    pub fn note_text(&self) -> Option<String> {
+        let end = self.note.iter().position(|&b| b == 0).unwrap_or(NOTE_BYTES);
+        (end > 0).then(|| String::from_utf8_lossy(&self.note[..end]).into_owned())
+    }
+
+    pub fn set_note(&mut self, text: &str) {
+        self.note = [0; NOTE_BYTES];
+        let mut end = text.len().min(NOTE_BYTES);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.note[..end].copy_from_slice(&text.as_bytes()[..end]);
+    }
+}
+
+/// What a [`StatusEvent`] reports.
+pub mod status {
+    /// A plan was flown (to its end or cut by the budget): `plan`, `t_s` = its start,
+    /// `value` = time flown, `frames` = frames captured so far.
+    pub const PLAN_FLOWN: u32 = 1;
+    /// The mission is over: `t_s` = mission time, `frames` = frames captured in all.
+    pub const DONE: u32 = 2;
+    /// The executor hovered waiting for a late plan (realtime): `value` = seconds.
+    pub const HOVER: u32 = 3;
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::StatusEvent")]
+pub struct StatusEvent {
+    pub contract: u32,
+    pub kind: u32,
+    pub plan: u64,
+    pub frames: u64,
+    pub t_s: f64,
+    pub value: f64,
+}
+
+/// A message that breaks the contract.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("{what}: contract version {got}, this process speaks {CONTRACT_VERSION}")]
+    Contract { what: &'static str, got: u32 },
+    #[error("{what}: header says {field} = {header} but the payload holds {payload}")]
+    Length {
+        what: &'static str,
+        field: &'static str,
+        header: u64,
+        payload: usize,
+    },
+    #[error("{what}: {field} = {value}: {reason}")]
+    Field {
+        what: &'static str,
+        field: String,
+        value: String,
+        reason: &'static str,
+    },
+    #[error(
+        "snapshot of a {rows} x {cols} map ({len} values) does not match this {want_rows} x {want_cols} map"
+    )]
+    SnapshotSize {
+        rows: u64,
+        cols: u64,
+        len: usize,
+        want_rows: usize,
+        want_cols: usize,
+    },
+}
+
+pub fn check_contract(what: &'static str, got: u32) -> Result<(), WireError> {
+    if got == CONTRACT_VERSION {
+        Ok(())
+    } else {
+        Err(WireError::Contract { what, got })
+    }
+}
+
+/// Checks a received batch against the map and converts it: header consistent, every block on
+/// the map, values finite, variances finite and > 0. Nothing is accepted unless all is.
+pub fn decode_batch(
+    header: &BatchHeader,
+    payload: &[WireMeasurement],
+    grid: &Grid,
+) -> Result<Vec<Measurement>, WireError> {
+    const WHAT: &str = "measurement batch";
+    check_contract(WHAT, header.contract)?;
+    if header.count != payload.len() as u64 {
+        return Err(WireError::Length {
+            what: WHAT,
+            field: "count",
+            header: header.count,
+            payload: payload.len(),
+        });
+    }
+    let field = |name: String, value: String, reason| WireError::Field {
+        what: WHAT,
+        field: name,
+        value,
+        reason,
+    };
+    if !header.t_s.is_finite() {
+        return Err(field("t_s".into(), header.t_s.to_string(), "not finite"));
+    }
+    payload
+        .iter()
+        .enumerate()
+        .map(|(i, w)| {
+            let block = Block {
+                row: w.row as usize,
+                col: w.col as usize,
+                rows: w.rows as usize,
+                cols: w.cols as usize,
+            };
+            if !block.fits(grid) {
+                return Err(field(
+                    format!("measurement[{i}].block"),
+                    format!("rows {}+{} cols {}+{}", w.row, w.rows, w.col, w.cols),
+                    "outside the map",
+                ));
+            }
+            if !w.value.is_finite() {
+                return Err(field(
+                    format!("measurement[{i}].value"),
+                    w.value.to_string(),
+                    "not finite",
+                ));
+            }
+            if !(w.variance.is_finite() && w.variance > 0.0) {
+                return Err(field(
+                    format!("measurement[{i}].variance"),
+                    w.variance.to_string(),
+                    "must be finite and > 0",
+                ));
+            }
+            Ok(Measurement {
+                block,
+                value: w.value,
+                variance: w.variance,
+            })
+        })
+        .collect()
+}
+
+/// Checks a snapshot against the map it should describe; returns (mean, covariance).
+pub fn decode_snapshot<'a>(
+    header: &SnapshotHeader,
+    payload: &'a [f64],
+    grid: &Grid,
+) -> Result<(&'a [f64], &'a [f64]), WireError> {
+    check_contract("snapshot", header.contract)?;
+    let n = grid.cells();
+    if header.rows != grid.rows as u64
+        || header.cols != grid.cols as u64
+        || payload.len() != n + n * n
+    {
+        return Err(WireError::SnapshotSize {
+            rows: header.rows,
+            cols: header.cols,
+            len: payload.len(),
+            want_rows: grid.rows,
+            want_cols: grid.cols,
+        });
+    }
+    Ok(payload.split_at(n))
+}
+
+/// Checks a frame report; returns (mean, variances).
+pub fn decode_frame<'a>(
+    header: &FrameHeader,
+    payload: &'a [f64],
+    grid: &Grid,
+) -> Result<(&'a [f64], &'a [f64]), WireError> {
+    check_contract("frame report", header.contract)?;
+    let n = grid.cells();
+    if header.cells != n as u64 || payload.len() != 2 * n {
+        return Err(WireError::Length {
+            what: "frame report",
+            field: "cells",
+            header: header.cells,
+            payload: payload.len(),
+        });
+    }
+    Ok(payload.split_at(n))
+}
+
+/// A plan's payload split into its parts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanParts {
+    pub waypoints: Vec<[f64; 3]>,
+    pub lattice_waypoints: Vec<[f64; 3]>,
+    pub durations_s: Vec<f64>,
+    pub coefficients: Vec<f64>,
+}
+
+pub fn decode_plan(header: &PlanHeader, payload: &[f64]) -> Result<PlanParts, WireError> {
+    const WHAT: &str = "plan";
+    check_contract(WHAT, header.contract)?;
+    if header.segments == 0 || header.coeffs == 0 || header.payload_len() != payload.len() {
+        return Err(WireError::Length {
+            what: WHAT,
+            field: "waypoints/segments/coeffs",
+            header: header.payload_len() as u64,
+            payload: payload.len(),
+        });
+    }
+    if let Some(i) = payload.iter().position(|v| !v.is_finite()) {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: format!("payload[{i}]"),
+            value: payload[i].to_string(),
+            reason: "not finite",
+        });
+    }
+    let points = |s: &[f64]| s.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let w = 3 * header.waypoints as usize;
+    let l = 3 * header.lattice_waypoints as usize;
+    let s = header.segments as usize;
+    Ok(PlanParts {
+        waypoints: points(&payload[..w]),
+        lattice_waypoints: points(&payload[w..w + l]),
+        durations_s: payload[w + l..w + l + s].to_vec(),
+        coefficients: payload[w + l + s..].to_vec(),
+    })
+}
+
+/// Encodes plan parts in payload order.
+pub fn encode_plan(parts: &PlanParts) -> Vec<f64> {
+    let mut out = Vec::new();
+    out.extend(parts.waypoints.iter().flatten());
+    out.extend(parts.lattice_waypoints.iter().flatten());
+    out.extend(&parts.durations_s);
+    out.extend(&parts.coefficients);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> Grid {
+        Grid {
+            rows: 4,
+            cols: 5,
+            resolution_m: 1.0,
+            origin_x_m: 0.0,
+            origin_y_m: 0.0,
+        }
+    }
+
+    fn header(count: u64) -> BatchHeader {
+        BatchHeader {
+            contract: CONTRACT_VERSION,
+            _reserved: 0,
+            frame: 3,
+            t_s: 1.0,
+            pose: [0.0, 0.0, 5.0],
+            count,
+        }
+    }
+
+    fn good() -> WireMeasurement {
+        WireMeasurement {
+            row: 1,
+            col: 2,
+            rows: 2,
+            cols: 2,
+            value: 0.4,
+            variance: 0.01,
+        }
+    }
+
+    #[test]
+    fn a_good_batch_decodes() {
+        let b = decode_batch(&header(2), &[good(), good()], &grid()).unwrap();
+        assert_eq!(b.len(), 2);
+        assert_eq!(b[0].block.rows, 2);
+    }
+
+    #[test]
+    fn bad_batches_name_the_field_and_value() {
+        let g = grid();
+        let cases: Vec<(BatchHeader, WireMeasurement, &str)> = vec![
+            (
+                header(1),
+                WireMeasurement {
+                    value: f64::NAN,
+                    ..good()
+                },
+                "measurement[0].value = NaN",
+            ),
+            (
+                header(1),
+                WireMeasurement {
+                    variance: -1.0,
+                    ..good()
+                },
+                "measurement[0].variance = -1",
+            ),
+            (
+                header(1),
+                WireMeasurement {
+                    variance: 0.0,
+                    ..good()
+                },
+                "measurement[0].variance = 0",
+            ),
+            (
+                header(1),
+                WireMeasurement { row: 3, ..good() },
+                "measurement[0].block",
+            ),
+            (
+                BatchHeader {
+                    contract: 99,
+                    ..header(1)
+                },
+                good(),
+                "contract version 99",
+            ),
+            (header(5), good(), "count = 5"),
+        ];
+        for (h, m, want) in cases {
+            let e = decode_batch(&h, &[m], &g).unwrap_err().to_string();
+            assert!(e.contains(want), "{e} lacks {want}");
+        }
+    }
+
+    #[test]
+    fn snapshots_of_the_wrong_size_are_refused() {
+        let g = grid();
+        let n = g.cells();
+        let h = SnapshotHeader {
+            contract: CONTRACT_VERSION,
+            _reserved: 0,
+            version: 1,
+            frames_fused: 0,
+            t_s: 0.0,
+            rows: 4,
+            cols: 5,
+            resolution_m: 1.0,
+            origin_m: [0.0, 0.0],
+            rejected_batches: 0,
+            prior_build_s: 0.0,
+        };
+        let ok = vec![0.0; n + n * n];
+        let (mean, cov) = decode_snapshot(&h, &ok, &g).unwrap();
+        assert_eq!((mean.len(), cov.len()), (n, n * n));
+        assert!(decode_snapshot(&h, &ok[1..], &g).is_err());
+        let wrong = SnapshotHeader { rows: 5, ..h };
+        let e = decode_snapshot(&wrong, &ok, &g).unwrap_err().to_string();
+        assert!(e.contains("5 x 5"), "{e}");
+    }
+
+    #[test]
+    fn plans_round_trip_and_notes_truncate_on_char_boundaries() {
+        let parts = PlanParts {
+            waypoints: vec![[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],
+            lattice_waypoints: vec![[1.0, 1.0, 1.0]],
+            durations_s: vec![2.5],
+            coefficients: (0..3 * 4).map(f64::from).collect(),
+        };
+        let mut h = PlanHeader {
+            contract: CONTRACT_VERSION,
+            last: 0,
+            plan: 0,
+            waypoints: 2,
+            lattice_waypoints: 1,
+            segments: 1,
+            coeffs: 4,
+            derivative: 2,
+            snapshot_version: 0,
+            snapshot_newest: 0,
+            evaluations: 0,
+            lattice_evaluations: 0,
+            objective: 0.0,
+            lattice_objective: 0.0,
+            gain: 0.0,
+            precompute_s: 0.0,
+            lattice_s: 0.0,
+            optimise_s: 0.0,
+            planning_s: 0.0,
+            note: [0; NOTE_BYTES],
+        };
+        let payload = encode_plan(&parts);
+        assert_eq!(decode_plan(&h, &payload).unwrap(), parts);
+        assert!(decode_plan(&h, &payload[1..]).is_err());
+        assert_eq!(h.note_text(), None);
+        h.set_note(&"é".repeat(100));
+        assert!(h.note_text().unwrap().chars().all(|c| c == 'é'));
+    }
+}

@@ -1,0 +1,289 @@
+//! End-to-end tests of the multi-process pipeline (`terrain-ipp mission`): real OS processes over
+//! real iceoryx2 shared memory, each mission in its own domain.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("terrain-mission-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn run(cmd: &str, args: &[&str], config: &Path, out: &Path) -> Output {
+    bin()
+        .arg(cmd)
+        .arg("--config")
+        .arg(config)
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
+fn npy(path: &Path) -> Vec<f64> {
+    let bytes = std::fs::read(path).unwrap();
+    npyz::NpyFile::new(&bytes[..])
+        .unwrap()
+        .into_vec::<f64>()
+        .unwrap()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Files of a domain still in the iceoryx2 directories.
+fn leftovers(domain: &str) -> Vec<PathBuf> {
+    terrain_msgs::bus::domain_files(domain)
+}
+
+fn assert_same_run(a: &Path, b: &Path) {
+    for f in ["map_mean.npy", "map_cov.npy"] {
+        let (x, y) = (npy(&a.join(f)), npy(&b.join(f)));
+        assert_eq!(x.len(), y.len(), "{f}");
+        let worst = x
+            .iter()
+            .zip(&y)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-9, "{f} differs by {worst}");
+    }
+    let metrics = |d: &Path| -> Vec<Vec<f64>> {
+        std::fs::read_to_string(d.join("metrics.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect()
+    };
+    let (ma, mb) = (metrics(a), metrics(b));
+    assert_eq!(ma.len(), mb.len(), "frames");
+    for (ra, rb) in ma.iter().zip(&mb) {
+        for (p, q) in ra.iter().zip(rb) {
+            assert!((p - q).abs() <= 1e-9 * q.abs().max(1.0), "{ra:?} vs {rb:?}");
+        }
+    }
+}
+
+#[test]
+fn lockstep_mission_equals_sim_and_leaves_no_shared_memory() {
+    let d = scratch("equal");
+    let config = root().join("configs/quick.toml");
+    for planner in ["cmaes", "lattice"] {
+        let (m, s) = (
+            d.join(format!("m-{planner}")),
+            d.join(format!("s-{planner}")),
+        );
+        let args = ["--planner", planner, "--seed", "3"];
+        let o = run("mission", &args, &config, &m);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let o2 = run("sim", &args, &config, &s);
+        assert!(o2.status.success(), "{}", stderr(&o2));
+        assert_same_run(&m, &s);
+        for f in ["measurements.csv", "trajectory.csv"] {
+            assert_eq!(
+                std::fs::read(m.join(f)).unwrap(),
+                std::fs::read(s.join(f)).unwrap(),
+                "{f}"
+            );
+        }
+        let procs = json(&m.join("processes.json"));
+        let list = procs["processes"].as_array().unwrap();
+        let names: Vec<&str> = list.iter().map(|p| p["name"].as_str().unwrap()).collect();
+        for role in ["ingest", "fusion", "planner", "executor", "recorder"] {
+            assert!(names.contains(&role), "{names:?}");
+        }
+        assert!(list.iter().all(|p| p["success"] == true), "{procs}");
+        assert!(list.iter().all(|p| p["pid"].as_u64().is_some()));
+        assert_eq!(
+            procs["stale_files_removed"].as_array().unwrap().len(),
+            0,
+            "{procs}"
+        );
+        let domain = procs["domain"].as_str().unwrap();
+        assert!(leftovers(domain).is_empty(), "{:?}", leftovers(domain));
+        let summary = json(&m.join("summary.json"));
+        assert_eq!(summary["command"], "mission");
+        assert_eq!(summary["pipeline"]["batches_refused_by_fusion"], 0);
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_swapped_in_planner_flies_the_coverage_pattern() {
+    let d = scratch("swap");
+    let exe = env!("CARGO_BIN_EXE_terrain-coverage-planner");
+    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let config = d.join("swap.toml");
+    std::fs::write(
+        &config,
+        format!("{text}\n[pipeline]\ncommands = {{ planner = [{exe:?}] }}\n"),
+    )
+    .unwrap();
+    let m = d.join("m");
+    let o = run("mission", &["--seed", "2"], &config, &m);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let procs = json(&m.join("processes.json"));
+    let planner = procs["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "planner")
+        .unwrap()
+        .clone();
+    assert_eq!(planner["command"][0], exe);
+    // The replacement flies what `sim --planner coverage` flies.
+    let s = d.join("s");
+    let o2 = run(
+        "sim",
+        &["--seed", "2", "--planner", "coverage"],
+        &config,
+        &s,
+    );
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    assert_same_run(&m, &s);
+    assert_eq!(json(&m.join("summary.json"))["plans"], 1);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_dying_process_stops_the_mission_naming_it() {
+    let d = scratch("die");
+    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let config = d.join("die.toml");
+    std::fs::write(
+        &config,
+        format!("{text}\n[pipeline]\ncommands = {{ planner = [\"false\"] }}\n"),
+    )
+    .unwrap();
+    let o = run("mission", &[], &config, &d.join("m"));
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("the planner process") && err.contains("exit code 1"),
+        "{err}"
+    );
+    assert!(
+        !d.join("m").exists(),
+        "no run directory from a failed mission"
+    );
+    let domain = err
+        .split("domain ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .expect("the launcher names its domain");
+    assert!(leftovers(domain).is_empty(), "{:?}", leftovers(domain));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn sigint_mid_mission_stops_everything_and_cleans_up() {
+    let d = scratch("sigint");
+    // The paper preset: replans take seconds, so the mission is surely in flight.
+    let mut child = bin()
+        .args(["mission", "--out"])
+        .arg(d.join("m"))
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut domain = None;
+    let t0 = Instant::now();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if let Some(rest) = line.split("started in domain ").nth(1) {
+            domain = rest.split_whitespace().next().map(str::to_string);
+        }
+        if line.contains("capture   1") || t0.elapsed() > Duration::from_secs(120) {
+            break;
+        }
+    }
+    let domain = domain.expect("the launcher names its domain");
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "an interrupted mission is not a success");
+    assert!(
+        rest.iter().any(|l| l.contains("interrupted")),
+        "{}",
+        rest.join("\n")
+    );
+    assert!(leftovers(&domain).is_empty(), "{:?}", leftovers(&domain));
+    assert!(!d.join("m").exists());
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn realtime_missions_complete_and_report_planning_time() {
+    let d = scratch("realtime");
+    let config = root().join("configs/quick.toml");
+    for (speed, budget) in [("1", "6"), ("10", "40")] {
+        let m = d.join(format!("m{speed}"));
+        let o = run(
+            "mission",
+            &[
+                "--clock",
+                "realtime",
+                "--speed",
+                speed,
+                "--budget-s",
+                budget,
+            ],
+            &config,
+            &m,
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        let s = json(&m.join("summary.json"));
+        assert_eq!(s["clock"], "realtime");
+        let budget: f64 = budget.parse().unwrap();
+        assert!(s["mission_time_s"].as_f64().unwrap() <= budget + 1e-9);
+        assert!(s["frames"].as_u64().unwrap() >= 1);
+        let p = &s["pipeline"];
+        assert!(p["hover_s"].as_f64().unwrap() >= 0.0, "{p}");
+        assert!(p["planning_charged_s"].as_f64().unwrap() >= 0.0, "{p}");
+        assert!(!p["planning_wall_s"].as_array().unwrap().is_empty(), "{p}");
+        let domain = json(&m.join("processes.json"))["domain"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        assert!(leftovers(&domain).is_empty());
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn bad_planner_and_speed_are_clear_errors() {
+    let d = scratch("bad");
+    let config = root().join("configs/quick.toml");
+    let o = run("mission", &["--planner", "nope"], &config, &d.join("a"));
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("unknown planner `nope`"),
+        "{}",
+        stderr(&o)
+    );
+    let o = run("mission", &["--speed", "0"], &config, &d.join("b"));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--speed = 0"), "{}", stderr(&o));
+    std::fs::remove_dir_all(&d).unwrap();
+}

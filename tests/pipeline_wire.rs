@@ -1,0 +1,280 @@
+//! The real fusion and planner processes against hostile and concurrent input on the wire: the
+//! test itself is an iceoryx2 participant in the processes' domain.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use terrain_config::Config;
+use terrain_mapping::{GaussianMap, Grid, Measurement, Par, SensorModel, prior_map};
+use terrain_msgs::bus::{Bus, slice_publisher, stream_publisher, subscriber, subscribers};
+use terrain_msgs::{
+    BatchHeader, CONTRACT_VERSION, PlanRequest, SnapshotHeader, StatusEvent, WireMeasurement,
+    status,
+};
+use terrain_sim::camera::Camera;
+use terrain_sim::ground_truth::GroundTruth;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn domain(tag: &str) -> String {
+    format!("tippt{}{tag}", std::process::id())
+}
+
+fn spawn(role: &str, config: &str, domain: &str, extra: &[&str]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+        .args(["process", role, "--config"])
+        .arg(root().join(config))
+        .args(["--domain", domain])
+        .args(extra)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(child: Child) -> (bool, String) {
+    let o = child.wait_with_output().unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+fn wait_for(what: &str, timeout_s: f64, mut cond: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(
+            t0.elapsed().as_secs_f64() < timeout_s,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+fn send_batch(
+    publisher: &terrain_msgs::bus::Pub<[WireMeasurement], BatchHeader>,
+    header: BatchHeader,
+    batch: &[WireMeasurement],
+) {
+    let mut s = publisher.loan_slice_uninit(batch.len()).unwrap();
+    *s.user_header_mut() = header;
+    s.write_from_slice(batch).send().unwrap();
+}
+
+fn header(frame: u64, count: usize) -> BatchHeader {
+    BatchHeader {
+        contract: CONTRACT_VERSION,
+        frame,
+        t_s: frame as f64,
+        pose: [0.0, 0.0, 5.0],
+        count: count as u64,
+        ..Default::default()
+    }
+}
+
+fn done(bus_status: &terrain_msgs::bus::Pub<StatusEvent>) {
+    bus_status
+        .send_copy(StatusEvent {
+            contract: CONTRACT_VERSION,
+            kind: status::DONE,
+            ..Default::default()
+        })
+        .unwrap();
+}
+
+#[test]
+fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
+    let dom = domain("f");
+    let config = Config::load(&root().join("configs/quick.toml")).unwrap();
+    let grid = Grid::from_config(&config.grid);
+    let n = grid.cells();
+    let fusion = spawn("fusion", "configs/quick.toml", &dom, &[]);
+    {
+        let bus = Bus::new(&dom, "test").unwrap();
+        let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
+        let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
+        let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
+        let measurements = bus.measurements().unwrap();
+        wait_for("fusion to subscribe", 60.0, || {
+            subscribers(&measurements) >= 1
+        });
+
+        let truth = GroundTruth::from_config(&config, 4).unwrap();
+        let mut camera = Camera::new(
+            SensorModel::from_config(&config.sensor),
+            config.sensor.noise_model,
+            4,
+        );
+        let good1 = camera.capture(&grid, &truth.values, 1.0, 2.0, 5.0);
+        let good2 = camera.capture(&grid, &truth.values, -3.0, -1.0, 9.0);
+        let wire = |b: &[Measurement]| -> Vec<WireMeasurement> {
+            b.iter().map(WireMeasurement::from).collect()
+        };
+        let (w1, w2) = (wire(&good1), wire(&good2));
+        send_batch(&batches, header(0, w1.len()), &w1);
+        let mut nan = w1.clone();
+        nan[3].value = f64::NAN;
+        send_batch(&batches, header(1, nan.len()), &nan);
+        let mut neg = w1.clone();
+        neg[0].variance = -1.0;
+        send_batch(&batches, header(2, neg.len()), &neg);
+        let mut out = w1.clone();
+        out[1].row = 999;
+        send_batch(&batches, header(3, out.len()), &out);
+        send_batch(
+            &batches,
+            BatchHeader {
+                contract: 99,
+                ..header(4, w1.len())
+            },
+            &w1,
+        );
+        send_batch(&batches, header(5, w1.len() + 1), &w1);
+        send_batch(&batches, header(6, w2.len()), &w2);
+
+        let mut last: Option<(SnapshotHeader, Vec<f64>)> = None;
+        wait_for("fusion to handle every batch", 60.0, || {
+            while let Some(s) = snaps.receive().unwrap() {
+                last = Some((*s.user_header(), s.payload().to_vec()));
+            }
+            last.as_ref()
+                .is_some_and(|(h, _)| h.frames_fused + h.rejected_batches >= 7)
+        });
+        let (h, payload) = last.unwrap();
+        assert_eq!((h.frames_fused, h.rejected_batches), (2, 5));
+        // Nothing accepted was lost and nothing refused leaked in: the same two fusions here.
+        let mut map: GaussianMap = prior_map(&config, Par::Seq).unwrap();
+        map.fuse(&good1).unwrap();
+        map.fuse(&good2).unwrap();
+        assert_eq!(&payload[..n], &map.mean[..]);
+        assert_eq!(&payload[n..], map.covariance());
+        done(&status_pub);
+    }
+    let (ok, err) = finish(fusion);
+    assert!(ok, "{err}");
+    for want in [
+        "measurement[3].value = NaN",
+        "measurement[0].variance = -1",
+        "measurement[1].block",
+        "contract version 99",
+        "count = ",
+        "2 frames fused, 5 batches refused",
+    ] {
+        assert!(err.contains(want), "fusion log lacks `{want}`:\n{err}");
+    }
+    let stale = terrain_msgs::bus::close_domain(&dom);
+    assert!(stale.is_empty(), "stale shared memory: {stale:?}");
+    assert!(terrain_msgs::bus::domain_files(&dom).is_empty());
+}
+
+#[test]
+fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
+    let dom = domain("p");
+    // The paper preset: one CMA-ES replan takes seconds.
+    let config = Config::paper_sim();
+    let grid = Grid::from_config(&config.grid);
+    let n = grid.cells();
+    let fusion = spawn(
+        "fusion",
+        "configs/paper-sim.toml",
+        &dom,
+        &["--clock", "realtime"],
+    );
+    let planner = spawn(
+        "planner",
+        "configs/paper-sim.toml",
+        &dom,
+        &["--clock", "realtime"],
+    );
+    {
+        let bus = Bus::new(&dom, "test").unwrap();
+        let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
+        let requests = stream_publisher(&bus.plan_requests().unwrap(), "test").unwrap();
+        let plans = subscriber(&bus.plans().unwrap(), "test").unwrap();
+        let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
+        let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
+        // A second snapshot publisher with the wrong geometry: the planner must refuse it.
+        let bogus = slice_publisher(&bus.snapshots().unwrap(), "test", 4 + 16, false).unwrap();
+        let (mf, rf, sf) = (
+            bus.measurements().unwrap(),
+            bus.plan_requests().unwrap(),
+            bus.snapshots().unwrap(),
+        );
+        let mut version = None;
+        wait_for("fusion and planner to connect", 120.0, || {
+            while let Some(s) = snaps.receive().unwrap() {
+                version = Some(s.user_header().version);
+            }
+            version.is_some()
+                && subscribers(&mf) >= 1
+                && subscribers(&rf) >= 1
+                && subscribers(&sf) >= 2
+        });
+        let mut s = bogus.loan_slice_uninit(20).unwrap();
+        *s.user_header_mut() = SnapshotHeader {
+            contract: CONTRACT_VERSION,
+            version: 1000,
+            rows: 2,
+            cols: 2,
+            ..Default::default()
+        };
+        s.write_from_fn(|_| 0.0).send().unwrap();
+
+        let f = &config.flight;
+        requests
+            .send_copy(PlanRequest {
+                contract: CONTRACT_VERSION,
+                plan: 0,
+                start: [f.start_x_m, f.start_y_m, f.start_altitude_m],
+                remaining_budget_s: f.budget_s,
+                ..Default::default()
+            })
+            .unwrap();
+        // A camera stream while the planner works.
+        let truth = GroundTruth::from_config(&config, 1).unwrap();
+        let mut camera = Camera::new(
+            SensorModel::from_config(&config.sensor),
+            config.sensor.noise_model,
+            1,
+        );
+        let mut frame = 0;
+        let mut sent_at = Instant::now() - Duration::from_secs(1);
+        let mut plan = None;
+        wait_for("a plan", 300.0, || {
+            if let Some(p) = plans.receive().unwrap() {
+                plan = Some(*p.user_header());
+                return true;
+            }
+            if sent_at.elapsed() > Duration::from_millis(200) && frame < 40 {
+                let b = camera.capture(&grid, &truth.values, -10.0 + frame as f64 * 0.5, 0.0, 6.0);
+                let w: Vec<WireMeasurement> = b.iter().map(WireMeasurement::from).collect();
+                send_batch(&batches, header(frame, w.len()), &w);
+                frame += 1;
+                sent_at = Instant::now();
+            }
+            false
+        });
+        let plan = plan.unwrap();
+        assert!(
+            plan.snapshot_newest > plan.snapshot_version,
+            "fusion published no newer snapshot while the planner evaluated: {plan:?}"
+        );
+        assert!(
+            plan.snapshot_version < 1000,
+            "the planner used the bogus snapshot"
+        );
+        assert!(plan.evaluations > 0);
+        done(&status_pub);
+    }
+    let (ok_f, err_f) = finish(fusion);
+    let (ok_p, err_p) = finish(planner);
+    assert!(ok_f, "{err_f}");
+    assert!(ok_p, "{err_p}");
+    assert!(err_p.contains("refused snapshot"), "{err_p}");
+    assert!(err_p.contains("1 snapshots refused"), "{err_p}");
+    let stale = terrain_msgs::bus::close_domain(&dom);
+    assert!(stale.is_empty(), "stale shared memory: {stale:?}");
+    assert!(terrain_msgs::bus::domain_files(&dom).is_empty());
+}
