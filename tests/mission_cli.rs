@@ -287,3 +287,112 @@ fn bad_planner_and_speed_are_clear_errors() {
     assert!(stderr(&o).contains("--speed = 0"), "{}", stderr(&o));
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+#[test]
+fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
+    use terrain_msgs::bus::{Bus, slice_publisher, subscribers};
+    use terrain_msgs::{BatchHeader, CONTRACT_VERSION, WireMeasurement};
+    let d = scratch("inject");
+    let mut child = bin()
+        .args([
+            "mission",
+            "--clock",
+            "realtime",
+            "--speed",
+            "1",
+            "--budget-s",
+            "8",
+        ])
+        .arg("--config")
+        .arg(root().join("configs/quick.toml"))
+        .arg("--out")
+        .arg(d.join("m"))
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut domain = None;
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if let Some(rest) = line.split("started in domain ").nth(1) {
+            domain = rest.split_whitespace().next().map(str::to_string);
+        }
+        if line.contains("pipeline up") {
+            break;
+        }
+    }
+    let domain = domain.expect("the launcher names its domain");
+    let good = WireMeasurement {
+        row: 1,
+        col: 1,
+        rows: 1,
+        cols: 1,
+        value: 0.5,
+        variance: 0.01,
+    };
+    let bad = [
+        WireMeasurement {
+            value: f64::NAN,
+            ..good
+        },
+        WireMeasurement {
+            variance: -0.5,
+            ..good
+        },
+        WireMeasurement { row: 500, ..good },
+    ];
+    // Kept alive until the mission ends: a dropped publisher takes its unread samples along.
+    let intruder = {
+        let bus = Bus::new(&domain, "intruder").unwrap();
+        let factory = bus.measurements().unwrap();
+        let publisher = slice_publisher(&factory, "intruder", 16, true).unwrap();
+        assert!(subscribers(&factory) >= 2);
+        for (k, m) in bad.iter().enumerate() {
+            let mut s = publisher.loan_slice_uninit(1).unwrap();
+            *s.user_header_mut() = BatchHeader {
+                contract: CONTRACT_VERSION,
+                frame: 10_000 + k as u64,
+                count: 1,
+                ..Default::default()
+            };
+            s.write_from_fn(|_| *m).send().unwrap();
+        }
+        let mut s = publisher.loan_slice_uninit(1).unwrap();
+        *s.user_header_mut() = BatchHeader {
+            contract: 7,
+            frame: 10_003,
+            count: 1,
+            ..Default::default()
+        };
+        s.write_from_fn(|_| good).send().unwrap();
+        (bus, factory, publisher)
+    };
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    assert!(child.wait().unwrap().success(), "{}", rest.join("\n"));
+    drop(intruder);
+    let log = rest.join("\n");
+    for want in [
+        "value = NaN",
+        "variance = -0.5",
+        "block",
+        "contract version 7",
+    ] {
+        assert!(log.contains(want), "log lacks `{want}`:\n{log}");
+    }
+    let s = json(&d.join("m/summary.json"));
+    assert_eq!(s["pipeline"]["batches_refused_by_fusion"], 4, "{s}");
+    // Every capture the executor took was fused: nothing was lost to the intruder.
+    let metrics = std::fs::read_to_string(d.join("m/metrics.csv")).unwrap();
+    assert_eq!(
+        metrics.lines().count() - 1,
+        s["frames"].as_u64().unwrap() as usize
+    );
+    let measurements = std::fs::read_to_string(d.join("m/measurements.csv")).unwrap();
+    assert!(
+        !measurements.contains(",10000,") && !measurements.lines().any(|l| l.starts_with("1000"))
+    );
+    let domain_left = leftovers(&domain);
+    assert!(domain_left.is_empty(), "{domain_left:?}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
