@@ -44,8 +44,12 @@ fn err<E: Debug>(context: impl Into<String>) -> impl FnOnce(E) -> BusError {
 pub const MAX_PLAN_VALUES: usize = 1 << 16;
 /// Frames a non-overflowing stream buffers per subscriber.
 pub const STREAM_BUFFER: usize = 256;
-/// Processes that may subscribe to one service (the stress tool adds planners).
+/// Processes that may subscribe to one stream service.
 pub const MAX_SUBSCRIBERS: usize = 16;
+/// Processes that may subscribe to the snapshot service. iceoryx2 preallocates a data segment of
+/// about subscribers x (buffer + borrowed) + history samples of n + n^2 f64 each (20.5 MB at
+/// n = 1600), virtual until touched; keep it small for companion computers with a small /dev/shm.
+pub const MAX_SNAPSHOT_SUBSCRIBERS: usize = 8;
 
 /// The iceoryx2 configuration of a domain: every file of the domain starts with its prefix, so
 /// missions and tests never see each other and their leftovers are easy to find.
@@ -138,7 +142,7 @@ impl Bus {
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(2)
             .history_size(1)
-            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_subscribers(MAX_SNAPSHOT_SUBSCRIBERS)
             .max_publishers(2)
             .max_nodes(MAX_SUBSCRIBERS + 8)
             .open_or_create()

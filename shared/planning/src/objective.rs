@@ -479,7 +479,7 @@ fn merge_rows(obs: &[(Block, f64)]) -> Vec<(Block, f64)> {
 }
 
 /// The tr_I reduction of one batch update of `cov` with these observations (any order, duplicates
-/// merged exactly), with C = F^T F formed from F, the interesting rows of P H'^T.
+/// merged exactly), as ||L^-1 F^T||_F^2 with S = L L^T and F the interesting rows of P H'^T.
 pub fn batch_gain<T: GainScalar>(
     grid: &Grid,
     cov: &[T],
@@ -509,17 +509,29 @@ pub fn batch_gain<T: GainScalar>(
             *d *= *w;
         }
     }
-    let fm = MatRef::from_column_major_slice(&f, k, m);
-    let mut c = vec![T::of(0.0); m * m];
-    faer::linalg::matmul::matmul(
-        MatMut::from_column_major_slice_mut(&mut c, m, m),
-        Accum::Replace,
-        fm.transpose(),
-        fm,
-        T::of(1.0),
-        Par::Seq,
-    );
-    trace_of_solve(s, &c, &rows)
+    // tr(S^-1 F^T F) = ||L^-1 F^T||_F^2: one triangular solve with k right-hand sides (k m^2 / 2)
+    // instead of forming F^T F (k m^2) and inverting S (m^3 / 3).
+    for (j, (_, info)) in rows.iter().enumerate() {
+        s[j + j * m] += T::of(1.0 / info);
+    }
+    let sm = MatRef::from_column_major_slice(&s, m, m);
+    let Ok(llt) = sm.llt(Side::Lower) else {
+        return f64::NAN;
+    };
+    let mut ft = MatRef::from_column_major_slice(&f, k, m)
+        .transpose()
+        .to_owned();
+    faer::linalg::triangular_solve::solve_lower_triangular_in_place(llt.L(), ft.as_mut(), Par::Seq);
+    let mut gain = 0.0;
+    for r in 0..k {
+        let col = ft.col(r).try_as_col_major().expect("contiguous column");
+        let mut acc = T::of(0.0);
+        for v in col.as_slice() {
+            acc += *v * *v;
+        }
+        gain += acc.to_f64();
+    }
+    gain
 }
 
 /// As [`batch_gain`], with C = H' Q H'^T gathered from Q = P D_I P, stored interleaved with P.
