@@ -64,7 +64,8 @@ enum Command {
         #[command(flatten)]
         config: ConfigArg,
         /// Planner: cmaes (lattice search refined by CMA-ES, the paper's method), lattice (search
-        /// only) or coverage (the lawnmower baseline).
+        /// only), ip (lattice refined by interior point), bo (lattice refined by Bayesian
+        /// optimisation), rig-tree (receding-horizon RIG-tree) or coverage (the lawnmower).
         #[arg(long, default_value = "cmaes")]
         planner: String,
         /// Seed of the ground truth, the camera noise and the planner.
@@ -95,7 +96,7 @@ enum Command {
         /// Realtime speed factor (mission seconds per wall second).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
-        /// Planner: cmaes, lattice or coverage (as for `sim`).
+        /// Planner: cmaes, lattice, ip, bo, rig-tree or coverage (as for `sim`).
         #[arg(long, default_value = "cmaes")]
         planner: String,
         /// Seed of the ground truth, the camera noise and the planner.
@@ -107,6 +108,32 @@ enum Command {
         /// Run directory to write. Default: runs/mission-<planner>-<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Benchmark planners as the paper's Table I and Fig. 5: every method flies the same ground
+    /// truths (trial k = seed S + k); resumable (finished runs in DIR/runs are kept).
+    Bench {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Number of trials (ground-truth seeds).
+        #[arg(long)]
+        trials: usize,
+        /// Comma-separated methods (lattice, cmaes, ip, bo, rig-tree, coverage) or `all`.
+        #[arg(long, default_value = "all")]
+        methods: String,
+        /// Output folder: runs/<method>-<seed>/, trials.csv, table.md, table.csv, figures.
+        #[arg(long)]
+        out: PathBuf,
+        /// Missions flown at once (default: the number of cores); each one's CMA-ES then uses
+        /// one thread. Results do not depend on it.
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Seed of the first trial.
+        #[arg(long, default_value_t = 1)]
+        seed_base: u64,
+        /// Camera noise: `correct` (std = sqrt(variance)) or `authors-bug` (the authors'
+        /// simulator: std = variance). Default: the config's `sensor.noise_model`.
+        #[arg(long, value_enum)]
+        noise: Option<NoiseArg>,
     },
     /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
     TrainGp {
@@ -126,6 +153,12 @@ enum Command {
 enum ClockArg {
     Lockstep,
     Realtime,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum NoiseArg {
+    Correct,
+    AuthorsBug,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -317,6 +350,15 @@ fn run(cli: Cli) -> Result<()> {
             kernel,
             maps,
         } => train_gp(resolution_m, kernel.into(), &maps),
+        Command::Bench {
+            config,
+            trials,
+            methods,
+            out,
+            jobs,
+            seed_base,
+            noise,
+        } => bench(&config, trials, &methods, out, jobs, seed_base, noise),
     }
 }
 
@@ -375,6 +417,60 @@ fn print_mission_report(out: &Path) -> Result<()> {
         );
     }
     println!("run directory: {}", out.display());
+    Ok(())
+}
+
+fn bench(
+    config: &ConfigArg,
+    trials: usize,
+    methods: &str,
+    out: PathBuf,
+    jobs: Option<usize>,
+    seed_base: u64,
+    noise: Option<NoiseArg>,
+) -> Result<()> {
+    use terrain_sim::bench::{BenchSpec, parse_methods, run_bench};
+    if trials == 0 {
+        bail!("--trials = 0: must be at least 1");
+    }
+    if jobs == Some(0) {
+        bail!("--jobs = 0: must be at least 1");
+    }
+    let methods = parse_methods(methods).map_err(|e| anyhow::anyhow!("--methods: {e}"))?;
+    let mut cfg = config.load()?;
+    if let Some(n) = noise {
+        cfg.sensor.noise_model = match n {
+            NoiseArg::Correct => terrain_config::NoiseModel::Correct,
+            NoiseArg::AuthorsBug => terrain_config::NoiseModel::AuthorsBug,
+        };
+    }
+    cfg.validate()?;
+    let jobs = jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let spec = BenchSpec {
+        config: cfg,
+        trials,
+        methods,
+        seed_base,
+        jobs,
+        config_label: config.config.as_ref().map_or_else(
+            || "the built-in paper-sim preset".to_string(),
+            |p| format!("`{}`", p.display()),
+        ),
+        out,
+    };
+    let report = run_bench(&spec, &|line| eprintln!("{line}"))?;
+    print!("{}", report.table_md);
+    println!(
+        "bench: {} run(s) flown, {} reused, {:.1} s; results in {}",
+        report.ran,
+        report.skipped,
+        report.wall_s,
+        report.out.display()
+    );
     Ok(())
 }
 

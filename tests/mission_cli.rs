@@ -86,7 +86,7 @@ fn assert_same_run(a: &Path, b: &Path) {
 fn lockstep_mission_equals_sim_and_leaves_no_shared_memory() {
     let d = scratch("equal");
     let config = root().join("configs/quick.toml");
-    for planner in ["cmaes", "lattice"] {
+    for planner in ["cmaes", "lattice", "ip", "bo", "rig-tree"] {
         let (m, s) = (
             d.join(format!("m-{planner}")),
             d.join(format!("s-{planner}")),

@@ -39,7 +39,7 @@ fn csv(path: &Path) -> Vec<Vec<String>> {
 #[test]
 fn every_planner_stays_in_bounds_and_budget() {
     let d = scratch("bounds");
-    for planner in ["cmaes", "lattice", "coverage"] {
+    for planner in ["cmaes", "lattice", "coverage", "ip", "bo", "rig-tree"] {
         let out = d.join(planner);
         let o = sim(&["--planner", planner, "--seed", "4"], &out);
         assert!(
@@ -109,10 +109,36 @@ fn every_planner_stays_in_bounds_and_budget() {
         );
         let plans = csv(&out.join("plans.csv"));
         assert_eq!(plans.len() as u64, summary["plans"].as_u64().unwrap());
-        if planner == "cmaes" {
+        let evaluations: Vec<usize> = plans.iter().map(|p| p[8].parse().unwrap()).collect();
+        match planner {
             // quick.toml's CMA-ES: population 8, 8 iterations.
-            assert!(plans.iter().all(|p| p[8] == "64"), "{plans:?}");
+            "cmaes" => assert!(evaluations.iter().all(|&n| n == 64), "{plans:?}"),
+            // [ip] max_evaluations = 64 is a hard limit.
+            "ip" => assert!(
+                evaluations.iter().all(|&n| (1..=64).contains(&n)),
+                "{plans:?}"
+            ),
+            // [bo] 12 evaluations, plus one for the surrogate's optimum.
+            "bo" => assert!(evaluations.iter().all(|&n| n == 12 || n == 13), "{plans:?}"),
+            // [rig_tree] 40 iterations, one evaluation each at most (nearest-only).
+            "rig-tree" => {
+                assert!(evaluations.iter().all(|&n| n <= 40), "{plans:?}");
+                // Each tree's path fits the budget left when it was grown.
+                for p in &plans {
+                    let (t0, dur): (f64, f64) = (p[1].parse().unwrap(), p[2].parse().unwrap());
+                    assert!(t0 + dur <= 40.0 + 1e-9 || p[13].contains("hover"), "{p:?}");
+                }
+            }
+            _ => {}
         }
+        let replans = summary["timings"]["replans"].as_array().unwrap();
+        assert_eq!(replans.len(), plans.len());
+        assert!(
+            replans
+                .iter()
+                .all(|r| r["optimise_s"].as_f64().unwrap() >= 0.0)
+        );
+        assert!(summary["mission_wall_s"].as_f64().unwrap() > 0.0);
     }
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -199,7 +225,11 @@ fn expect_error(args: &[&str], needles: &[&str]) {
 fn bad_planner_name_lists_the_valid_ones() {
     expect_error(
         &["--planner", "rrt"],
-        &["--planner", "`rrt`", "cmaes, lattice, coverage"],
+        &[
+            "--planner",
+            "`rrt`",
+            "cmaes, lattice, coverage, ip, bo, rig-tree",
+        ],
     );
 }
 

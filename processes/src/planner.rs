@@ -17,14 +17,12 @@ use terrain_msgs::{
     encode_plan, status,
 };
 use terrain_planning::objective::MapView;
-use terrain_planning::planner::{Refiner, replan};
-use terrain_planning::trajectory::Trajectory;
-use terrain_sim::mission::{PlannerChoice, coverage_plan, plan_seed, replan_settings};
+use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
 
 #[derive(Debug, Parser)]
 #[command(
     name = "terrain-planner",
-    about = "Pipeline process: plans on the newest map snapshot (lattice, CMA-ES or coverage)",
+    about = "Pipeline process: plans on the newest map snapshot (lattice, CMA-ES, IP, BO, RIG-tree or coverage)",
     long_about = "Subscribes `terrain-ipp/v1/plan_request`, `terrain-ipp/v1/snapshot` and \
                   `terrain-ipp/v1/status`; publishes `terrain-ipp/v1/plan` (PlanHeader + \
                   waypoints, lattice waypoints, segment durations, coefficients). In lockstep a \
@@ -182,44 +180,32 @@ fn make_plan(
         snapshot_version,
         ..PlanHeader::default()
     };
-    let (waypoints, lattice_waypoints, trajectory): (Vec<[f64; 3]>, Vec<[f64; 3]>, Trajectory) =
-        match planner {
-            PlannerChoice::Coverage => {
-                let t0 = Instant::now();
-                let traj = coverage_plan(config)?;
-                header.last = 1;
-                header.optimise_s = t0.elapsed().as_secs_f64();
-                let wp = vec![traj.position(0.0), traj.position(traj.duration())];
-                (wp, Vec::new(), traj)
-            }
-            PlannerChoice::Cmaes | PlannerChoice::Lattice => {
-                let refiner = if planner == PlannerChoice::Cmaes {
-                    Refiner::Cmaes
-                } else {
-                    Refiner::None
-                };
-                let plan = replan(
-                    refiner,
-                    settings,
-                    view,
-                    sensor,
-                    request.start,
-                    plan_seed(seed, index),
-                )?;
-                header.evaluations = plan.evaluations as u64;
-                header.lattice_evaluations = plan.lattice_evaluations as u64;
-                header.objective = plan.evaluation.value;
-                header.lattice_objective = plan.lattice_evaluation.value;
-                header.gain = plan.evaluation.gain;
-                header.precompute_s = plan.precompute_s;
-                header.lattice_s = plan.lattice_s;
-                header.optimise_s = plan.optimise_s;
-                if let Some(note) = &plan.fallback {
-                    header.set_note(note);
-                }
-                (plan.waypoints, plan.lattice_waypoints, plan.trajectory)
-            }
-        };
+    // The same call as `terrain_sim::mission::fly`: in lockstep the plans are identical.
+    let step = plan_step(
+        config,
+        planner,
+        settings,
+        view,
+        sensor,
+        request.start,
+        request.remaining_budget_s,
+        seed,
+        index,
+    )?;
+    header.last = u32::from(step.last);
+    header.evaluations = step.evaluations as u64;
+    header.lattice_evaluations = step.lattice_evaluations as u64;
+    header.objective = step.objective;
+    header.lattice_objective = step.lattice_objective;
+    header.gain = step.gain;
+    header.precompute_s = step.precompute_s;
+    header.lattice_s = step.lattice_s;
+    header.optimise_s = step.optimise_s;
+    if let Some(note) = &step.fallback {
+        header.set_note(note);
+    }
+    let (waypoints, lattice_waypoints, trajectory) =
+        (step.waypoints, step.lattice_waypoints, step.trajectory);
     let parts = PlanParts {
         waypoints,
         lattice_waypoints,

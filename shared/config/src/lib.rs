@@ -59,6 +59,15 @@ pub struct Config {
     pub planning: PlanningConfig,
     pub cmaes: CmaesConfig,
     pub coverage: CoverageConfig,
+    /// The interior-point baseline; absent: the paper preset's values.
+    #[serde(default)]
+    pub ip: IpConfig,
+    /// The Bayesian-optimisation baseline; absent: the paper preset's values.
+    #[serde(default)]
+    pub bo: BoConfig,
+    /// The RIG-tree baseline; absent: the paper preset's values.
+    #[serde(default)]
+    pub rig_tree: RigTreeConfig,
     /// The multi-process pipeline (`terrain-ipp mission`); all keys optional.
     #[serde(default)]
     pub pipeline: PipelineConfig,
@@ -308,6 +317,113 @@ pub struct CoverageConfig {
     /// Distance between waypoints along a leg; absent: half a footprint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub waypoint_spacing_m: Option<f64>,
+}
+
+/// The interior-point baseline (`--planner ip`): refines the lattice solution by a log-barrier
+/// method with forward finite differences and a dense BFGS Hessian (the paper's `fmincon`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IpConfig {
+    /// Objective evaluations per replan, line-search trials and finite-difference probes
+    /// included (a hard limit; the method may stop earlier when it converges).
+    pub max_evaluations: usize,
+    /// Relative finite-difference step; absent: `fmincon`'s sqrt(machine epsilon).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fd_step: Option<f64>,
+    /// Arithmetic of IP's objective evaluations; absent: `planning.objective_precision`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective_precision: Option<Precision>,
+}
+
+impl Default for IpConfig {
+    /// The paper preset: as many evaluations as CMA-ES's 25 x 45, f64 gains.
+    fn default() -> Self {
+        Self {
+            max_evaluations: 1125,
+            fd_step: None,
+            objective_precision: Some(Precision::F64),
+        }
+    }
+}
+
+/// What the time weighting of BO's expected improvement divides by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BoCost {
+    /// The number of captures the candidate predicts (what an evaluation's time grows with):
+    /// deterministic, so a mission repeats exactly.
+    Captures,
+    /// Every evaluation costs 1: plain expected improvement.
+    Unit,
+}
+
+/// The Bayesian-optimisation baseline (`--planner bo`): a GP surrogate over the waypoint
+/// coordinates, time-weighted expected improvement, started from the lattice solution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BoConfig {
+    /// Objective evaluations per replan (the lattice solution and the initial design included);
+    /// one more checks the surrogate's optimum.
+    pub max_evaluations: usize,
+    /// Latin-hypercube points after the lattice solution; less than `max_evaluations`.
+    pub initial_points: usize,
+    /// Cost model of the time weighting.
+    pub cost: BoCost,
+}
+
+impl Default for BoConfig {
+    /// The paper preset: 60 evaluations, 4 seed points, captures as the cost.
+    fn default() -> Self {
+        Self {
+            max_evaluations: 60,
+            initial_points: 4,
+            cost: BoCost::Captures,
+        }
+    }
+}
+
+/// Which open nodes near a new sample get a child in the RIG-tree.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RigTreeExpansion {
+    /// Only the nearest open node (what the authors' code ran): one evaluation per iteration.
+    NearestOnly,
+    /// Every open node within the near radius (Hollinger and Sukhatme's algorithm).
+    EveryNear,
+}
+
+/// The RIG-tree baseline (`--planner rig-tree`): a tree grown from the UAV's position each
+/// replan, its best root path flown, then a new tree from where it ends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RigTreeConfig {
+    /// Sampling iterations per tree.
+    pub iterations: usize,
+    /// Longest edge.
+    pub steer_step_m: f64,
+    /// The near radius of a tree of n nodes is this times (ln(n + 1) / n + 1).
+    pub near_radius_scale_m: f64,
+    /// lambda of RIG-tree's objective gain * e^(-lambda T).
+    pub lambda_per_s: f64,
+    pub expansion: RigTreeExpansion,
+    /// Stop growing a tree after this many evaluations; absent: no limit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_evaluations: Option<usize>,
+}
+
+impl Default for RigTreeConfig {
+    /// The paper preset: 500 iterations, 10 m steps, the authors' radius (50 / 3) m, lambda 0.01,
+    /// the authors' nearest-only expansion.
+    fn default() -> Self {
+        Self {
+            iterations: 500,
+            steer_step_m: 10.0,
+            near_radius_scale_m: 50.0 / 3.0,
+            lambda_per_s: 0.01,
+            expansion: RigTreeExpansion::NearestOnly,
+            max_evaluations: None,
+        }
+    }
 }
 
 impl Default for Config {
@@ -628,6 +744,55 @@ impl Config {
                 positive(key, v)?;
             }
         }
+        self.validate_baselines()
+    }
+
+    fn validate_baselines(&self) -> Result<(), ConfigError> {
+        let ip = &self.ip;
+        positive_count("ip.max_evaluations", ip.max_evaluations)?;
+        if let Some(h) = ip.fd_step
+            && !(h.is_finite() && h > 0.0 && h < 1.0)
+        {
+            return Err(ConfigError::invalid(
+                "ip.fd_step",
+                h,
+                "must be in (0, 1) (relative to max(|x|, 1))",
+            ));
+        }
+
+        let bo = &self.bo;
+        if bo.max_evaluations < 2 {
+            return Err(ConfigError::invalid(
+                "bo.max_evaluations",
+                bo.max_evaluations,
+                "must be >= 2 (the lattice solution and at least one more point)",
+            ));
+        }
+        if bo.initial_points >= bo.max_evaluations {
+            return Err(ConfigError::invalid(
+                "bo.initial_points",
+                bo.initial_points,
+                format!(
+                    "must be less than `bo.max_evaluations` = {} (the lattice solution is evaluated too)",
+                    bo.max_evaluations
+                ),
+            ));
+        }
+
+        let r = &self.rig_tree;
+        positive_count("rig_tree.iterations", r.iterations)?;
+        positive("rig_tree.steer_step_m", r.steer_step_m)?;
+        positive("rig_tree.near_radius_scale_m", r.near_radius_scale_m)?;
+        if !(r.lambda_per_s.is_finite() && r.lambda_per_s >= 0.0) {
+            return Err(ConfigError::invalid(
+                "rig_tree.lambda_per_s",
+                r.lambda_per_s,
+                "must be a finite number >= 0",
+            ));
+        }
+        if let Some(n) = r.max_evaluations {
+            positive_count("rig_tree.max_evaluations", n)?;
+        }
         Ok(())
     }
 }
@@ -760,6 +925,56 @@ mod tests {
         // Configs without a [pipeline] table get the defaults.
         let quick = Config::from_toml_str(QUICK_FOR_TESTS, "quick").unwrap();
         assert_eq!(quick.pipeline, PipelineConfig::default());
+    }
+
+    #[test]
+    fn baseline_tables_default_parse_and_are_checked() {
+        // Configs without the baseline tables get the paper's values.
+        let quick = Config::from_toml_str(QUICK_FOR_TESTS, "quick").unwrap();
+        let paper = Config::paper_sim();
+        assert_eq!(paper.ip, IpConfig::default());
+        assert_eq!(paper.bo, BoConfig::default());
+        assert_eq!(paper.rig_tree, RigTreeConfig::default());
+        assert_eq!(paper.bo.max_evaluations, 60);
+        assert_eq!(paper.rig_tree.iterations, 500);
+        assert!(quick.rig_tree.iterations < 500);
+        let without = PAPER_SIM_TOML.split("\n[ip]").next().unwrap().to_string();
+        let c = Config::from_toml_str(&without, "no-baselines").unwrap();
+        assert_eq!(c.ip, IpConfig::default());
+        assert_eq!(c.rig_tree, RigTreeConfig::default());
+        // A partial table keeps the defaults of the keys it leaves out.
+        let c = Config::from_toml_str(&format!("{without}\n[bo]\nmax_evaluations = 20\n"), "bo")
+            .unwrap();
+        assert_eq!(c.bo.max_evaluations, 20);
+        assert_eq!(c.bo.initial_points, BoConfig::default().initial_points);
+
+        let bad = |table: &str, want: &str| {
+            let e = Config::from_toml_str(&format!("{without}\n{table}\n"), "bad").unwrap_err();
+            assert!(e.to_string().contains(want), "{e}");
+        };
+        bad("[ip]\nmax_evaluations = 0", "`ip.max_evaluations` = 0");
+        bad("[ip]\nfd_step = 2.0", "`ip.fd_step` = 2");
+        bad("[bo]\nmax_evaluations = 1", "`bo.max_evaluations` = 1");
+        bad(
+            "[bo]\nmax_evaluations = 5\ninitial_points = 5",
+            "`bo.initial_points` = 5",
+        );
+        bad("[bo]\ncost = \"wall\"", "unknown variant `wall`");
+        bad("[rig_tree]\niterations = 0", "`rig_tree.iterations` = 0");
+        bad(
+            "[rig_tree]\nsteer_step_m = -1.0",
+            "`rig_tree.steer_step_m` = -1",
+        );
+        bad(
+            "[rig_tree]\nlambda_per_s = -0.5",
+            "`rig_tree.lambda_per_s` = -0.5",
+        );
+        bad(
+            "[rig_tree]\nmax_evaluations = 0",
+            "`rig_tree.max_evaluations` = 0",
+        );
+        bad("[rig_tree]\nexpansion = \"all\"", "unknown variant `all`");
+        bad("[rig_tree]\nbranches = 3", "branches");
     }
 
     #[test]

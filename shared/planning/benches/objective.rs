@@ -175,6 +175,8 @@ fn full_replan(c: &mut Criterion) {
                 step_m: [3.0, 3.0, 4.0],
                 threads: 0,
             },
+            ip: Default::default(),
+            bo: Default::default(),
             gain_method: GainMethod::Gram,
         };
         let view = MapView {

@@ -43,6 +43,8 @@ fn main() {
                 .and_then(|v| v.parse().ok())
                 .unwrap_or(0),
         },
+        ip: Default::default(),
+        bo: Default::default(),
         gain_method: GainMethod::Gram,
     };
     let view = MapView {

@@ -1,8 +1,15 @@
-//! One replan (Alg. 1): the greedy lattice search, then optionally CMA-ES on the waypoints.
+//! One replan (Alg. 1): the greedy lattice search, then optionally an optimiser on the waypoints:
+//! CMA-ES (the paper's method), or the interior-point or Bayesian-optimisation baseline.
+//!
+//! Every refiner searches the same box (the free waypoints' coordinates within the flight
+//! bounds, 12 variables on the paper preset), starts from the lattice solution, and never flies
+//! anything worse than it.
 
+use crate::bayes_opt::{self, BayesOptError, BayesOptOptions};
 use crate::cmaes::{CmaesError, CmaesOptions, minimize};
+use crate::interior_point::{self, InteriorPointError, InteriorPointOptions};
 use crate::lattice::{GreedyInputs, greedy_search};
-use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
+use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
 use terrain_mapping::{FusionError, Par, SensorModel};
@@ -13,6 +20,62 @@ pub enum Refiner {
     /// Lattice search only.
     None,
     Cmaes,
+    /// The interior-point baseline ([`crate::interior_point`], the paper's `fmincon`).
+    InteriorPoint,
+    /// The Bayesian-optimisation baseline ([`crate::bayes_opt`]).
+    Bayes,
+}
+
+/// The interior-point refiner's effort and finite differences.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IpSettings {
+    /// Objective evaluations per replan, probes included (a hard limit).
+    pub max_evaluations: usize,
+    /// Relative forward-difference step; `None`: sqrt(machine epsilon), as `fmincon`.
+    pub fd_step: Option<f64>,
+    /// Precision of the evaluations; `None`: the objective's own. Steps near sqrt(eps) need f64.
+    pub precision: Option<Precision>,
+}
+
+impl Default for IpSettings {
+    fn default() -> Self {
+        Self {
+            max_evaluations: 1125,
+            fd_step: None,
+            precision: Some(Precision::F64),
+        }
+    }
+}
+
+/// What BO's time-weighted expected improvement divides by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoCostModel {
+    /// The candidate's predicted capture count (at least 1): an evaluation's time grows with it,
+    /// and unlike a stopwatch it repeats exactly, so missions stay deterministic.
+    Captures,
+    /// 1 per evaluation: plain expected improvement.
+    Unit,
+}
+
+/// The BO refiner's effort.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoSettings {
+    /// Objective evaluations (lattice solution and initial design included); the surrogate's
+    /// optimum is evaluated once more.
+    pub max_evaluations: usize,
+    /// Latin-hypercube points after the lattice solution.
+    pub initial_points: usize,
+    pub cost: BoCostModel,
+}
+
+impl Default for BoSettings {
+    fn default() -> Self {
+        Self {
+            max_evaluations: 60,
+            initial_points: 4,
+            cost: BoCostModel::Captures,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -35,6 +98,8 @@ pub struct ReplanSettings {
     /// The authors' lattice search scores the whole trace; true counts only interesting cells.
     pub lattice_uses_threshold: bool,
     pub cmaes: CmaesSettings,
+    pub ip: IpSettings,
+    pub bo: BoSettings,
     pub gain_method: GainMethod,
 }
 
@@ -46,6 +111,10 @@ pub enum PlanError {
     Trajectory(#[from] TrajectoryError),
     #[error("CMA-ES: {0}")]
     Cmaes(#[from] CmaesError),
+    #[error("interior point: {0}")]
+    InteriorPoint(#[from] InteriorPointError),
+    #[error("Bayesian optimisation: {0}")]
+    Bayes(#[from] BayesOptError),
 }
 
 /// A chosen plan and how it was found.
@@ -76,12 +145,18 @@ pub fn replan(
     seed: u64,
 ) -> Result<Plan, PlanError> {
     let t0 = Instant::now();
+    let mut objective = settings.objective.clone();
+    if refiner == Refiner::InteriorPoint
+        && let Some(p) = settings.ip.precision
+    {
+        objective.precision = p;
+    }
     // Lattice-only scores one plan: no per-replan precomputation pays off.
     let evaluator = if refiner == Refiner::None {
         Evaluator::new(
             map,
             sensor,
-            settings.objective.clone(),
+            objective,
             settings.trajectory,
             GainMethod::Direct,
             Par::Seq,
@@ -90,7 +165,7 @@ pub fn replan(
         Evaluator::with_start(
             map,
             sensor,
-            settings.objective.clone(),
+            objective,
             settings.trajectory,
             settings.gain_method,
             start,
@@ -123,17 +198,34 @@ pub fn replan(
     let lattice_s = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
-    let (mut waypoints, mut evaluation, evaluations) = match refiner {
-        Refiner::None => (lattice_path.clone(), lattice_eval.clone(), 0),
-        Refiner::Cmaes => {
-            let (w, e, n) = refine_cmaes(&evaluator, settings, &lattice_path, start, seed)?;
-            // CMA-ES starts from the lattice solution; never fly something worse than it.
-            if e.value >= lattice_eval.value {
-                (w, e, n)
-            } else {
-                (lattice_path.clone(), lattice_eval.clone(), n)
-            }
-        }
+    let refined = match refiner {
+        Refiner::None => None,
+        Refiner::Cmaes => Some(refine_cmaes(
+            &evaluator,
+            settings,
+            &lattice_path,
+            start,
+            seed,
+        )?),
+        Refiner::InteriorPoint => Some(refine_interior_point(
+            &evaluator,
+            settings,
+            &lattice_path,
+            start,
+        )?),
+        Refiner::Bayes => Some(refine_bayes(
+            &evaluator,
+            settings,
+            &lattice_path,
+            start,
+            seed,
+        )?),
+    };
+    let (mut waypoints, mut evaluation, evaluations) = match refined {
+        None => (lattice_path.clone(), lattice_eval.clone(), 0),
+        // Every refiner starts from the lattice solution; never fly something worse than it.
+        Some((w, e, n)) if e.value >= lattice_eval.value => (w, e, n),
+        Some((_, _, n)) => (lattice_path.clone(), lattice_eval.clone(), n),
     };
     let optimise_s = t2.elapsed().as_secs_f64();
 
@@ -168,6 +260,34 @@ pub fn replan(
     })
 }
 
+/// The search box of the refiners: the free waypoints (all but the start) as one vector of
+/// `3 (N - 1)` coordinates, each within the flight bounds.
+struct SearchBox {
+    start: [f64; 3],
+    x0: Vec<f64>,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+}
+
+impl SearchBox {
+    fn new(settings: &ReplanSettings, initial: &[[f64; 3]], start: [f64; 3]) -> Self {
+        let free = initial.len() - 1;
+        let b = &settings.objective.bounds;
+        Self {
+            start,
+            x0: initial[1..].iter().flatten().copied().collect(),
+            lower: (0..free).flat_map(|_| b.min).collect(),
+            upper: (0..free).flat_map(|_| b.max).collect(),
+        }
+    }
+
+    fn waypoints(&self, x: &[f64]) -> Vec<[f64; 3]> {
+        std::iter::once(self.start)
+            .chain(x.chunks_exact(3).map(|c| [c[0], c[1], c[2]]))
+            .collect()
+    }
+}
+
 fn refine_cmaes(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
@@ -176,32 +296,89 @@ fn refine_cmaes(
     seed: u64,
 ) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
     let free = initial.len() - 1;
-    let b = &settings.objective.bounds;
-    let x0: Vec<f64> = initial[1..].iter().flatten().copied().collect();
+    let sb = SearchBox::new(settings, initial, start);
     let sigma0: Vec<f64> = (0..free).flat_map(|_| settings.cmaes.step_m).collect();
-    let lower: Vec<f64> = (0..free).flat_map(|_| b.min).collect();
-    let upper: Vec<f64> = (0..free).flat_map(|_| b.max).collect();
-    let to_waypoints = |x: &[f64]| -> Vec<[f64; 3]> {
-        std::iter::once(start)
-            .chain(x.chunks_exact(3).map(|c| [c[0], c[1], c[2]]))
-            .collect()
-    };
     let options = CmaesOptions {
         lambda: Some(settings.cmaes.population),
         max_iterations: Some(settings.cmaes.max_iterations),
-        lower: Some(lower),
-        upper: Some(upper),
+        lower: Some(sb.lower.clone()),
+        upper: Some(sb.upper.clone()),
         seed,
         threads: settings.cmaes.threads,
         // The fixed iteration budget is the paper's stopping rule.
         tol_fun: 0.0,
         tol_x: Some(0.0),
-        ..CmaesOptions::new(x0, sigma0)
+        ..CmaesOptions::new(sb.x0.clone(), sigma0)
     };
-    let result = minimize(|x| -evaluator.evaluate(&to_waypoints(x)).value, &options)?;
-    let waypoints = to_waypoints(&result.best_x);
+    let result = minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)?;
+    let waypoints = sb.waypoints(&result.best_x);
     let evaluation = evaluator.evaluate(&waypoints);
     Ok((waypoints, evaluation, result.evaluations))
+}
+
+/// The interior-point baseline: minimises the negated objective over the box from the lattice
+/// solution (rejected plans score `+inf`, which the method treats as failed trials) and returns
+/// its best evaluated point. Deterministic: no random numbers.
+fn refine_interior_point(
+    evaluator: &Evaluator<'_>,
+    settings: &ReplanSettings,
+    initial: &[[f64; 3]],
+    start: [f64; 3],
+) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
+    let sb = SearchBox::new(settings, initial, start);
+    let options = InteriorPointOptions {
+        max_evaluations: settings.ip.max_evaluations,
+        fd_step: settings.ip.fd_step,
+        ..InteriorPointOptions::new(sb.x0.clone(), sb.lower.clone(), sb.upper.clone())
+    };
+    let result =
+        interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)?;
+    let waypoints = sb.waypoints(&result.best_x);
+    let evaluation = evaluator.evaluate(&waypoints);
+    Ok((waypoints, evaluation, result.evaluations))
+}
+
+/// The BO baseline: time-weighted expected improvement from the lattice solution with the
+/// configured cost model, then the surrogate's optimum is evaluated and kept only if it beats
+/// the best evaluated point (that check is one more evaluation, counted).
+fn refine_bayes(
+    evaluator: &Evaluator<'_>,
+    settings: &ReplanSettings,
+    initial: &[[f64; 3]],
+    start: [f64; 3],
+    seed: u64,
+) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
+    let sb = SearchBox::new(settings, initial, start);
+    let options = BayesOptOptions {
+        max_evaluations: settings.bo.max_evaluations,
+        initial_points: settings.bo.initial_points,
+        seed,
+        ..BayesOptOptions::new(sb.x0.clone(), sb.lower.clone(), sb.upper.clone())
+    };
+    let cost = settings.bo.cost;
+    let result = bayes_opt::minimize_with_cost(
+        |x| {
+            let e = evaluator.evaluate(&sb.waypoints(x));
+            let c = match cost {
+                BoCostModel::Captures => e.measurements.max(1) as f64,
+                BoCostModel::Unit => 1.0,
+            };
+            (-e.value, c)
+        },
+        &options,
+    )?;
+    let best = sb.waypoints(&result.best_x);
+    let best_eval = evaluator.evaluate(&best);
+    let mut evaluations = result.evaluations;
+    if result.surrogate_x != result.best_x {
+        let candidate = sb.waypoints(&result.surrogate_x);
+        let e = evaluator.evaluate(&candidate);
+        evaluations += 1;
+        if e.feasible() && e.value > best_eval.value {
+            return Ok((candidate, e, evaluations));
+        }
+    }
+    Ok((best, best_eval, evaluations))
 }
 
 /// The longest feasible prefix of the lattice path, else a hover in place for one camera period.
@@ -275,6 +452,15 @@ mod tests {
                 step_m: [3.0, 3.0, 4.0],
                 threads: 2,
             },
+            ip: IpSettings {
+                max_evaluations: 60,
+                ..IpSettings::default()
+            },
+            bo: BoSettings {
+                max_evaluations: 10,
+                initial_points: 3,
+                cost: BoCostModel::Captures,
+            },
             gain_method: GainMethod::Gram,
         }
     }
@@ -319,6 +505,62 @@ mod tests {
                 (0..3).all(|i| pos[i] >= b.min[i] - 1e-9 && pos[i] <= b.max[i] + 1e-9),
                 "{pos:?}"
             );
+        }
+    }
+
+    #[test]
+    fn ip_and_bo_refine_the_lattice_within_their_budgets_and_repeat() {
+        // The quick preset's 16 x 16 map keeps the per-replan precomputation small.
+        let c =
+            Config::from_toml_str(include_str!("../../../configs/quick.toml"), "quick").unwrap();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
+        let sensor = SensorModel::from_config(&c.sensor);
+        let b = Bounds {
+            min: [-8.0, -8.0, 1.0],
+            max: [8.0, 8.0, 12.0],
+        };
+        let lattice = build_lattice(&map.grid, &sensor, &b, &[1.0, 5.0, 9.0], 9);
+        let mut s = settings(lattice);
+        s.objective.bounds = b;
+        s.objective.camera_rate_hz = 0.5;
+        s.trajectory.max_speed_mps = 4.0;
+        let view = MapView {
+            grid: map.grid,
+            mean: &map.mean,
+            cov: &cov,
+        };
+        let start = [2.0, 2.0, 4.0];
+        for refiner in [Refiner::InteriorPoint, Refiner::Bayes] {
+            let p = replan(refiner, &s, view, &sensor, start, 3).unwrap();
+            assert!(p.evaluation.feasible(), "{refiner:?}: {:?}", p.evaluation);
+            assert_eq!(p.waypoints[0], start);
+            assert_eq!(p.waypoints.len(), s.waypoints);
+            // Both improve on the lattice solution here (and never do worse anywhere).
+            assert!(
+                p.evaluation.value > p.lattice_evaluation.value,
+                "{refiner:?}: {} vs lattice {}",
+                p.evaluation.value,
+                p.lattice_evaluation.value
+            );
+            match refiner {
+                Refiner::InteriorPoint => {
+                    assert!(p.evaluations >= 1 && p.evaluations <= s.ip.max_evaluations)
+                }
+                _ => assert!(
+                    p.evaluations == s.bo.max_evaluations
+                        || p.evaluations == s.bo.max_evaluations + 1,
+                    "{}",
+                    p.evaluations
+                ),
+            }
+            // The flown polynomial is the one through the chosen waypoints.
+            let again = Trajectory::through(&p.waypoints, &s.trajectory).unwrap();
+            assert_eq!(again, p.trajectory);
+            // Reproducible for a seed.
+            let q = replan(refiner, &s, view, &sensor, start, 3).unwrap();
+            assert_eq!(p.waypoints, q.waypoints, "{refiner:?}");
+            assert_eq!(p.evaluations, q.evaluations);
         }
     }
 

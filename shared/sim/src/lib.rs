@@ -1,6 +1,7 @@
 //! Simulation side of terrain-ipp: ground-truth fields, the simulated camera, run directories,
-//! figures and the in-process missions.
+//! figures, the in-process missions and the benchmark.
 
+pub mod bench;
 pub mod camera;
 pub mod figures;
 pub mod ground_truth;

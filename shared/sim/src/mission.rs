@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
-use terrain_config::{Config, ObjectiveForm};
+use terrain_config::{BoCost, Config, ObjectiveForm, RigTreeExpansion};
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, prior_map};
 use terrain_planning::coverage::{CoveragePattern, coverage_trajectory, speed_for_budget};
@@ -18,11 +18,14 @@ use terrain_planning::lattice::build_lattice;
 use terrain_planning::objective::{
     Bounds, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
 };
-use terrain_planning::planner::{CmaesSettings, PlanError, Refiner, ReplanSettings, replan};
+use terrain_planning::planner::{
+    BoCostModel, BoSettings, CmaesSettings, IpSettings, PlanError, Refiner, ReplanSettings, replan,
+};
+use terrain_planning::rigtree::{Expansion, RigTreeError, RigTreeSettings, rig_tree_replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 
 /// Which planner flies the mission.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum PlannerChoice {
     /// Lattice search refined by CMA-ES (the paper's method).
     Cmaes,
@@ -30,16 +33,59 @@ pub enum PlannerChoice {
     Lattice,
     /// The lawnmower baseline.
     Coverage,
+    /// Lattice search refined by the interior-point baseline.
+    Ip,
+    /// Lattice search refined by Bayesian optimisation.
+    Bo,
+    /// The RIG-tree baseline (replaces the lattice and the optimiser).
+    RigTree,
 }
 
 impl PlannerChoice {
-    pub const NAMES: &'static [&'static str] = &["cmaes", "lattice", "coverage"];
+    pub const NAMES: &'static [&'static str] =
+        &["cmaes", "lattice", "coverage", "ip", "bo", "rig-tree"];
+
+    /// Every planner in the order of the paper's Table I.
+    pub const TABLE_ORDER: [PlannerChoice; 6] = [
+        PlannerChoice::Lattice,
+        PlannerChoice::Cmaes,
+        PlannerChoice::Ip,
+        PlannerChoice::Bo,
+        PlannerChoice::RigTree,
+        PlannerChoice::Coverage,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
             PlannerChoice::Cmaes => "cmaes",
             PlannerChoice::Lattice => "lattice",
             PlannerChoice::Coverage => "coverage",
+            PlannerChoice::Ip => "ip",
+            PlannerChoice::Bo => "bo",
+            PlannerChoice::RigTree => "rig-tree",
+        }
+    }
+
+    /// The name of the paper's Table I.
+    pub fn label(self) -> &'static str {
+        match self {
+            PlannerChoice::Cmaes => "CMA-ES",
+            PlannerChoice::Lattice => "Lattice",
+            PlannerChoice::Coverage => "Coverage",
+            PlannerChoice::Ip => "IP",
+            PlannerChoice::Bo => "BO",
+            PlannerChoice::RigTree => "RIG-tree",
+        }
+    }
+
+    /// The optimiser after the lattice search, for the planners that search the lattice.
+    pub fn refiner(self) -> Option<Refiner> {
+        match self {
+            PlannerChoice::Lattice => Some(Refiner::None),
+            PlannerChoice::Cmaes => Some(Refiner::Cmaes),
+            PlannerChoice::Ip => Some(Refiner::InteriorPoint),
+            PlannerChoice::Bo => Some(Refiner::Bayes),
+            PlannerChoice::Coverage | PlannerChoice::RigTree => None,
         }
     }
 }
@@ -51,6 +97,9 @@ impl FromStr for PlannerChoice {
             "cmaes" => Ok(Self::Cmaes),
             "lattice" => Ok(Self::Lattice),
             "coverage" => Ok(Self::Coverage),
+            "ip" => Ok(Self::Ip),
+            "bo" => Ok(Self::Bo),
+            "rig-tree" => Ok(Self::RigTree),
             other => Err(format!(
                 "unknown planner `{other}`; expected one of: {}",
                 Self::NAMES.join(", ")
@@ -71,6 +120,8 @@ pub enum MissionError {
     Prior(#[from] PriorError),
     #[error("plan {plan}: {source}")]
     Plan { plan: usize, source: PlanError },
+    #[error("plan {plan}: RIG-tree: {source}")]
+    RigTree { plan: usize, source: RigTreeError },
     #[error("coverage pattern: {0}")]
     Coverage(TrajectoryError),
     #[error("capture at t = {t_s} s: {source}")]
@@ -178,11 +229,47 @@ pub fn replan_settings(
             ],
             threads: config.cmaes.threads,
         },
+        ip: IpSettings {
+            max_evaluations: config.ip.max_evaluations,
+            fd_step: config.ip.fd_step,
+            precision: config.ip.objective_precision.map(|p| match p {
+                terrain_config::Precision::F64 => Precision::F64,
+                terrain_config::Precision::F32 => Precision::F32,
+            }),
+        },
+        bo: BoSettings {
+            max_evaluations: config.bo.max_evaluations,
+            initial_points: config.bo.initial_points,
+            cost: match config.bo.cost {
+                BoCost::Captures => BoCostModel::Captures,
+                BoCost::Unit => BoCostModel::Unit,
+            },
+        },
         gain_method: if grid.cells() <= 4096 {
             GainMethod::Gram
         } else {
             GainMethod::Direct
         },
+    }
+}
+
+/// One RIG-tree's settings from a config: its tree closes nodes beyond `remaining_budget_s` and
+/// samples in the flight bounds.
+pub fn rig_tree_settings(config: &Config, remaining_budget_s: f64, seed: u64) -> RigTreeSettings {
+    let r = &config.rig_tree;
+    RigTreeSettings {
+        iterations: r.iterations,
+        steer_step_m: r.steer_step_m,
+        near_radius_scale_m: r.near_radius_scale_m,
+        lambda_per_s: r.lambda_per_s,
+        budget_s: remaining_budget_s,
+        sampling_bounds: flight_bounds(config),
+        expansion: match r.expansion {
+            RigTreeExpansion::NearestOnly => Expansion::NearestOnly,
+            RigTreeExpansion::EveryNear => Expansion::EveryNear,
+        },
+        max_evaluations: r.max_evaluations,
+        seed,
     }
 }
 
@@ -242,6 +329,123 @@ pub fn coverage_plan(config: &Config) -> Result<Trajectory, TrajectoryError> {
     coverage_trajectory(&waypoints, speed, &opts)
 }
 
+/// One plan of a mission and how it was found.
+#[derive(Debug, Clone)]
+pub struct PlanStep {
+    pub waypoints: Vec<[f64; 3]>,
+    /// The lattice search's path (empty for coverage and RIG-tree).
+    pub lattice_waypoints: Vec<[f64; 3]>,
+    pub trajectory: Trajectory,
+    /// The flown plan's objective (NaN for coverage; gain * e^(-lambda T) for RIG-tree).
+    pub objective: f64,
+    pub lattice_objective: f64,
+    pub gain: f64,
+    /// Objective evaluations of the optimiser (or of the RIG-tree).
+    pub evaluations: usize,
+    pub lattice_evaluations: usize,
+    pub precompute_s: f64,
+    pub lattice_s: f64,
+    /// The optimiser's (or tree's) wall time.
+    pub optimise_s: f64,
+    pub fallback: Option<String>,
+    /// The mission ends with this plan (the coverage pattern spends the budget at once).
+    pub last: bool,
+}
+
+/// Makes plan `index` of a mission from `start` on a map snapshot, with the planner's settings;
+/// `remaining_budget_s` is the flight time left (the RIG-tree's horizon). `fly` and the
+/// pipeline's planner process both plan through this one function.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_step(
+    config: &Config,
+    planner: PlannerChoice,
+    settings: &ReplanSettings,
+    map: MapView<'_>,
+    sensor: &SensorModel,
+    start: [f64; 3],
+    remaining_budget_s: f64,
+    seed: u64,
+    index: usize,
+) -> Result<PlanStep, MissionError> {
+    let plan_seed = plan_seed(seed, index);
+    if let Some(refiner) = planner.refiner() {
+        let plan = replan(refiner, settings, map, sensor, start, plan_seed).map_err(|source| {
+            MissionError::Plan {
+                plan: index,
+                source,
+            }
+        })?;
+        return Ok(PlanStep {
+            objective: plan.evaluation.value,
+            lattice_objective: plan.lattice_evaluation.value,
+            gain: plan.evaluation.gain,
+            evaluations: plan.evaluations,
+            lattice_evaluations: plan.lattice_evaluations,
+            precompute_s: plan.precompute_s,
+            lattice_s: plan.lattice_s,
+            optimise_s: plan.optimise_s,
+            fallback: plan.fallback,
+            last: false,
+            waypoints: plan.waypoints,
+            lattice_waypoints: plan.lattice_waypoints,
+            trajectory: plan.trajectory,
+        });
+    }
+    let t0 = Instant::now();
+    match planner {
+        PlannerChoice::RigTree => {
+            let rig = rig_tree_settings(config, remaining_budget_s, plan_seed);
+            let plan = rig_tree_replan(
+                map,
+                sensor,
+                &settings.objective,
+                settings.trajectory,
+                settings.gain_method,
+                &rig,
+                start,
+            )
+            .map_err(|source| MissionError::RigTree {
+                plan: index,
+                source,
+            })?;
+            Ok(PlanStep {
+                objective: plan.evaluation.value,
+                lattice_objective: f64::NAN,
+                gain: plan.evaluation.gain,
+                evaluations: plan.evaluations,
+                lattice_evaluations: 0,
+                precompute_s: plan.precompute_s,
+                lattice_s: 0.0,
+                optimise_s: plan.plan_s,
+                fallback: plan.fallback,
+                last: false,
+                waypoints: plan.waypoints,
+                lattice_waypoints: Vec::new(),
+                trajectory: plan.trajectory,
+            })
+        }
+        // Coverage (the lattice planners returned above).
+        _ => {
+            let traj = coverage_plan(config).map_err(MissionError::Coverage)?;
+            Ok(PlanStep {
+                waypoints: vec![traj.position(0.0), traj.position(traj.duration())],
+                lattice_waypoints: Vec::new(),
+                trajectory: traj,
+                objective: f64::NAN,
+                lattice_objective: f64::NAN,
+                gain: f64::NAN,
+                evaluations: 0,
+                lattice_evaluations: 0,
+                precompute_s: 0.0,
+                lattice_s: 0.0,
+                optimise_s: t0.elapsed().as_secs_f64(),
+                fallback: None,
+                last: true,
+            })
+        }
+    }
+}
+
 /// Flies a mission in simulation; `progress` receives human-readable lines.
 pub fn fly(
     config: &Config,
@@ -284,43 +488,22 @@ pub fn fly(
     loop {
         let index = plans.len();
         let t_plan = Instant::now();
-        let (waypoints, lattice_waypoints, trajectory, stats) = match planner {
-            PlannerChoice::Coverage => {
-                let traj = coverage_plan(config).map_err(MissionError::Coverage)?;
-                let wp = vec![traj.position(0.0), traj.position(traj.duration())];
-                (wp, Vec::new(), traj, None)
-            }
-            PlannerChoice::Cmaes | PlannerChoice::Lattice => {
-                let refiner = if planner == PlannerChoice::Cmaes {
-                    Refiner::Cmaes
-                } else {
-                    Refiner::None
-                };
-                let view = MapView {
-                    grid,
-                    mean: &map.mean.clone(),
-                    cov: map.covariance(),
-                };
-                let plan = replan(
-                    refiner,
-                    &settings,
-                    view,
-                    &sensor,
-                    position,
-                    plan_seed(seed, index),
-                )
-                .map_err(|source| MissionError::Plan {
-                    plan: index,
-                    source,
-                })?;
-                (
-                    plan.waypoints.clone(),
-                    plan.lattice_waypoints.clone(),
-                    plan.trajectory.clone(),
-                    Some(plan),
-                )
-            }
-        };
+        let step = plan_step(
+            config,
+            planner,
+            &settings,
+            MapView {
+                grid,
+                mean: &map.mean.clone(),
+                cov: map.covariance(),
+            },
+            &sensor,
+            position,
+            budget - time,
+            seed,
+            index,
+        )?;
+        let trajectory = step.trajectory;
         let replan_s = t_plan.elapsed().as_secs_f64();
         let duration = trajectory.duration();
         let sites = trajectory.sample(period).map_err(|e| MissionError::Plan {
@@ -377,21 +560,19 @@ pub fn fly(
         let record = PlanRecord {
             index,
             t_start_s: time,
-            waypoints,
-            lattice_waypoints,
+            waypoints: step.waypoints,
+            lattice_waypoints: step.lattice_waypoints,
             measurement_times_s: times,
             flown_s,
-            objective: stats.as_ref().map_or(f64::NAN, |p| p.evaluation.value),
-            lattice_objective: stats
-                .as_ref()
-                .map_or(f64::NAN, |p| p.lattice_evaluation.value),
-            gain: stats.as_ref().map_or(f64::NAN, |p| p.evaluation.gain),
-            evaluations: stats.as_ref().map_or(0, |p| p.evaluations),
-            lattice_evaluations: stats.as_ref().map_or(0, |p| p.lattice_evaluations),
-            precompute_s: stats.as_ref().map_or(0.0, |p| p.precompute_s),
-            lattice_s: stats.as_ref().map_or(0.0, |p| p.lattice_s),
-            optimise_s: stats.as_ref().map_or(replan_s, |p| p.optimise_s),
-            fallback: stats.as_ref().and_then(|p| p.fallback.clone()),
+            objective: step.objective,
+            lattice_objective: step.lattice_objective,
+            gain: step.gain,
+            evaluations: step.evaluations,
+            lattice_evaluations: step.lattice_evaluations,
+            precompute_s: step.precompute_s,
+            lattice_s: step.lattice_s,
+            optimise_s: step.optimise_s,
+            fallback: step.fallback,
             trajectory,
         };
         progress(&format!(
@@ -410,7 +591,7 @@ pub fn fly(
         plans.push(record);
         time += duration;
         // Coverage flies its one pattern; the planners replan until the budget is spent.
-        if budget_spent || planner == PlannerChoice::Coverage {
+        if budget_spent || step.last {
             break;
         }
     }
@@ -456,8 +637,14 @@ pub fn time_average(samples: &[(f64, f64)], t_end: f64, dt: f64) -> f64 {
 
 /// Time averages of every metric of a run on 0:0.1:budget.
 pub fn time_averaged_metrics(log: &RunLog, budget_s: f64) -> MapMetrics {
+    time_averaged_curve(&log.metrics, budget_s)
+}
+
+/// Time averages of every metric of a curve (time, metrics after that frame) on 0:0.1:budget,
+/// zero-order hold as [`time_average`].
+pub fn time_averaged_curve(curve: &[(f64, MapMetrics)], budget_s: f64) -> MapMetrics {
     let pick = |f: fn(&MapMetrics) -> f64| -> f64 {
-        let s: Vec<(f64, f64)> = log.metrics.iter().map(|(t, m)| (*t, f(m))).collect();
+        let s: Vec<(f64, f64)> = curve.iter().map(|(t, m)| (*t, f(m))).collect();
         time_average(&s, budget_s, 0.1)
     };
     MapMetrics {
@@ -542,9 +729,11 @@ pub fn run(
     progress: &mut dyn FnMut(&str),
 ) -> Result<SimReport, MissionError> {
     let run = RunDir::create(out)?;
+    let t0 = Instant::now();
     let result = fly(config, planner, seed, progress).and_then(|mut outcome| {
-        let (final_metrics, averaged) =
-            write_outcome(&run, config, &mut outcome, "sim", serde_json::Value::Null)?;
+        // Wall time of the simulated flight (planning, fusion, metrics), not of the writing.
+        let extra = serde_json::json!({ "mission_wall_s": t0.elapsed().as_secs_f64() });
+        let (final_metrics, averaged) = write_outcome(&run, config, &mut outcome, "sim", extra)?;
         Ok((outcome, final_metrics, averaged))
     });
     match result {
@@ -671,9 +860,14 @@ mod tests {
         assert_eq!("cmaes".parse::<PlannerChoice>(), Ok(PlannerChoice::Cmaes));
         let e = "rrt".parse::<PlannerChoice>().unwrap_err();
         assert!(
-            e.contains("`rrt`") && e.contains("cmaes, lattice, coverage"),
+            e.contains("`rrt`") && e.contains("cmaes, lattice, coverage, ip, bo, rig-tree"),
             "{e}"
         );
+        for name in PlannerChoice::NAMES {
+            let p: PlannerChoice = name.parse().unwrap();
+            assert_eq!(p.name(), *name);
+            assert!(PlannerChoice::TABLE_ORDER.contains(&p));
+        }
     }
 
     #[test]
