@@ -13,7 +13,8 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
-use terrain_msgs::bus::{Bus, subscriber};
+use terrain_msgs::SnapshotHeader;
+use terrain_msgs::bus::{Bus, Svc, subscriber};
 use terrain_msgs::{
     PlanHeader, PlanParts, check_contract, decode_batch, decode_frame, decode_plan,
     decode_snapshot, status,
@@ -59,6 +60,8 @@ pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
     )
 }
 
+type Snapshot = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
+
 struct Flown {
     t_start_s: f64,
     flown_s: f64,
@@ -77,7 +80,8 @@ struct Record {
     hover_s: f64,
     prior: Option<MapMetrics>,
     prior_build_s: f64,
-    final_map: Option<(Vec<f64>, Vec<f64>, u64, u64)>,
+    /// The newest valid snapshot, held in shared memory (copied once, at the end).
+    final_map: Option<Snapshot>,
     done: Option<(f64, u64)>,
     refused: u64,
 }
@@ -166,14 +170,9 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                 let m = metrics::compute(mean, &variances, &truth.values, threshold);
                 r.prior = Some(m);
             }
-            // The newest map; the one that includes the last frame closes the mission.
-            r.final_map = Some((
-                mean.to_vec(),
-                cov.to_vec(),
-                h.frames_fused,
-                h.rejected_batches,
-            ));
             r.prior_build_s = h.prior_build_s;
+            // The newest map; the one that includes the last frame closes the mission.
+            r.final_map = Some(s);
         }
         while let Some(s) = plans.receive()? {
             let h = *s.user_header();
@@ -208,9 +207,10 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                 _ => {}
             }
         }
-        if let (Some((_, frames_total)), Some((_, _, fused, rejected))) = (r.done, &r.final_map)
-            && fused + rejected >= frames_total
-            && r.log.metrics.len() as u64 >= *fused
+        let closing = r.final_map.as_ref().map(|s| *s.user_header());
+        if let (Some((_, frames_total)), Some(h)) = (r.done, closing)
+            && h.frames_fused + h.rejected_batches >= frames_total
+            && r.log.metrics.len() as u64 >= h.frames_fused
         {
             return finish(args, config, run_dir, r, truth, grid);
         }
@@ -231,14 +231,17 @@ fn finish(
     args: &RecorderArgs,
     config: &Config,
     run_dir: RunDir,
-    r: Record,
+    mut r: Record,
     truth: GroundTruth,
     grid: Grid,
 ) -> anyhow::Result<Outcome> {
     let (mission_time_s, _) = r.done.expect("finish after DONE");
-    let (mean, cov, _, rejected) = r.final_map.expect("finish with the final map");
-    let mut map = GaussianMap::new(grid, 0.0, cov);
-    map.mean = mean;
+    let snapshot = r.final_map.take().expect("finish with the final map");
+    let rejected = snapshot.user_header().rejected_batches;
+    let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
+    let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
+    map.mean = mean.to_vec();
+    drop(snapshot);
     let prior_build_s = r.prior_build_s;
     // The prior snapshot can be overwritten by a newer one before it is read (the snapshot
     // service keeps only the newest): then rebuild the same prior here.

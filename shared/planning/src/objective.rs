@@ -511,11 +511,7 @@ pub fn batch_gain<T: GainScalar>(
     }
     // tr(S^-1 F^T F) = ||L^-1 F^T||_F^2: one triangular solve with k right-hand sides (k m^2 / 2)
     // instead of forming F^T F (k m^2) and inverting S (m^3 / 3).
-    for (j, (_, info)) in rows.iter().enumerate() {
-        s[j + j * m] += T::of(1.0 / info);
-    }
-    let sm = MatRef::from_column_major_slice(&s, m, m);
-    let Ok(llt) = sm.llt(Side::Lower) else {
+    let Some(llt) = factor_innovation(&mut s, &rows) else {
         return f64::NAN;
     };
     let mut ft = MatRef::from_column_major_slice(&f, k, m)
@@ -558,11 +554,7 @@ pub fn batch_gain_gram<T: GainScalar>(
 /// triangle is read).
 fn trace_of_solve<T: GainScalar>(mut s: Vec<T>, c: &[T], rows: &[(Block, f64)]) -> f64 {
     let m = rows.len();
-    for (j, (_, info)) in rows.iter().enumerate() {
-        s[j + j * m] += T::of(1.0 / info);
-    }
-    let sm = MatRef::from_column_major_slice(&s, m, m);
-    let Ok(llt) = sm.llt(Side::Lower) else {
+    let Some(llt) = factor_innovation(&mut s, rows) else {
         return f64::NAN;
     };
     let sinv = llt.inverse();
@@ -580,6 +572,21 @@ fn trace_of_solve<T: GainScalar>(mut s: Vec<T>, c: &[T], rows: &[(Block, f64)]) 
         gain += 2.0 * col.to_f64() + (sc[0] * cc[0]).to_f64();
     }
     gain
+}
+
+/// Adds the rows' noise (1 / information) to the lower triangle of H' P H'^T held in `s` and
+/// factorises S = L L^T; None when S is not positive definite.
+fn factor_innovation<T: GainScalar>(
+    s: &mut [T],
+    rows: &[(Block, f64)],
+) -> Option<faer::linalg::solvers::Llt<T>> {
+    let m = rows.len();
+    for (j, (_, info)) in rows.iter().enumerate() {
+        s[j + j * m] += T::of(1.0 / info);
+    }
+    MatRef::from_column_major_slice(s, m, m)
+        .llt(Side::Lower)
+        .ok()
 }
 
 /// The rows of H' as cell lists with their weights, and U, the sorted cells they cover.
