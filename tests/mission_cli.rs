@@ -347,7 +347,7 @@ fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
         let bus = Bus::new(&domain, "intruder").unwrap();
         let factory = bus.measurements().unwrap();
         let publisher = slice_publisher(&factory, "intruder", 16, true).unwrap();
-        assert!(subscribers(&factory) >= 2);
+        assert!(subscribers(&factory) >= 1);
         for (k, m) in bad.iter().enumerate() {
             let mut s = publisher.loan_slice_uninit(1).unwrap();
             *s.user_header_mut() = BatchHeader {

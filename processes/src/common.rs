@@ -47,10 +47,21 @@ pub struct CommonArgs {
     /// tracing filter (error, warn, info, debug, or a RUST_LOG-style directive).
     #[arg(long, default_value = "info")]
     pub log_level: String,
+    /// Directory for what the process keeps across a crash (journal, checkpoints, outbox, plan
+    /// log, flight state), one subfolder per role; the launcher passes one. Without it nothing
+    /// survives a crash, and the process exits as soon as its part of the mission is over.
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
+    /// How many times this role was started before in this mission (0 first).
+    #[arg(long, default_value_t = 0)]
+    pub incarnation: u64,
 }
 
 impl CommonArgs {
     pub fn load_config(&self) -> anyhow::Result<Config> {
+        if self.state_dir.is_some() {
+            stop_with_parent();
+        }
         let config = match &self.config {
             Some(p) => Config::load(p)?,
             None => Config::paper_sim(),
@@ -63,6 +74,85 @@ impl CommonArgs {
 
     pub fn poll(&self, config: &Config) -> Duration {
         Duration::from_secs_f64(config.pipeline.poll_ms / 1000.0)
+    }
+
+    /// This role's state directory, if supervised.
+    pub fn role_state(&self, role: &str) -> anyhow::Result<Option<PathBuf>> {
+        self.state_dir
+            .as_deref()
+            .map(|d| crate::durable::state_dir(d, role))
+            .transpose()
+    }
+}
+
+/// A supervised process gets SIGTERM when its launcher dies, so no process outlives a mission
+/// whose supervisor was killed.
+fn stop_with_parent() {
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of the calling process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+        if libc::getppid() == 1 {
+            libc::raise(libc::SIGTERM);
+        }
+    }
+}
+
+/// Tells everyone that a process (re)started and where it resumes (see `status::STARTED`).
+pub fn announce(
+    status: &terrain_msgs::bus::Pub<terrain_msgs::StatusEvent>,
+    role: u64,
+    resume: u64,
+    incarnation: u64,
+) -> anyhow::Result<()> {
+    status.send_copy(terrain_msgs::StatusEvent {
+        contract: terrain_msgs::CONTRACT_VERSION,
+        kind: terrain_msgs::status::STARTED,
+        plan: role,
+        frames: resume,
+        t_s: 0.0,
+        value: incarnation as f64,
+    })?;
+    Ok(())
+}
+
+/// When a process may leave after the mission's end. Unsupervised: as soon as its own part is
+/// done. Supervised: once the recorder has written the run directory (FINISHED), or `linger`
+/// after its part was done, so that a restarted recorder can still be served.
+#[derive(Debug)]
+pub struct Ending {
+    supervised: bool,
+    linger: Duration,
+    finished: bool,
+    done_since: Option<std::time::Instant>,
+}
+
+impl Ending {
+    pub fn new(supervised: bool, config: &Config) -> Self {
+        Self {
+            supervised,
+            linger: Duration::from_secs_f64(config.pipeline.linger_s),
+            finished: false,
+            done_since: None,
+        }
+    }
+
+    pub fn observe(&mut self, kind: u32) {
+        if kind == terrain_msgs::status::FINISHED {
+            self.finished = true;
+        }
+    }
+
+    /// `own_part_done`: the process has handled everything of the mission it had to.
+    pub fn may_exit(&mut self, own_part_done: bool) -> bool {
+        if !own_part_done {
+            self.done_since = None;
+            return self.finished && self.supervised;
+        }
+        if !self.supervised || self.finished {
+            return true;
+        }
+        let since = *self.done_since.get_or_insert_with(std::time::Instant::now);
+        since.elapsed() > self.linger
     }
 }
 

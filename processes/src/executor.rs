@@ -1,18 +1,31 @@
 //! **executor**: owns mission time. Asks for plans, flies them, fires the camera at every
 //! measurement site, stops at the flight-time budget and announces the end of the mission.
 //!
-//! Subscribes `plan`, `snapshot` (to know fusion is up); publishes `plan_request`, `capture`,
-//! `status`.
+//! It also answers restarted peers: a restarted ingest gets the captures it may have missed, a
+//! restarted planner the outstanding request, a restarted recorder the mission's status history.
+//! Supervised (`--state-dir`), its flight state (phase, plan being flown, time, position), every
+//! capture and every status event are kept on disk: a restarted executor in lockstep re-flies
+//! the plan it was flying (ingest drops the captures it already has); in realtime it holds its
+//! last position, the mission clock running on, until a new plan arrives.
+//!
+//! Subscribes `plan`, `snapshot` (to know fusion is up), `status`; publishes `plan_request`,
+//! `capture`, `status`.
 
-use crate::common::{Clock, CommonArgs, Outcome, exit_code, init_tracing, wait_until};
+use crate::common::{
+    Clock, CommonArgs, Ending, Outcome, announce, exit_code, init_tracing, wait_until,
+};
+use crate::durable::{LogWriter, read_state, write_state};
 use clap::Parser;
+use serde::{Deserialize, Serialize};
 use std::ffi::OsString;
+use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use terrain_config::Config;
 use terrain_msgs::bus::{Bus, Pub, Sub, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
-    CONTRACT_VERSION, CaptureEvent, PlanHeader, PlanRequest, StatusEvent, decode_plan, status,
+    CONTRACT_VERSION, CaptureEvent, PlanHeader, PlanRequest, StatusEvent, check_contract,
+    decode_plan, monotonic_ns, role, status,
 };
 use terrain_planning::trajectory::Trajectory;
 
@@ -20,13 +33,14 @@ use terrain_planning::trajectory::Trajectory;
 #[command(
     name = "terrain-executor",
     about = "Pipeline process: flies plans, fires the camera, owns mission time and the budget",
-    long_about = "Subscribes `terrain-ipp/v1/plan` and `terrain-ipp/v1/snapshot`; publishes \
-                  `terrain-ipp/v1/plan_request`, `terrain-ipp/v1/capture` and \
-                  `terrain-ipp/v1/status`. Waits until every process is connected, then flies: \
-                  in lockstep it asks for the next plan once the current one is flown (the \
-                  planner waits for every frame to be fused); in realtime it asks for the next \
-                  plan as soon as it starts flying one, and hovers when a plan is late. Sends \
-                  DONE when the budget is spent."
+    long_about = "Subscribes `terrain-ipp/v2/plan`, `terrain-ipp/v2/snapshot` and \
+                  `terrain-ipp/v2/status`; publishes `terrain-ipp/v2/plan_request`, \
+                  `terrain-ipp/v2/capture` and `terrain-ipp/v2/status`. Waits until every \
+                  process is connected, then flies: in lockstep it asks for the next plan once \
+                  the current one is flown (the planner waits for every frame to be fused); in \
+                  realtime it asks for the next plan as soon as it starts flying one, and hovers \
+                  when a plan is late. Sends DONE when the budget is spent. With --state-dir it \
+                  resumes its flight after a crash."
 )]
 pub struct ExecutorArgs {
     #[command(flatten)]
@@ -42,74 +56,256 @@ pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
     )
 }
 
+const FLIGHT_KIND: &[u8; 4] = b"EFLT";
+const CAPTURES_KIND: &[u8; 4] = b"ECAP";
+const STATUS_KIND: &[u8; 4] = b"ESTA";
+
+/// A plan as flown: enough to fly it again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredPlan {
+    index: u64,
+    coeffs: u64,
+    derivative: u64,
+    durations_s: Vec<f64>,
+    coefficients: Vec<f64>,
+    last: bool,
+}
+
+impl StoredPlan {
+    fn trajectory(&self) -> anyhow::Result<Trajectory> {
+        Ok(Trajectory::from_parts(
+            self.coeffs as usize,
+            self.derivative as usize,
+            self.durations_s.clone(),
+            self.coefficients.clone(),
+        )?)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+enum Phase {
+    /// Plan `plan` was asked for (from `position` at `time`); not yet received.
+    Waiting,
+    /// Flying `plan` since mission time `start`; its first capture is frame `first_frame`.
+    Flying {
+        plan: StoredPlan,
+        start: f64,
+        first_frame: u64,
+    },
+    Done,
+}
+
+/// What a restarted executor needs to go on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Flight {
+    /// Realtime: the wall clock (UNIX ns) at mission time 0.
+    origin_unix_ns: u64,
+    time: f64,
+    position: [f64; 3],
+    frame: u64,
+    index: u64,
+    hover_total: f64,
+    phase: Phase,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredStatus {
+    kind: u32,
+    plan: u64,
+    frames: u64,
+    t_s: f64,
+    value: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredCapture {
+    frame: u64,
+    plan: u64,
+    t_s: f64,
+    pose: [f64; 3],
+}
+
 struct Ports {
     requests: Pub<PlanRequest>,
     captures: Pub<CaptureEvent>,
     status: Pub<StatusEvent>,
     plans: Sub<[f64], PlanHeader>,
+    status_sub: Sub<StatusEvent>,
 }
 
-impl Ports {
+/// The executor's ports, memory and durable state.
+struct Exec {
+    ports: Ports,
+    flight: Flight,
+    captures: Vec<StoredCapture>,
+    statuses: Vec<StoredStatus>,
+    last_request: Option<PlanRequest>,
+    files: Option<Files>,
+    ending: Ending,
+    fsync: bool,
+}
+
+struct Files {
+    flight: PathBuf,
+    captures: LogWriter,
+    statuses: LogWriter,
+}
+
+fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+impl Exec {
+    fn save(&mut self) -> anyhow::Result<()> {
+        if let Some(f) = &self.files {
+            write_state(&f.flight, FLIGHT_KIND, &self.flight, self.fsync)?;
+        }
+        Ok(())
+    }
+
     fn status(
-        &self,
+        &mut self,
         kind: u32,
         plan: u64,
         frames: u64,
         t_s: f64,
         value: f64,
     ) -> anyhow::Result<()> {
-        self.status.send_copy(StatusEvent {
-            contract: CONTRACT_VERSION,
+        let s = StoredStatus {
             kind,
             plan,
             frames,
             t_s,
             value,
+        };
+        if let Some(f) = &mut self.files {
+            f.statuses.append(&s)?;
+        }
+        self.statuses.push(s);
+        self.send_status(&s)
+    }
+
+    fn send_status(&self, s: &StoredStatus) -> anyhow::Result<()> {
+        self.ports.status.send_copy(StatusEvent {
+            contract: CONTRACT_VERSION,
+            kind: s.kind,
+            plan: s.plan,
+            frames: s.frames,
+            t_s: s.t_s,
+            value: s.value,
         })?;
         Ok(())
     }
 
-    fn request(
-        &self,
-        plan: u64,
-        t_s: f64,
-        start: [f64; 3],
-        frames: u64,
-        budget: f64,
-    ) -> anyhow::Result<()> {
-        self.requests.send_copy(PlanRequest {
+    fn request(&mut self, plan: u64, t_s: f64, start: [f64; 3], budget: f64) -> anyhow::Result<()> {
+        let r = PlanRequest {
             contract: CONTRACT_VERSION,
             _reserved: 0,
             plan,
             t_s,
             start,
-            frames_required: frames,
+            frames_required: self.flight.frame,
             remaining_budget_s: budget - t_s,
-        })?;
+        };
+        self.ports.requests.send_copy(r)?;
+        self.last_request = Some(r);
         Ok(())
     }
 
-    fn capture(&self, frame: u64, plan: u64, t_s: f64, pose: [f64; 3]) -> anyhow::Result<()> {
-        self.captures.send_copy(CaptureEvent {
-            contract: CONTRACT_VERSION,
-            _reserved: 0,
+    fn capture(&mut self, frame: u64, plan: u64, t_s: f64, pose: [f64; 3]) -> anyhow::Result<()> {
+        let c = StoredCapture {
             frame,
             plan,
             t_s,
             pose,
+        };
+        // A re-flown plan takes the same frames again: keep one of each.
+        if self.captures.last().is_none_or(|l| l.frame < frame) {
+            if let Some(f) = &mut self.files {
+                f.captures.append(&c)?;
+            }
+            self.captures.push(c);
+        }
+        self.send_capture(&c)
+    }
+
+    fn send_capture(&self, c: &StoredCapture) -> anyhow::Result<()> {
+        self.ports.captures.send_copy(CaptureEvent {
+            contract: CONTRACT_VERSION,
+            _reserved: 0,
+            frame: c.frame,
+            plan: c.plan,
+            t_s: c.t_s,
+            pose: c.pose,
+            capture_ns: monotonic_ns(),
         })?;
         Ok(())
     }
 
-    /// Plan `index` if it has arrived (others are logged and dropped).
-    fn take_plan(&self, index: u64, coeffs: usize) -> anyhow::Result<Option<(Trajectory, bool)>> {
-        while let Some(s) = self.plans.receive()? {
+    /// Answers restarted peers and notes the mission's end; call in every wait.
+    fn service(&mut self) -> anyhow::Result<()> {
+        while let Some(s) = self.ports.status_sub.receive()? {
+            let s = *s.payload();
+            if check_contract("status", s.contract).is_err() {
+                continue;
+            }
+            self.ending.observe(s.kind);
+            if s.kind != status::STARTED {
+                continue;
+            }
+            match s.plan {
+                role::INGEST => {
+                    let missed: Vec<StoredCapture> = self
+                        .captures
+                        .iter()
+                        .filter(|c| c.frame >= s.frames)
+                        .copied()
+                        .collect();
+                    for c in &missed {
+                        self.send_capture(c)?;
+                    }
+                    if !missed.is_empty() {
+                        tracing::info!(
+                            "executor: ingest restarted at frame {}: resent {} captures",
+                            s.frames,
+                            missed.len()
+                        );
+                    }
+                }
+                role::PLANNER => {
+                    if let (Some(r), Phase::Waiting) = (self.last_request, &self.flight.phase) {
+                        self.ports.requests.send_copy(r)?;
+                        tracing::info!(
+                            "executor: planner restarted: asked again for plan {}",
+                            r.plan
+                        );
+                    }
+                }
+                role::RECORDER => {
+                    for st in self.statuses.clone() {
+                        self.send_status(&st)?;
+                    }
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Plan `index` if it has arrived (older ones are replays for a recorder; others are
+    /// logged and dropped).
+    fn take_plan(&mut self, index: u64, coeffs: usize) -> anyhow::Result<Option<StoredPlan>> {
+        while let Some(s) = self.ports.plans.receive()? {
             let h = *s.user_header();
             if h.plan != index {
-                tracing::warn!(
-                    "executor: ignoring plan {} while waiting for {index}",
-                    h.plan
-                );
+                if h.plan > index {
+                    tracing::warn!(
+                        "executor: ignoring plan {} while waiting for {index}",
+                        h.plan
+                    );
+                }
                 continue;
             }
             let parts = match decode_plan(&h, s.payload()) {
@@ -122,57 +318,67 @@ impl Ports {
                     h.coeffs
                 );
             }
-            let traj = Trajectory::from_parts(
-                h.coeffs as usize,
-                h.derivative as usize,
-                parts.durations_s,
-                parts.coefficients,
-            )?;
-            return Ok(Some((traj, h.last != 0)));
+            let plan = StoredPlan {
+                index,
+                coeffs: h.coeffs,
+                derivative: h.derivative,
+                durations_s: parts.durations_s,
+                coefficients: parts.coefficients,
+                last: h.last != 0,
+            };
+            plan.trajectory()?;
+            return Ok(Some(plan));
         }
         Ok(None)
     }
 }
 
-/// Waits until every process of the pipeline is connected and fusion has published its prior.
+/// Waits until every process of the pipeline is connected and fusion has published a map.
 fn wait_for_pipeline(bus: &Bus, config: &Config, poll: Duration) -> anyhow::Result<bool> {
     let captures = bus.captures()?;
     let measurements = bus.measurements()?;
     let frames = bus.frames()?;
     let requests = bus.plan_requests()?;
     let plans = bus.plans()?;
+    let acks = bus.acks()?;
     let status_f = bus.status()?;
     let snapshots = bus.snapshots()?;
     let snap_sub = subscriber(&snapshots, "snapshot")?;
     let mut prior = false;
     let timeout = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
-    let mut last_report = Instant::now();
+    let mut last_report = std::time::Instant::now();
     wait_until(bus, poll, timeout, "every process to connect", || {
         while snap_sub.receive()?.is_some() {
             prior = true;
         }
+        let counts = [
+            ("capture", subscribers(&captures), 1),
+            ("measurements", subscribers(&measurements), 1),
+            ("frames", subscribers(&frames), 1),
+            ("plan_request", subscribers(&requests), 1),
+            ("plan", subscribers(&plans), 2),
+            ("ack", subscribers(&acks), 1),
+            ("status", subscribers(&status_f), 5),
+            ("snapshot", subscribers(&snapshots), 3),
+        ];
         if last_report.elapsed() > Duration::from_secs(5) {
-            last_report = Instant::now();
+            last_report = std::time::Instant::now();
+            let text: Vec<String> = counts
+                .iter()
+                .map(|(n, c, w)| format!("{n} {c}/{w}"))
+                .collect();
             tracing::info!(
-                "executor: waiting for the pipeline: prior snapshot {prior}, subscribers: capture {}/2, measurements {}/2, frames {}/1, plan_request {}/1, plan {}/2, status {}/4, snapshot {}/3",
-                subscribers(&captures),
-                subscribers(&measurements),
-                subscribers(&frames),
-                subscribers(&requests),
-                subscribers(&plans),
-                subscribers(&status_f),
-                subscribers(&snapshots)
+                "executor: waiting for the pipeline: map snapshot {prior}, subscribers: {}",
+                text.join(", ")
             );
         }
-        Ok(prior
-            && subscribers(&captures) >= 2
-            && subscribers(&measurements) >= 2
-            && subscribers(&frames) >= 1
-            && subscribers(&requests) >= 1
-            && subscribers(&plans) >= 2
-            && subscribers(&status_f) >= 4
-            && subscribers(&snapshots) >= 3)
+        Ok(prior && counts.iter().all(|(_, c, w)| c >= w))
     })
+}
+
+fn start_of(config: &Config) -> [f64; 3] {
+    let f = &config.flight;
+    [f.start_x_m, f.start_y_m, f.start_altitude_m]
 }
 
 pub fn run(args: &ExecutorArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -184,53 +390,143 @@ pub fn run(args: &ExecutorArgs, config: &Config) -> anyhow::Result<Outcome> {
         captures: stream_publisher(&bus.captures()?, "capture")?,
         status: stream_publisher(&bus.status()?, "status")?,
         plans: subscriber(&bus.plans()?, "plan")?,
+        status_sub: subscriber(&bus.status()?, "status")?,
     };
+    let state = common.role_state("executor")?;
+    let fresh = Flight {
+        origin_unix_ns: 0,
+        time: 0.0,
+        position: start_of(config),
+        frame: 0,
+        index: 0,
+        hover_total: 0.0,
+        phase: Phase::Waiting,
+    };
+    let mut exec = Exec {
+        ports,
+        flight: fresh.clone(),
+        captures: Vec::new(),
+        statuses: Vec::new(),
+        last_request: None,
+        files: None,
+        ending: Ending::new(state.is_some(), config),
+        fsync: config.pipeline.fsync,
+    };
+    let mut restored = false;
+    if let Some(dir) = &state {
+        let flight_path = dir.join("flight.bin");
+        let fsync = config.pipeline.fsync;
+        let (captures, c) =
+            LogWriter::open::<StoredCapture>(&dir.join("captures.bin"), CAPTURES_KIND, fsync)?;
+        let (statuses, s) =
+            LogWriter::open::<StoredStatus>(&dir.join("status.bin"), STATUS_KIND, fsync)?;
+        if let Some(f) = read_state::<Flight>(&flight_path, FLIGHT_KIND)? {
+            tracing::info!(
+                "executor: resuming plan {} at t = {:.1} s, frame {} ({} captures, {} status events on record)",
+                f.index,
+                f.time,
+                f.frame,
+                c.records.len(),
+                s.records.len()
+            );
+            exec.flight = f;
+            restored = true;
+        }
+        exec.captures = c.records;
+        exec.statuses = s.records;
+        exec.files = Some(Files {
+            flight: flight_path,
+            captures,
+            statuses,
+        });
+    }
+    announce(
+        &exec.ports.status,
+        role::EXECUTOR,
+        exec.flight.frame,
+        common.incarnation,
+    )?;
     if !wait_for_pipeline(&bus, config, poll)? {
         return Ok(Outcome::Interrupted);
     }
     tracing::info!("executor: pipeline up ({} clock)", common.clock.name());
     let flown = match common.clock {
-        Clock::Lockstep => fly_lockstep(&bus, config, &ports, poll)?,
-        Clock::Realtime => fly_realtime(&bus, config, &ports, poll, common.speed)?,
+        Clock::Lockstep => fly_lockstep(&bus, config, &mut exec, poll)?,
+        Clock::Realtime => fly_realtime(&bus, config, &mut exec, poll, common.speed, restored)?,
     };
     let Some((t_end, frames)) = flown else {
         return Ok(Outcome::Interrupted);
     };
-    ports.status(status::DONE, 0, frames, t_end, 0.0)?;
-    tracing::info!("executor: mission over at t = {t_end:.1} s after {frames} captures");
-    Ok(Outcome::Done)
-}
-
-fn start_of(config: &Config) -> [f64; 3] {
-    let f = &config.flight;
-    [f.start_x_m, f.start_y_m, f.start_altitude_m]
+    if !exec.statuses.iter().any(|s| s.kind == status::DONE) {
+        exec.flight.phase = Phase::Done;
+        exec.flight.time = t_end;
+        exec.flight.frame = frames;
+        exec.save()?;
+        exec.status(status::DONE, 0, frames, t_end, 0.0)?;
+        tracing::info!("executor: mission over at t = {t_end:.1} s after {frames} captures");
+    }
+    // Supervised: stay to answer a restarted recorder until it has written the run directory.
+    loop {
+        exec.service()?;
+        if exec.ending.may_exit(true) {
+            return Ok(Outcome::Done);
+        }
+        if !bus.wait(poll) {
+            return Ok(Outcome::Interrupted);
+        }
+    }
 }
 
 /// Flies in simulated time, exactly as `terrain-ipp sim` does. Returns (mission time, frames).
 fn fly_lockstep(
     bus: &Bus,
     config: &Config,
-    ports: &Ports,
+    exec: &mut Exec,
     poll: Duration,
 ) -> anyhow::Result<Option<(f64, u64)>> {
     let budget = config.flight.budget_s;
     let period = 1.0 / config.flight.camera_rate_hz;
     let coeffs = config.planning.polynomial_coeffs;
-    let mut time = 0.0;
-    let mut position = start_of(config);
-    let mut frame: u64 = 0;
-    let mut index: u64 = 0;
     loop {
-        ports.request(index, time, position, frame, budget)?;
-        let mut plan = None;
-        // Planning may take long (a CMA-ES replan of the paper takes seconds): no timeout.
-        while plan.is_none() {
-            plan = ports.take_plan(index, coeffs)?;
-            if plan.is_none() && !bus.wait(poll) {
-                return Ok(None);
+        let plan = match exec.flight.phase.clone() {
+            Phase::Done => return Ok(Some((exec.flight.time, exec.flight.frame))),
+            Phase::Flying {
+                plan,
+                start,
+                first_frame,
+            } => {
+                // Resumed mid-plan: fly it again from its start (same frames).
+                exec.flight.time = start;
+                exec.flight.frame = first_frame;
+                plan
             }
-        }
-        let (trajectory, last) = plan.expect("loop ends with a plan");
+            Phase::Waiting => {
+                let (index, time, position) =
+                    (exec.flight.index, exec.flight.time, exec.flight.position);
+                exec.save()?;
+                exec.request(index, time, position, budget)?;
+                // Planning may take long (a CMA-ES replan of the paper takes seconds): no timeout.
+                let plan = loop {
+                    exec.service()?;
+                    if let Some(p) = exec.take_plan(index, coeffs)? {
+                        break p;
+                    }
+                    if !bus.wait(poll) {
+                        return Ok(None);
+                    }
+                };
+                exec.flight.phase = Phase::Flying {
+                    plan: plan.clone(),
+                    start: time,
+                    first_frame: exec.flight.frame,
+                };
+                exec.save()?;
+                plan
+            }
+        };
+        let trajectory = plan.trajectory()?;
+        let index = plan.index;
+        let time = exec.flight.time;
         let duration = trajectory.duration();
         let mut budget_spent = false;
         for (t, p) in trajectory.sample(period)? {
@@ -239,8 +535,9 @@ fn fly_lockstep(
                 budget_spent = true;
                 break;
             }
-            ports.capture(frame, index, t_abs, p)?;
-            frame += 1;
+            let frame = exec.flight.frame;
+            exec.capture(frame, index, t_abs, p)?;
+            exec.flight.frame += 1;
         }
         let end = (time + duration).min(budget);
         if end >= time + duration {
@@ -249,13 +546,16 @@ fn fly_lockstep(
             budget_spent = true;
         }
         let flown_s = end - time;
-        ports.status(status::PLAN_FLOWN, index, frame, time, flown_s)?;
-        position = trajectory.position(flown_s);
-        time += duration;
-        index += 1;
-        if budget_spent || last {
-            return Ok(Some((time.min(budget), frame)));
+        let frame = exec.flight.frame;
+        exec.status(status::PLAN_FLOWN, index, frame, time, flown_s)?;
+        exec.flight.position = trajectory.position(flown_s);
+        exec.flight.time += duration;
+        exec.flight.index += 1;
+        if budget_spent || plan.last {
+            let t_end = exec.flight.time.min(budget);
+            return Ok(Some((t_end, frame)));
         }
+        exec.flight.phase = Phase::Waiting;
     }
 }
 
@@ -264,24 +564,54 @@ fn fly_lockstep(
 fn fly_realtime(
     bus: &Bus,
     config: &Config,
-    ports: &Ports,
+    exec: &mut Exec,
     poll: Duration,
     speed: f64,
+    restored: bool,
 ) -> anyhow::Result<Option<(f64, u64)>> {
     let budget = config.flight.budget_s;
     let period = 1.0 / config.flight.camera_rate_hz;
     let coeffs = config.planning.polynomial_coeffs;
-    let t0 = Instant::now();
-    let now = || t0.elapsed().as_secs_f64() * speed;
-    let mut frame: u64 = 0;
-    let mut index: u64 = 0;
-    ports.request(0, 0.0, start_of(config), 0, budget)?;
-    let mut hover_total = 0.0;
+    if !restored {
+        exec.flight.origin_unix_ns = unix_ns();
+    }
+    let origin = exec.flight.origin_unix_ns;
+    // The mission clock survives a restart: it is the wall clock since the mission began.
+    let now = move || unix_ns().saturating_sub(origin) as f64 * 1e-9 * speed;
+    match exec.flight.phase.clone() {
+        Phase::Done => return Ok(Some((exec.flight.time, exec.flight.frame))),
+        Phase::Flying { plan, start, .. } if restored => {
+            // The plan was cut by the crash: record how far it got; hold the last position.
+            let flown = (exec.flight.time - start).max(0.0);
+            let frame = exec.flight.frame;
+            exec.status(status::PLAN_FLOWN, plan.index, frame, start, flown)?;
+            exec.flight.index = plan.index + 1;
+            let t = now().min(budget);
+            exec.flight.time = t;
+            tracing::info!(
+                "executor: restarted during plan {}: holding at {:?} from t = {t:.1} s until plan {} arrives",
+                plan.index,
+                exec.flight.position,
+                exec.flight.index
+            );
+            let (i, p) = (exec.flight.index, exec.flight.position);
+            exec.request(i, t, p, budget)?;
+        }
+        Phase::Waiting | Phase::Flying { .. } => {
+            let (i, p) = (exec.flight.index, exec.flight.position);
+            let t = if restored { now().min(budget) } else { 0.0 };
+            exec.request(i, t, p, budget)?;
+        }
+    }
+    exec.flight.phase = Phase::Waiting;
+    exec.save()?;
     loop {
+        let index = exec.flight.index;
         // Hover until the plan arrives; the waiting is charged to the budget.
         let wait_start = now();
         let plan = loop {
-            if let Some(p) = ports.take_plan(index, coeffs)? {
+            exec.service()?;
+            if let Some(p) = exec.take_plan(index, coeffs)? {
                 break Some(p);
             }
             if now() >= budget {
@@ -292,34 +622,42 @@ fn fly_realtime(
             }
         };
         let hovered = now() - wait_start;
-        hover_total += hovered;
+        exec.flight.hover_total += hovered;
         if hovered > 0.0 {
-            ports.status(status::HOVER, index, frame, wait_start, hovered)?;
+            let frame = exec.flight.frame;
+            exec.status(status::HOVER, index, frame, wait_start, hovered)?;
         }
-        let Some((trajectory, last)) = plan else {
-            return Ok(Some((budget, frame)));
+        let Some(plan) = plan else {
+            return Ok(Some((budget, exec.flight.frame)));
         };
+        let trajectory = plan.trajectory()?;
         let start = now();
         let duration = trajectory.duration();
         let end = (start + duration).min(budget);
-        if !last && end < budget {
-            ports.request(
-                index + 1,
-                start,
-                trajectory.position(duration),
-                frame,
-                budget,
-            )?;
+        exec.flight.phase = Phase::Flying {
+            plan: plan.clone(),
+            start,
+            first_frame: exec.flight.frame,
+        };
+        exec.flight.time = start;
+        exec.save()?;
+        if !plan.last && end < budget {
+            exec.request(index + 1, start, trajectory.position(duration), budget)?;
         }
         let mut sites = trajectory.sample(period)?.into_iter().peekable();
         loop {
+            exec.service()?;
             let t = now();
             while let Some(&(ts, p)) = sites.peek() {
                 if start + ts > t || start + ts > budget {
                     break;
                 }
-                ports.capture(frame, index, start + ts, p)?;
-                frame += 1;
+                let frame = exec.flight.frame;
+                exec.capture(frame, index, start + ts, p)?;
+                exec.flight.frame += 1;
+                exec.flight.time = start + ts;
+                exec.flight.position = p;
+                exec.save()?;
                 sites.next();
             }
             if t >= end {
@@ -329,10 +667,18 @@ fn fly_realtime(
                 return Ok(None);
             }
         }
-        ports.status(status::PLAN_FLOWN, index, frame, start, end - start)?;
-        index += 1;
-        if last || end >= budget {
-            tracing::info!("executor: hovered {hover_total:.1} s waiting for plans");
+        let frame = exec.flight.frame;
+        exec.status(status::PLAN_FLOWN, index, frame, start, end - start)?;
+        exec.flight.index += 1;
+        exec.flight.position = trajectory.position(end - start);
+        exec.flight.time = end;
+        exec.flight.phase = Phase::Waiting;
+        exec.save()?;
+        if plan.last || end >= budget {
+            tracing::info!(
+                "executor: hovered {:.1} s waiting for plans",
+                exec.flight.hover_total
+            );
             return Ok(Some((end, frame)));
         }
     }

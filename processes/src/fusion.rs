@@ -1,32 +1,48 @@
-//! **fusion**: owns the map. Builds the GP prior, validates and fuses every measurement batch,
-//! and after each one publishes a frame report (mean and variances, for the recorder) and a map
-//! snapshot (mean and full covariance) written into loaned shared memory.
+//! **fusion**: owns the map. Builds the GP prior, validates every measurement batch and fuses
+//! them in frame order, and after each one publishes a frame report (mean, variances and the
+//! frame's measurements, for the recorder), a map snapshot (mean and full covariance) written
+//! into loaned shared memory, and an acknowledgement to ingest.
 //!
-//! Subscribes `measurements`, `status`; publishes `frames`, `snapshot`.
+//! Supervised (`--state-dir`), every handled batch is appended to a journal before it is
+//! acknowledged, and a checkpoint of mean and covariance replaces the last one every
+//! `pipeline.checkpoint_every` fused frames. A restarted fusion loads the checkpoint, re-fuses
+//! the journal's later records and carries on: every acknowledged batch is in the map exactly
+//! once. It also replays frame reports from its journal to a restarted recorder.
+//!
+//! Subscribes `measurements`, `status`; publishes `frames`, `snapshot`, `ack`, `status`.
 
-use crate::common::{CommonArgs, Outcome, exit_code, init_tracing};
+use crate::common::{CommonArgs, Ending, Outcome, announce, exit_code, init_tracing};
+use crate::durable::{LogWriter, read_log, read_state, write_state};
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections as _;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::ffi::OsString;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use terrain_config::Config;
-use terrain_mapping::{GaussianMap, Par, prior_map};
-use terrain_msgs::bus::{Bus, Pub, slice_publisher, subscriber};
-use terrain_msgs::{CONTRACT_VERSION, FrameHeader, SnapshotHeader, decode_batch, status};
+use terrain_mapping::{GaussianMap, Measurement, Par, prior_map};
+use terrain_msgs::bus::{Bus, Pub, slice_publisher, stream_publisher, subscriber};
+use terrain_msgs::{
+    AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, SnapshotHeader, ack,
+    decode_batch, measurement_f64s, monotonic_ns, role, status,
+};
 
 #[derive(Debug, Parser)]
 #[command(
     name = "terrain-fusion",
     about = "Pipeline process: Kalman fusion of measurement batches; publishes map snapshots",
-    long_about = "Subscribes `terrain-ipp/v1/measurements` and `terrain-ipp/v1/status`; publishes \
-                  `terrain-ipp/v1/frames` (FrameHeader + mean and variances after each fused \
-                  batch) and `terrain-ipp/v1/snapshot` (SnapshotHeader + mean then covariance, \
-                  history 1, safe overflow: subscribers always see the newest map and can never \
-                  block fusion). A batch that breaks the contract (version, count, block outside \
-                  the map, NaN value, variance <= 0) is refused whole, logged with the field and \
-                  value, and counted; the map is untouched by it. Ends on the executor's DONE \
-                  once every queued batch is handled."
+    long_about = "Subscribes `terrain-ipp/v2/measurements` and `terrain-ipp/v2/status`; publishes \
+                  `terrain-ipp/v2/frames` (FrameHeader + mean, variances and measurements after \
+                  each fused batch), `terrain-ipp/v2/snapshot` (SnapshotHeader + mean then \
+                  covariance, history 1, safe overflow: subscribers always see the newest map and \
+                  can never block fusion), `terrain-ipp/v2/ack` and `terrain-ipp/v2/status`. \
+                  Batches are fused in frame order (later ones wait, up to \
+                  pipeline.gap_timeout_s, for a missing one); a batch that breaks the contract \
+                  (version, count, block outside the map, NaN value, variance <= 0) is refused \
+                  whole, logged with the field and value, and counted; a batch seen before is \
+                  dropped. With --state-dir: journal and checkpoints, restored on restart."
 )]
 pub struct FusionArgs {
     #[command(flatten)]
@@ -42,30 +58,105 @@ pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
     )
 }
 
-struct Snapshots {
-    publisher: Pub<[f64], SnapshotHeader>,
-    version: u64,
-    prior_build_s: f64,
+/// Kind tag of fusion's journal.
+pub const JOURNAL_KIND: &[u8; 4] = b"FJRN";
+/// Kind tag of fusion's checkpoint.
+pub const CHECKPOINT_KIND: &[u8; 4] = b"FCKP";
+pub const JOURNAL_FILE: &str = "journal.bin";
+pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
+/// Batches held while waiting for a missing earlier frame; more are refused.
+const MAX_HELD: usize = 4096;
+
+/// One handled batch, as journaled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum JournalRecord {
+    /// Fused; with the map's mean and variances after it (replayed to a restarted recorder).
+    Fused {
+        frame: u64,
+        plan: u64,
+        t_s: f64,
+        pose: [f64; 3],
+        capture_ns: u64,
+        update_s: f64,
+        measurements: Vec<[f64; MEASUREMENT_F64S]>,
+        mean: Vec<f64>,
+        variances: Vec<f64>,
+    },
+    /// Refused; `in_sequence`: it was the next frame, which counts as handled.
+    Refused { frame: u64, in_sequence: bool },
+    /// Frames `from..to` never arrived within the gap timeout and were given up.
+    Skipped { from: u64, to: u64 },
 }
 
-impl Snapshots {
-    fn publish(&mut self, map: &mut GaussianMap, t_s: f64, rejected: u64) -> anyhow::Result<()> {
-        let grid = map.grid;
+/// Counters that travel in every snapshot header.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Sequence {
+    pub next_frame: u64,
+    pub rejected: u64,
+    pub skipped: u64,
+    pub duplicates: u64,
+    pub last_t: f64,
+    pub last_capture_ns: u64,
+}
+
+/// Mean and full covariance after `journal_records` journal records.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub rows: u64,
+    pub cols: u64,
+    pub journal_records: u64,
+    pub frames_fused: u64,
+    pub measurements_fused: u64,
+    pub snapshot_version: u64,
+    pub sequence: Sequence,
+    pub mean: Vec<f64>,
+    pub cov: Vec<f64>,
+}
+
+struct Ports {
+    frames: Pub<[f64], FrameHeader>,
+    snapshots: Pub<[f64], SnapshotHeader>,
+    acks: Pub<AckEvent>,
+    status: Pub<terrain_msgs::StatusEvent>,
+}
+
+struct Fusion {
+    map: GaussianMap,
+    seq: Sequence,
+    version: u64,
+    epoch: u64,
+    prior_build_s: f64,
+    journal: Option<LogWriter>,
+    checkpoint: Option<PathBuf>,
+    since_checkpoint: u64,
+    checkpoint_every: u64,
+    fsync: bool,
+}
+
+impl Fusion {
+    fn snapshot(&mut self, ports: &Ports) -> anyhow::Result<()> {
+        let grid = self.map.grid;
         let n = grid.cells();
-        let frames_fused = map.frames_fused;
-        let (mean, cov) = map.mean_and_covariance();
-        let mut sample = self.publisher.loan_slice_uninit(n + n * n)?;
+        let frames_fused = self.map.frames_fused;
+        let (mean, cov) = self.map.mean_and_covariance();
+        let mut sample = ports.snapshots.loan_slice_uninit(n + n * n)?;
         *sample.user_header_mut() = SnapshotHeader {
             contract: CONTRACT_VERSION,
             _reserved: 0,
             version: self.version,
             frames_fused,
-            t_s,
+            next_frame: self.seq.next_frame,
+            t_s: self.seq.last_t,
             rows: grid.rows as u64,
             cols: grid.cols as u64,
             resolution_m: grid.resolution_m,
             origin_m: [grid.origin_x_m, grid.origin_y_m],
-            rejected_batches: rejected,
+            rejected_batches: self.seq.rejected,
+            skipped_frames: self.seq.skipped,
+            duplicate_batches: self.seq.duplicates,
+            epoch: self.epoch,
+            capture_ns: self.seq.last_capture_ns,
+            published_ns: monotonic_ns(),
             prior_build_s: self.prior_build_s,
         };
         sample
@@ -74,37 +165,369 @@ impl Snapshots {
         self.version += 1;
         Ok(())
     }
+
+    fn ack(&self, ports: &Ports, kind: u32, frame: u64) -> anyhow::Result<()> {
+        ports.acks.send_copy(AckEvent {
+            contract: CONTRACT_VERSION,
+            kind,
+            frame,
+            next_frame: self.seq.next_frame,
+            epoch: self.epoch,
+        })?;
+        Ok(())
+    }
+
+    fn journal(&mut self, record: &JournalRecord) -> anyhow::Result<()> {
+        if let Some(j) = &mut self.journal {
+            j.append(record)?;
+        }
+        Ok(())
+    }
+
+    fn refuse(&mut self, ports: &Ports, header: &BatchHeader, why: &str) -> anyhow::Result<()> {
+        self.seq.rejected += 1;
+        let in_sequence = header.frame == self.seq.next_frame;
+        tracing::error!("fusion: refused batch (frame {}): {why}", header.frame);
+        self.journal(&JournalRecord::Refused {
+            frame: header.frame,
+            in_sequence,
+        })?;
+        if in_sequence {
+            self.seq.next_frame += 1;
+        }
+        self.ack(ports, ack::REFUSED, header.frame)?;
+        // Subscribers count refusals too, so waiting on frames never hangs.
+        self.snapshot(ports)
+    }
+
+    /// Fuses the next frame: journal, frame report, snapshot, acknowledgement, checkpoint.
+    fn fuse(
+        &mut self,
+        ports: &Ports,
+        header: &BatchHeader,
+        batch: &[Measurement],
+    ) -> anyhow::Result<()> {
+        let tu = Instant::now();
+        if let Err(e) = self.map.fuse(batch) {
+            return self.refuse(ports, header, &e.to_string());
+        }
+        let update_s = tu.elapsed().as_secs_f64();
+        self.seq.next_frame += 1;
+        self.seq.last_t = header.t_s;
+        self.seq.last_capture_ns = header.capture_ns;
+        let variances = self.map.variances();
+        let measurements: Vec<[f64; MEASUREMENT_F64S]> =
+            batch.iter().map(measurement_f64s).collect();
+        let record = JournalRecord::Fused {
+            frame: header.frame,
+            plan: header.plan,
+            t_s: header.t_s,
+            pose: header.pose,
+            capture_ns: header.capture_ns,
+            update_s,
+            measurements,
+            mean: self.map.mean.clone(),
+            variances,
+        };
+        self.journal(&record)?;
+        publish_report(ports, &record, self.map.cells())?;
+        self.snapshot(ports)?;
+        self.ack(ports, ack::FUSED, header.frame)?;
+        self.since_checkpoint += 1;
+        if self.since_checkpoint >= self.checkpoint_every {
+            self.write_checkpoint()?;
+        }
+        tracing::debug!(
+            "fusion: frame {} fused in {:.1} ms",
+            header.frame,
+            update_s * 1e3
+        );
+        Ok(())
+    }
+
+    fn write_checkpoint(&mut self) -> anyhow::Result<()> {
+        let (Some(path), Some(journal)) = (&self.checkpoint, &self.journal) else {
+            return Ok(());
+        };
+        let t0 = Instant::now();
+        let grid = self.map.grid;
+        let (frames_fused, measurements_fused) =
+            (self.map.frames_fused, self.map.measurements_fused);
+        let (mean, cov) = self.map.mean_and_covariance();
+        let c = Checkpoint {
+            rows: grid.rows as u64,
+            cols: grid.cols as u64,
+            journal_records: journal.records,
+            frames_fused,
+            measurements_fused,
+            snapshot_version: self.version,
+            sequence: self.seq,
+            mean: mean.to_vec(),
+            cov: cov.to_vec(),
+        };
+        write_state(path, CHECKPOINT_KIND, &c, self.fsync)?;
+        self.since_checkpoint = 0;
+        tracing::debug!(
+            "fusion: checkpoint after {} journal records in {:.0} ms",
+            c.journal_records,
+            t0.elapsed().as_secs_f64() * 1e3
+        );
+        Ok(())
+    }
+}
+
+fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Result<()> {
+    let JournalRecord::Fused {
+        frame,
+        plan,
+        t_s,
+        pose,
+        capture_ns,
+        update_s,
+        measurements,
+        mean,
+        variances,
+    } = record
+    else {
+        return Ok(());
+    };
+    let len = 2 * n + MEASUREMENT_F64S * measurements.len();
+    let mut report = ports.frames.loan_slice_uninit(len)?;
+    *report.user_header_mut() = FrameHeader {
+        contract: CONTRACT_VERSION,
+        _reserved: 0,
+        frame: *frame,
+        plan: *plan,
+        t_s: *t_s,
+        pose: *pose,
+        update_s: *update_s,
+        cells: n as u64,
+        measurements: measurements.len() as u64,
+        capture_ns: *capture_ns,
+        fused_ns: monotonic_ns(),
+    };
+    report
+        .write_from_fn(|i| {
+            if i < n {
+                mean[i]
+            } else if i < 2 * n {
+                variances[i - n]
+            } else {
+                let k = i - 2 * n;
+                measurements[k / MEASUREMENT_F64S][k % MEASUREMENT_F64S]
+            }
+        })
+        .send()?;
+    Ok(())
+}
+
+/// Restores the map: the checkpoint if it is sound (otherwise the prior), then every later
+/// journal record re-applied exactly as it was the first time.
+fn restore(
+    config: &Config,
+    dir: &Path,
+    fsync: bool,
+) -> anyhow::Result<(GaussianMap, Sequence, u64, LogWriter, f64)> {
+    let t0 = Instant::now();
+    let (journal, contents) =
+        LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, fsync)?;
+    let records = contents.records;
+    let mut map = prior_map(config, Par::Seq)?;
+    let prior_build_s = t0.elapsed().as_secs_f64();
+    let grid = map.grid;
+    let n = grid.cells();
+    let checkpoint = match read_state::<Checkpoint>(&dir.join(CHECKPOINT_FILE), CHECKPOINT_KIND) {
+        Ok(Some(c))
+            if c.rows == grid.rows as u64
+                && c.cols == grid.cols as u64
+                && c.mean.len() == n
+                && c.cov.len() == n * n
+                && c.journal_records <= records.len() as u64 =>
+        {
+            Some(c)
+        }
+        Ok(Some(c)) => {
+            tracing::error!(
+                "fusion: ignoring checkpoint of a {} x {} map after {} journal records (map {} x {}, journal holds {}): rebuilding from the prior and the whole journal",
+                c.rows,
+                c.cols,
+                c.journal_records,
+                grid.rows,
+                grid.cols,
+                records.len()
+            );
+            None
+        }
+        Ok(None) => None,
+        Err(e) => {
+            tracing::error!(
+                "fusion: ignoring checkpoint: {e:#}; rebuilding from the prior and the whole journal"
+            );
+            None
+        }
+    };
+    let (mut seq, version, from) = match checkpoint {
+        Some(c) => {
+            let mut m = GaussianMap::new(grid, 0.0, c.cov);
+            m.mean = c.mean;
+            m.frames_fused = c.frames_fused;
+            m.measurements_fused = c.measurements_fused;
+            map = m;
+            (c.sequence, c.snapshot_version, c.journal_records as usize)
+        }
+        None => (Sequence::default(), 0, 0),
+    };
+    for (k, record) in records.iter().enumerate().skip(from) {
+        match record {
+            JournalRecord::Fused {
+                frame,
+                t_s,
+                capture_ns,
+                measurements,
+                mean,
+                ..
+            } => {
+                let batch = measurements
+                    .iter()
+                    .map(|m| Measurement {
+                        block: terrain_mapping::Block {
+                            row: m[0] as usize,
+                            col: m[1] as usize,
+                            rows: m[2] as usize,
+                            cols: m[3] as usize,
+                        },
+                        value: m[4],
+                        variance: m[5],
+                    })
+                    .collect::<Vec<_>>();
+                map.fuse(&batch).map_err(|e| {
+                    anyhow::anyhow!("journal record {k} (frame {frame}) does not fuse: {e}")
+                })?;
+                // As live: every fused frame was followed by a snapshot, which mirrors P.
+                map.covariance();
+                if map.mean != *mean {
+                    anyhow::bail!(
+                        "journal record {k} (frame {frame}): re-fusing gives another mean than recorded: the journal does not belong to this config"
+                    );
+                }
+                seq.next_frame = frame + 1;
+                seq.last_t = *t_s;
+                seq.last_capture_ns = *capture_ns;
+            }
+            JournalRecord::Refused { in_sequence, .. } => {
+                seq.rejected += 1;
+                if *in_sequence {
+                    seq.next_frame += 1;
+                }
+            }
+            JournalRecord::Skipped { from, to } => {
+                seq.skipped += to - from;
+                seq.next_frame = *to;
+            }
+        }
+    }
+    tracing::info!(
+        "fusion: restored {} frames ({} journal records, {} from the checkpoint) in {:.2} s; next frame {}",
+        map.frames_fused,
+        records.len(),
+        from,
+        t0.elapsed().as_secs_f64(),
+        seq.next_frame
+    );
+    let version = version + (records.len() - from.min(records.len())) as u64;
+    Ok((map, seq, version, journal, prior_build_s))
+}
+
+/// Replays the frame reports of journaled frames `from` onwards (for a restarted recorder).
+fn replay_reports(ports: &Ports, dir: &Path, from: u64, n: usize) -> anyhow::Result<usize> {
+    let contents = read_log::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND)?;
+    let mut sent = 0;
+    for r in &contents.records {
+        if let JournalRecord::Fused { frame, .. } = r
+            && *frame >= from
+        {
+            publish_report(ports, r, n)?;
+            sent += 1;
+        }
+    }
+    Ok(sent)
 }
 
 pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
     let common = &args.common;
     let bus = Bus::new(&common.domain, "fusion")?;
     let poll = common.poll(config);
-    let t0 = Instant::now();
-    let mut map = prior_map(config, Par::Seq)?;
-    let prior_build_s = t0.elapsed().as_secs_f64();
+    let state = common.role_state("fusion")?;
+    let fsync = config.pipeline.fsync;
+    let (map, seq, version, journal, prior_build_s) = match &state {
+        Some(dir) => {
+            let (m, s, v, j, p) = restore(config, dir, fsync)?;
+            (m, s, v, Some(j), p)
+        }
+        None => {
+            let t0 = Instant::now();
+            let m = prior_map(config, Par::Seq)?;
+            (m, Sequence::default(), 0, None, t0.elapsed().as_secs_f64())
+        }
+    };
     let grid = map.grid;
     let n = grid.cells();
     let batches = subscriber(&bus.measurements()?, "measurements")?;
     let status_sub = subscriber(&bus.status()?, "status")?;
-    let frames = slice_publisher(&bus.frames()?, "frames", 2 * n, true)?;
-    let mut snapshots = Snapshots {
-        publisher: slice_publisher(&bus.snapshots()?, "snapshot", n + n * n, false)?,
-        version: 0,
-        prior_build_s,
+    let ports = Ports {
+        // Mean, variances and at most one measurement per cell.
+        frames: slice_publisher(&bus.frames()?, "frames", (2 + MEASUREMENT_F64S) * n, true)?,
+        snapshots: slice_publisher(&bus.snapshots()?, "snapshot", n + n * n, false)?,
+        acks: stream_publisher(&bus.acks()?, "ack")?,
+        status: stream_publisher(&bus.status()?, "status")?,
     };
-    let mut rejected: u64 = 0;
-    snapshots.publish(&mut map, 0.0, rejected)?;
+    let mut f = Fusion {
+        map,
+        seq,
+        version,
+        epoch: common.incarnation,
+        prior_build_s,
+        journal,
+        checkpoint: state.as_ref().map(|d| d.join(CHECKPOINT_FILE)),
+        since_checkpoint: 0,
+        checkpoint_every: config.pipeline.checkpoint_every,
+        fsync,
+    };
+    f.snapshot(&ports)?;
+    f.ack(&ports, ack::STATE, 0)?;
+    announce(
+        &ports.status,
+        role::FUSION,
+        f.seq.next_frame,
+        common.incarnation,
+    )?;
     tracing::info!(
-        "fusion: prior of {n} cells built in {prior_build_s:.2} s, snapshot 0 published"
+        "fusion: prior of {n} cells built in {prior_build_s:.2} s, snapshot {} published",
+        f.version - 1
     );
+    let mut ending = Ending::new(state.is_some(), config);
     // DONE carries the number of captures; their batches may still be on the way via ingest.
     let mut done: Option<(u64, Instant)> = None;
-    let mut last_t = 0.0;
+    let mut held: BTreeMap<u64, (BatchHeader, Vec<Measurement>)> = BTreeMap::new();
+    let mut gap_since: Option<Instant> = None;
+    let gap_timeout = Duration::from_secs_f64(config.pipeline.gap_timeout_s);
     loop {
         while let Some(s) = status_sub.receive()? {
-            if s.payload().kind == status::DONE {
-                done = Some((s.payload().frames, Instant::now()));
+            let s = *s.payload();
+            ending.observe(s.kind);
+            match s.kind {
+                status::DONE => done = Some((s.frames, Instant::now())),
+                status::STARTED if s.plan == role::INGEST => f.ack(&ports, ack::STATE, 0)?,
+                status::STARTED if s.plan == role::RECORDER => {
+                    if let Some(dir) = &state {
+                        let sent = replay_reports(&ports, dir, s.frames, n)?;
+                        tracing::info!(
+                            "fusion: replayed {sent} frame reports from frame {} to the restarted recorder",
+                            s.frames
+                        );
+                    }
+                }
+                _ => {}
             }
         }
         while let Some(sample) = batches.receive()? {
@@ -112,60 +535,90 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
             let batch = match decode_batch(&header, sample.payload(), &grid) {
                 Ok(b) => b,
                 Err(e) => {
-                    rejected += 1;
-                    tracing::error!("fusion: refused batch (frame {}): {e}", header.frame);
-                    // Subscribers count refusals too, so waiting on frames never hangs.
-                    snapshots.publish(&mut map, last_t, rejected)?;
+                    f.refuse(&ports, &header, &e.to_string())?;
                     continue;
                 }
             };
             drop(sample);
-            let tu = Instant::now();
-            if let Err(e) = map.fuse(&batch) {
-                rejected += 1;
-                tracing::error!("fusion: refused batch (frame {}): {e}", header.frame);
-                snapshots.publish(&mut map, last_t, rejected)?;
+            if header.frame < f.seq.next_frame {
+                f.seq.duplicates += 1;
+                tracing::debug!("fusion: frame {} seen before, dropped", header.frame);
+                f.ack(&ports, ack::DUPLICATE, header.frame)?;
                 continue;
             }
-            last_t = header.t_s;
-            let update_s = tu.elapsed().as_secs_f64();
-            let variances = map.variances();
-            let mut report = frames.loan_slice_uninit(2 * n)?;
-            *report.user_header_mut() = FrameHeader {
-                contract: CONTRACT_VERSION,
-                _reserved: 0,
-                frame: header.frame,
-                t_s: header.t_s,
-                pose: header.pose,
-                update_s,
-                cells: n as u64,
+            if header.frame > f.seq.next_frame {
+                if held.len() >= MAX_HELD && !held.contains_key(&header.frame) {
+                    f.refuse(
+                        &ports,
+                        &header,
+                        &format!(
+                            "{MAX_HELD} later frames already wait for frame {}",
+                            f.seq.next_frame
+                        ),
+                    )?;
+                } else {
+                    held.insert(header.frame, (header, batch));
+                    gap_since.get_or_insert_with(Instant::now);
+                }
+                continue;
+            }
+            f.fuse(&ports, &header, &batch)?;
+            gap_since = None;
+        }
+        // Frames that waited for this one, in order; a gap that outlived its timeout is skipped.
+        loop {
+            let next = f.seq.next_frame;
+            if let Some((h, b)) = held.remove(&next) {
+                f.fuse(&ports, &h, &b)?;
+                gap_since = None;
+                continue;
+            }
+            let Some(&first) = held.keys().next() else {
+                break;
             };
-            report
-                .write_from_fn(|i| if i < n { map.mean[i] } else { variances[i - n] })
-                .send()?;
-            snapshots.publish(&mut map, header.t_s, rejected)?;
-            tracing::debug!(
-                "fusion: frame {} fused in {:.1} ms",
-                header.frame,
-                update_s * 1e3
-            );
+            if first < next {
+                held.remove(&first);
+                f.seq.duplicates += 1;
+                continue;
+            }
+            if gap_since.is_some_and(|t| t.elapsed() > gap_timeout) {
+                tracing::warn!(
+                    "fusion: frames {next}..{first} never arrived within {:.1} s: skipped",
+                    gap_timeout.as_secs_f64()
+                );
+                f.journal(&JournalRecord::Skipped {
+                    from: next,
+                    to: first,
+                })?;
+                f.seq.skipped += first - next;
+                f.seq.next_frame = first;
+                gap_since = None;
+                continue;
+            }
+            break;
         }
         // Hands the newest snapshot (history 1) to subscribers that connected since.
-        snapshots.publisher.update_connections()?;
-        if let Some((frames, since)) = done {
-            let handled = map.frames_fused + rejected;
+        ports.snapshots.update_connections()?;
+        let own_part_done = done.is_some_and(|(frames, since)| {
             // A capture that ingest refused never becomes a batch: give up waiting after a while.
-            let grace = std::time::Duration::from_secs_f64(config.pipeline.startup_timeout_s);
-            if handled >= frames || since.elapsed() > grace {
-                if handled < frames {
-                    tracing::warn!("fusion: {handled} of {frames} batches arrived");
-                }
-                tracing::info!(
-                    "fusion: {} frames fused, {rejected} batches refused",
-                    map.frames_fused
-                );
-                return Ok(Outcome::Done);
+            let grace = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
+            f.seq.next_frame >= frames || since.elapsed() > grace
+        });
+        if ending.may_exit(own_part_done) {
+            if let Some((frames, _)) = done
+                && f.seq.next_frame < frames
+            {
+                tracing::warn!("fusion: {} of {frames} batches arrived", f.seq.next_frame);
             }
+            f.write_checkpoint()?;
+            tracing::info!(
+                "fusion: {} frames fused, {} batches refused, {} skipped, {} duplicates dropped",
+                f.map.frames_fused,
+                f.seq.rejected,
+                f.seq.skipped,
+                f.seq.duplicates
+            );
+            return Ok(Outcome::Done);
         }
         if !bus.wait(poll) {
             return Ok(Outcome::Interrupted);

@@ -1,14 +1,17 @@
 //! The launcher (`terrain-ipp mission`): starts every process of the pipeline as its own OS
-//! process in a fresh iceoryx2 domain, watches them, stops them all at the end of the mission,
-//! on Ctrl-C or when one dies, removes the domain's shared-memory files, and writes
-//! `processes.json` into the run directory.
+//! process in a fresh iceoryx2 domain, each with a state directory, and supervises them: a
+//! process that dies is restarted with back-off (`pipeline.on_crash = "restart"`, up to
+//! `pipeline.max_restarts` times; it restores itself from its state directory) or stops the
+//! mission (`"abort"`). At the end of the mission, on Ctrl-C or on abort it stops them all,
+//! removes the domain's shared-memory files, writes `processes.json` into the run directory and
+//! adds the restarts to `summary.json`.
 
 use crate::common::Clock;
 use anyhow::Context as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use terrain_config::Config;
+use terrain_config::{Config, CrashPolicy};
 use terrain_msgs::bus::{Bus, cleanup_domain, close_domain};
 use terrain_sim::mission::PlannerChoice;
 
@@ -34,6 +37,11 @@ struct Proc {
     command: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
+    restarts: u32,
+    /// Deaths so far: (pid, status, seconds into the mission).
+    crashes: Vec<(u32, String, f64)>,
+    /// When a restart is due.
+    restart_at: Option<Instant>,
 }
 
 fn status_text(s: &ExitStatus) -> String {
@@ -75,6 +83,28 @@ fn terminate(procs: &mut [Proc]) {
     }
 }
 
+/// Adds what the supervisor saw to the recorder's summary.json.
+fn add_supervision(path: &Path, policy: CrashPolicy, procs: &[Proc]) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+    let mut doc: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))?;
+    let restarts: serde_json::Map<String, serde_json::Value> = procs
+        .iter()
+        .map(|p| (p.role.to_string(), serde_json::json!(p.restarts)))
+        .collect();
+    doc["supervision"] = serde_json::json!({
+        "on_crash": match policy {
+            CrashPolicy::Restart => "restart",
+            CrashPolicy::Abort => "abort",
+        },
+        "restarts": restarts,
+        "total_restarts": procs.iter().map(|p| p.restarts).sum::<u32>(),
+    });
+    std::fs::write(path, format!("{doc:#}\n"))
+        .with_context(|| format!("write {}", path.display()))?;
+    Ok(())
+}
+
 /// The result of a mission: the run directory, and the domain it ran in.
 #[derive(Debug)]
 pub struct MissionReport {
@@ -90,12 +120,20 @@ pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, args.config.to_toml_string())
         .with_context(|| format!("write {}", config_path.display()))?;
-    let result = launch(args, &domain, &config_path);
+    let state = work.join("state");
+    std::fs::create_dir_all(&state).with_context(|| format!("create {}", state.display()))?;
+    let result = launch(args, &domain, &config_path, &state);
     let _ = std::fs::remove_dir_all(&work);
     result
 }
 
-fn command_for(args: &MissionArgs, role: &'static str, domain: &str, config: &Path) -> Vec<String> {
+fn command_for(
+    args: &MissionArgs,
+    role: &'static str,
+    domain: &str,
+    config: &Path,
+    state: &Path,
+) -> Vec<String> {
     let mut cmd = match args.config.pipeline.commands.get(role) {
         Some(c) => c.clone(),
         None => vec![
@@ -117,6 +155,8 @@ fn command_for(args: &MissionArgs, role: &'static str, domain: &str, config: &Pa
         args.speed.to_string(),
         "--log-level".into(),
         args.log_level.clone(),
+        "--state-dir".into(),
+        state.display().to_string(),
     ]);
     if role == "planner" || role == "recorder" {
         cmd.extend(["--planner".into(), args.planner.name().into()]);
@@ -127,23 +167,40 @@ fn command_for(args: &MissionArgs, role: &'static str, domain: &str, config: &Pa
     cmd
 }
 
-fn launch(args: &MissionArgs, domain: &str, config: &Path) -> anyhow::Result<MissionReport> {
+fn spawn(command: &[String], incarnation: u32) -> std::io::Result<Child> {
+    Command::new(&command[0])
+        .args(&command[1..])
+        .args(["--incarnation", &incarnation.to_string()])
+        .stdin(Stdio::null())
+        .spawn()
+}
+
+fn launch(
+    args: &MissionArgs,
+    domain: &str,
+    config: &Path,
+    state: &Path,
+) -> anyhow::Result<MissionReport> {
     // The launcher's own node gives it iceoryx2's SIGINT/SIGTERM handling.
     let bus = Bus::new(domain, "launcher")?;
+    let pipeline = &args.config.pipeline;
+    let t0 = Instant::now();
     let mut procs: Vec<Proc> = Vec::new();
     for role in ORDER {
-        let command = command_for(args, role, domain, config);
-        let spawned = Command::new(&command[0])
-            .args(&command[1..])
-            .stdin(Stdio::null())
-            .spawn();
-        match spawned {
-            Ok(child) => procs.push(Proc {
-                role,
-                command,
-                child,
-                status: None,
-            }),
+        let command = command_for(args, role, domain, config, state);
+        match spawn(&command, 0) {
+            Ok(child) => {
+                tracing::info!("mission: started {role} (pid {})", child.id());
+                procs.push(Proc {
+                    role,
+                    command,
+                    child,
+                    status: None,
+                    restarts: 0,
+                    crashes: Vec::new(),
+                    restart_at: None,
+                });
+            }
             Err(e) => {
                 terminate(&mut procs);
                 drop(bus);
@@ -163,21 +220,75 @@ fn launch(args: &MissionArgs, domain: &str, config: &Path) -> anyhow::Result<Mis
     let poll = Duration::from_millis(20);
     let mut failure: Option<String> = None;
     let mut interrupted = false;
+    let mut recorder_done: Option<Instant> = None;
     loop {
         for p in procs.iter_mut().filter(|p| p.status.is_none()) {
-            if let Some(s) = p.child.try_wait()? {
-                p.status = Some(s);
-                if !s.success() && failure.is_none() {
-                    failure = Some(format!(
-                        "the {} process (pid {}) died: {}",
-                        p.role,
-                        p.child.id(),
-                        status_text(&s)
-                    ));
+            let Some(s) = p.child.try_wait()? else {
+                continue;
+            };
+            p.status = Some(s);
+            if s.success() {
+                if p.role == "recorder" {
+                    recorder_done = Some(Instant::now());
+                }
+                continue;
+            }
+            let what = format!(
+                "the {} process (pid {}) died: {}",
+                p.role,
+                p.child.id(),
+                status_text(&s)
+            );
+            p.crashes
+                .push((p.child.id(), status_text(&s), t0.elapsed().as_secs_f64()));
+            if pipeline.on_crash == CrashPolicy::Restart && p.restarts < pipeline.max_restarts {
+                let backoff = pipeline.restart_backoff_ms * 2f64.powi(p.restarts as i32) / 1000.0;
+                tracing::warn!(
+                    "mission: {what}; restarting it ({} of at most {}) in {:.0} ms",
+                    p.restarts + 1,
+                    pipeline.max_restarts,
+                    backoff * 1e3
+                );
+                p.restart_at = Some(Instant::now() + Duration::from_secs_f64(backoff));
+            } else if failure.is_none() {
+                failure = Some(match pipeline.on_crash {
+                    CrashPolicy::Restart => {
+                        format!("{what}; restarted {} times, giving up", p.restarts)
+                    }
+                    CrashPolicy::Abort => what,
+                });
+            }
+        }
+        for p in procs.iter_mut() {
+            if p.restart_at.is_some_and(|t| Instant::now() >= t) {
+                p.restart_at = None;
+                // What the dead process left in shared memory goes before its successor comes.
+                let cleaned = cleanup_domain(domain).unwrap_or(0);
+                p.restarts += 1;
+                match spawn(&p.command, p.restarts) {
+                    Ok(child) => {
+                        tracing::info!(
+                            "mission: restarted {} (pid {}, incarnation {}; {cleaned} dead nodes cleaned)",
+                            p.role,
+                            child.id(),
+                            p.restarts
+                        );
+                        p.child = child;
+                        p.status = None;
+                    }
+                    Err(e) => {
+                        failure
+                            .get_or_insert(format!("cannot restart the {} process: {e}", p.role));
+                    }
                 }
             }
         }
-        if failure.is_some() || procs.iter().all(|p| p.status.is_some()) {
+        let pending_restart = procs.iter().any(|p| p.restart_at.is_some());
+        if failure.is_some() || (!pending_restart && procs.iter().all(|p| p.status.is_some())) {
+            break;
+        }
+        // The run directory is written: whoever is still lingering is told to stop.
+        if recorder_done.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) && !pending_restart {
             break;
         }
         if !bus.wait(poll) {
@@ -201,6 +312,10 @@ fn launch(args: &MissionArgs, domain: &str, config: &Path) -> anyhow::Result<Mis
                 "pid": p.child.id(),
                 "exit_status": p.status.as_ref().map(status_text),
                 "success": p.status.as_ref().is_some_and(|s| s.success()),
+                "restarts": p.restarts,
+                "crashes": p.crashes.iter().map(|(pid, st, t)| serde_json::json!({
+                    "pid": pid, "status": st, "t_wall_s": t,
+                })).collect::<Vec<_>>(),
             })
         })
         .collect();
@@ -214,6 +329,7 @@ fn launch(args: &MissionArgs, domain: &str, config: &Path) -> anyhow::Result<Mis
         });
         std::fs::write(args.out.join("processes.json"), format!("{doc:#}\n"))
             .with_context(|| format!("write {}", args.out.join("processes.json").display()))?;
+        add_supervision(&args.out.join("summary.json"), pipeline.on_crash, &procs)?;
     }
     if let Some(f) = failure {
         anyhow::bail!("{f}; the mission was stopped");

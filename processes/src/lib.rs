@@ -3,6 +3,7 @@
 //! blocks in `node.wait` so SIGINT/SIGTERM end it cleanly. `launcher` starts them all.
 
 pub mod common;
+pub mod durable;
 pub mod executor;
 pub mod fusion;
 pub mod ingest;

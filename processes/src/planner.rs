@@ -2,19 +2,27 @@
 //! shared memory (no copy: the objective's `MapView` borrows the sample's slice while the
 //! CMA-ES population is evaluated on all cores).
 //!
-//! Subscribes `plan_request`, `snapshot`, `status`; publishes `plan`.
+//! It keeps every plan it published (on disk with `--state-dir`): a repeated request (the
+//! executor restarted, or this planner did) gets the same plan again, and a restarted recorder
+//! gets all of them. A restarted planner resumes from the newest snapshot (history 1).
+//!
+//! Subscribes `plan_request`, `snapshot`, `status`; publishes `plan`, `status`.
 
-use crate::common::{Clock, CommonArgs, Outcome, exit_code, init_tracing};
+use crate::common::{Clock, CommonArgs, Ending, Outcome, announce, exit_code, init_tracing};
+use crate::durable::LogWriter;
 use clap::Parser;
+use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::process::ExitCode;
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
-use terrain_msgs::bus::{Bus, MAX_PLAN_VALUES, Sub, Svc, slice_publisher, subscriber};
+use terrain_msgs::bus::{
+    Bus, MAX_PLAN_VALUES, Pub, Sub, Svc, slice_publisher, stream_publisher, subscriber,
+};
 use terrain_msgs::{
     PlanHeader, PlanParts, PlanRequest, SnapshotHeader, check_contract, decode_snapshot,
-    encode_plan, status,
+    encode_plan, monotonic_ns, role, status,
 };
 use terrain_planning::objective::MapView;
 use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
@@ -23,8 +31,8 @@ use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
 #[command(
     name = "terrain-planner",
     about = "Pipeline process: plans on the newest map snapshot (lattice, CMA-ES, IP, BO, RIG-tree or coverage)",
-    long_about = "Subscribes `terrain-ipp/v1/plan_request`, `terrain-ipp/v1/snapshot` and \
-                  `terrain-ipp/v1/status`; publishes `terrain-ipp/v1/plan` (PlanHeader + \
+    long_about = "Subscribes `terrain-ipp/v2/plan_request`, `terrain-ipp/v2/snapshot` and \
+                  `terrain-ipp/v2/status`; publishes `terrain-ipp/v2/plan` (PlanHeader + \
                   waypoints, lattice waypoints, segment durations, coefficients). In lockstep a \
                   request is answered on the first snapshot that includes every frame it asks \
                   for; in realtime on the newest snapshot. A snapshot of the wrong size or \
@@ -76,9 +84,31 @@ impl Latest {
     fn covers(&self, frames: u64) -> bool {
         self.sample.as_ref().is_some_and(|s| {
             let h = s.user_header();
-            h.frames_fused + h.rejected_batches >= frames
+            h.next_frame >= frames
         })
     }
+}
+
+pub const PLAN_LOG_KIND: &[u8; 4] = b"PLOG";
+
+/// A published plan: header words ([`PlanHeader::to_words`]), payload, and the request's start
+/// (a repeated request from the same start gets the same plan).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PlanRecord {
+    pub header: Vec<u64>,
+    pub payload: Vec<f64>,
+    pub start: [f64; 3],
+}
+
+fn send_plan(
+    plans: &Pub<[f64], PlanHeader>,
+    header: &PlanHeader,
+    payload: &[f64],
+) -> anyhow::Result<()> {
+    let mut sample = plans.loan_slice_uninit(payload.len())?;
+    *sample.user_header_mut() = *header;
+    sample.write_from_slice(payload).send()?;
+    Ok(())
 }
 
 pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -91,21 +121,70 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
     let requests = subscriber(&bus.plan_requests()?, "plan_request")?;
     let status_sub = subscriber(&bus.status()?, "status")?;
     let plans = slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?;
+    let status_pub = stream_publisher(&bus.status()?, "status")?;
     let mut latest = Latest {
         sub: subscriber(&bus.snapshots()?, "snapshot")?,
         sample: None,
         refused: 0,
     };
+    let state = common.role_state("planner")?;
+    let mut published: BTreeMap<u64, PlanRecord> = BTreeMap::new();
+    let mut log = match &state {
+        Some(dir) => {
+            let (w, c) = LogWriter::open::<PlanRecord>(
+                &dir.join("plans.bin"),
+                PLAN_LOG_KIND,
+                config.pipeline.fsync,
+            )?;
+            for r in c.records {
+                match PlanHeader::from_words(&r.header) {
+                    Some(h) => {
+                        published.insert(h.plan, r);
+                    }
+                    None => anyhow::bail!(
+                        "plan log {}: a record has {} header words",
+                        dir.join("plans.bin").display(),
+                        r.header.len()
+                    ),
+                }
+            }
+            if !published.is_empty() {
+                tracing::info!("planner: {} plans on record", published.len());
+            }
+            Some(w)
+        }
+        None => None,
+    };
+    announce(
+        &status_pub,
+        role::PLANNER,
+        published.len() as u64,
+        common.incarnation,
+    )?;
+    let mut ending = Ending::new(state.is_some(), config);
+    let mut done = false;
     let mut pending: Option<(PlanRequest, Instant)> = None;
     loop {
         while let Some(s) = status_sub.receive()? {
-            if s.payload().kind == status::DONE {
-                tracing::info!(
-                    "planner: mission over, {} snapshots refused",
-                    latest.refused
-                );
-                return Ok(Outcome::Done);
+            let s = *s.payload();
+            ending.observe(s.kind);
+            match s.kind {
+                status::DONE => done = true,
+                status::STARTED if s.plan == role::RECORDER => {
+                    for r in published.values() {
+                        let h = PlanHeader::from_words(&r.header).expect("checked when stored");
+                        send_plan(&plans, &h, &r.payload)?;
+                    }
+                }
+                _ => {}
             }
+        }
+        if ending.may_exit(done) {
+            tracing::info!(
+                "planner: mission over, {} snapshots refused",
+                latest.refused
+            );
+            return Ok(Outcome::Done);
         }
         while let Some(r) = requests.receive()? {
             let r = *r.payload();
@@ -113,6 +192,17 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
                 Ok(()) => pending = Some((r, Instant::now())),
                 Err(e) => tracing::error!("planner: refused request: {e}"),
             }
+        }
+        // A request answered before (the executor restarted): the same plan again.
+        if let Some((r, _)) = &pending
+            && let Some(rec) = published.get(&r.plan)
+            && rec.start == r.start
+        {
+            let h = PlanHeader::from_words(&rec.header).expect("checked when stored");
+            send_plan(&plans, &h, &rec.payload)?;
+            tracing::info!("planner: plan {} sent again", r.plan);
+            pending = None;
+            continue;
         }
         latest.refresh(&grid)?;
         let ready = match (&pending, common.clock) {
@@ -124,6 +214,7 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
             let snapshot = latest.sample.as_ref().expect("ready implies a snapshot");
             let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
             let version = snapshot.user_header().version;
+            let capture_ns = snapshot.user_header().capture_ns;
             let view = MapView { grid, mean, cov };
             let (mut header, payload, duration) = make_plan(
                 config,
@@ -142,9 +233,18 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
                 .as_ref()
                 .map_or(version, |s| s.user_header().version);
             header.planning_s = received.elapsed().as_secs_f64();
-            let mut sample = plans.loan_slice_uninit(payload.len())?;
-            *sample.user_header_mut() = header;
-            sample.write_from_slice(&payload).send()?;
+            header.snapshot_capture_ns = capture_ns;
+            header.published_ns = monotonic_ns();
+            let record = PlanRecord {
+                header: header.to_words(),
+                payload,
+                start: request.start,
+            };
+            if let Some(w) = &mut log {
+                w.append(&record)?;
+            }
+            send_plan(&plans, &header, &record.payload)?;
+            published.insert(header.plan, record);
             tracing::info!(
                 "planner: plan {}: {} waypoints, {duration:.1} s, {} evaluations in {:.2} s (snapshot {version}, newest {})",
                 header.plan,

@@ -1,10 +1,18 @@
 //! **recorder**: listens to everything and, when the mission is over, writes the same run
-//! directory as `terrain-ipp sim` (metrics against the seed's ground truth after every frame).
+//! directory as `terrain-ipp sim` (metrics against the seed's ground truth after every frame),
+//! then announces FINISHED.
 //!
-//! Subscribes `capture`, `measurements`, `frames`, `snapshot`, `plan`, `status`.
+//! Supervised (`--state-dir`), everything it receives goes to a journal first; a restarted
+//! recorder replays it and announces itself, and fusion (frame reports), the planner (plans) and
+//! the executor (status history) resend what it may have missed. Frames are kept by number, so
+//! a resend is recorded once.
+//!
+//! Subscribes `frames`, `snapshot`, `plan`, `status`; publishes `status`.
 
-use crate::common::{CommonArgs, Outcome, exit_code, init_tracing};
+use crate::common::{CommonArgs, Outcome, announce, exit_code, init_tracing};
+use crate::durable::LogWriter;
 use clap::Parser;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::path::PathBuf;
@@ -13,11 +21,10 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
-use terrain_msgs::SnapshotHeader;
-use terrain_msgs::bus::{Bus, Svc, subscriber};
+use terrain_msgs::bus::{Bus, Pub, Svc, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
-    PlanHeader, PlanParts, check_contract, decode_batch, decode_frame, decode_plan,
-    decode_snapshot, status,
+    CONTRACT_VERSION, MEASUREMENT_F64S, PlanHeader, PlanParts, SnapshotHeader, StatusEvent,
+    check_contract, decode_frame, decode_plan, decode_snapshot, measurement_f64s, role, status,
 };
 use terrain_planning::trajectory::Trajectory;
 use terrain_sim::ground_truth::GroundTruth;
@@ -30,11 +37,12 @@ use terrain_sim::rundir::{RunDir, RunLog};
 #[command(
     name = "terrain-recorder",
     about = "Pipeline process: records the mission and writes its run directory",
-    long_about = "Subscribes `terrain-ipp/v1/capture`, `terrain-ipp/v1/measurements`, \
-                  `terrain-ipp/v1/frames`, `terrain-ipp/v1/snapshot`, `terrain-ipp/v1/plan` and \
-                  `terrain-ipp/v1/status`. After the executor's DONE and the snapshot that \
-                  includes the last frame, writes --out like `terrain-ipp sim` (map, metrics \
-                  after each frame, measurements, plans, flown trajectory, figures, summary)."
+    long_about = "Subscribes `terrain-ipp/v2/frames`, `terrain-ipp/v2/snapshot`, \
+                  `terrain-ipp/v2/plan` and `terrain-ipp/v2/status`; publishes \
+                  `terrain-ipp/v2/status` (STARTED, FINISHED). After the executor's DONE and the \
+                  snapshot that includes the last frame, writes --out like `terrain-ipp sim` \
+                  (map, metrics after each frame, measurements, plans, flown trajectory, \
+                  figures, summary). With --state-dir it survives a crash."
 )]
 pub struct RecorderArgs {
     #[command(flatten)]
@@ -62,28 +70,167 @@ pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
 
 type Snapshot = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
 
+pub const JOURNAL_KIND: &[u8; 4] = b"RJRN";
+
+/// What the recorder journals.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Received {
+    Frame {
+        frame: u64,
+        plan: u64,
+        t_s: f64,
+        pose: [f64; 3],
+        update_s: f64,
+        mean: Vec<f64>,
+        variances: Vec<f64>,
+        measurements: Vec<[f64; MEASUREMENT_F64S]>,
+    },
+    Plan {
+        header: Vec<u64>,
+        payload: Vec<f64>,
+    },
+    Status {
+        kind: u32,
+        plan: u64,
+        frames: u64,
+        t_s: f64,
+        value: f64,
+    },
+}
+
 struct Flown {
     t_start_s: f64,
     flown_s: f64,
 }
 
+struct FrameData {
+    plan: u64,
+    t_s: f64,
+    pose: [f64; 3],
+    update_s: f64,
+    mean: Vec<f64>,
+    variances: Vec<f64>,
+    measurements: Vec<Measurement>,
+    metrics: MapMetrics,
+}
+
 #[derive(Default)]
 struct Record {
-    /// Plan of each frame (from the capture events).
-    frame_plan: BTreeMap<u64, u64>,
-    batches: BTreeMap<u64, Vec<Measurement>>,
-    log: RunLog,
-    frames: Vec<FrameSnapshot>,
-    fusion_s: Vec<f64>,
+    frames: BTreeMap<u64, FrameData>,
     plans: BTreeMap<u64, (PlanHeader, PlanParts)>,
     flown: BTreeMap<u64, Flown>,
-    hover_s: f64,
+    /// Hover time by the plan waited for (a resent event counts once).
+    hover_s: BTreeMap<u64, f64>,
     prior: Option<MapMetrics>,
     prior_build_s: f64,
     /// The newest valid snapshot, held in shared memory (copied once, at the end).
     final_map: Option<Snapshot>,
     done: Option<(f64, u64)>,
     refused: u64,
+}
+
+fn to_measurement(m: &[f64; MEASUREMENT_F64S]) -> Measurement {
+    Measurement {
+        block: terrain_mapping::Block {
+            row: m[0] as usize,
+            col: m[1] as usize,
+            rows: m[2] as usize,
+            cols: m[3] as usize,
+        },
+        value: m[4],
+        variance: m[5],
+    }
+}
+
+impl Record {
+    /// Takes one received item; false if it was known already (a resend).
+    fn take(&mut self, item: &Received, truth: &[f64], threshold: f64) -> bool {
+        match item {
+            Received::Frame {
+                frame,
+                plan,
+                t_s,
+                pose,
+                update_s,
+                mean,
+                variances,
+                measurements,
+            } => {
+                if self.frames.contains_key(frame) {
+                    return false;
+                }
+                let m = metrics::compute(mean, variances, truth, threshold);
+                tracing::info!(
+                    "t = {:6.1} s  capture {:>3} at ({:6.2}, {:6.2}, {:5.2}) m  Tr(P) = {:9.4}  RMSE = {:.4}",
+                    t_s,
+                    frame,
+                    pose[0],
+                    pose[1],
+                    pose[2],
+                    m.trace,
+                    m.rmse
+                );
+                self.frames.insert(
+                    *frame,
+                    FrameData {
+                        plan: *plan,
+                        t_s: *t_s,
+                        pose: *pose,
+                        update_s: *update_s,
+                        mean: mean.clone(),
+                        variances: variances.clone(),
+                        measurements: measurements.iter().map(to_measurement).collect(),
+                        metrics: m,
+                    },
+                );
+                true
+            }
+            Received::Plan { header, payload } => {
+                let Some(h) = PlanHeader::from_words(header) else {
+                    return false;
+                };
+                let Ok(parts) = decode_plan(&h, payload) else {
+                    return false;
+                };
+                let new = self.plans.get(&h.plan).is_none_or(|(old, _)| *old != h);
+                self.plans.insert(h.plan, (h, parts));
+                new
+            }
+            Received::Status {
+                kind,
+                plan,
+                frames,
+                t_s,
+                value,
+            } => match *kind {
+                status::PLAN_FLOWN => self
+                    .flown
+                    .insert(
+                        *plan,
+                        Flown {
+                            t_start_s: *t_s,
+                            flown_s: *value,
+                        },
+                    )
+                    .is_none(),
+                status::HOVER => self.hover_s.insert(*plan, *value).is_none(),
+                status::DONE => self.done.replace((*t_s, *frames)).is_none(),
+                _ => false,
+            },
+        }
+    }
+
+    /// The lowest frame not on record: where a restarted recorder asks fusion to replay from.
+    fn first_missing(&self) -> u64 {
+        let mut k = 0;
+        for f in self.frames.keys() {
+            if *f != k {
+                break;
+            }
+            k += 1;
+        }
+        k
+    }
 }
 
 pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -95,63 +242,70 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
     let threshold = config.metrics.interesting_threshold;
     let run_dir = RunDir::create(&args.out)?;
 
-    let captures = subscriber(&bus.captures()?, "capture")?;
-    let batches = subscriber(&bus.measurements()?, "measurements")?;
     let frames = subscriber(&bus.frames()?, "frames")?;
     let snapshots = subscriber(&bus.snapshots()?, "snapshot")?;
     let plans = subscriber(&bus.plans()?, "plan")?;
     let status_sub = subscriber(&bus.status()?, "status")?;
-    let mut r = Record {
-        log: RunLog::new(),
-        ..Record::default()
+    let status_pub = stream_publisher(&bus.status()?, "status")?;
+    let mut r = Record::default();
+    let mut journal = match common.role_state("recorder")? {
+        Some(dir) => {
+            let (w, c) = LogWriter::open::<Received>(
+                &dir.join("journal.bin"),
+                JOURNAL_KIND,
+                config.pipeline.fsync,
+            )?;
+            for item in &c.records {
+                r.take(item, &truth.values, threshold);
+            }
+            if !c.records.is_empty() {
+                tracing::info!(
+                    "recorder: restored {} frames, {} plans from its journal",
+                    r.frames.len(),
+                    r.plans.len()
+                );
+            }
+            Some(w)
+        }
+        None => None,
+    };
+    announce(
+        &status_pub,
+        role::RECORDER,
+        r.first_missing(),
+        common.incarnation,
+    )?;
+    let mut keep = |r: &mut Record, item: Received| -> anyhow::Result<()> {
+        if r.take(&item, &truth.values, threshold)
+            && let Some(w) = &mut journal
+        {
+            w.append(&item)?;
+        }
+        Ok(())
     };
     let mut waited_final = Duration::ZERO;
     loop {
-        while let Some(c) = captures.receive()? {
-            let c = c.payload();
-            r.frame_plan.insert(c.frame, c.plan);
-        }
-        while let Some(s) = batches.receive()? {
-            match decode_batch(s.user_header(), s.payload(), &grid) {
-                Ok(b) => {
-                    r.batches.insert(s.user_header().frame, b);
-                }
-                Err(e) => {
-                    r.refused += 1;
-                    tracing::warn!("recorder: not recording a refused batch: {e}");
-                }
-            }
-        }
         while let Some(s) = frames.receive()? {
             let h = *s.user_header();
-            let (mean, variances) = match decode_frame(&h, s.payload(), &grid) {
-                Ok(v) => v,
+            match decode_frame(&h, s.payload(), &grid) {
+                Ok(parts) => keep(
+                    &mut r,
+                    Received::Frame {
+                        frame: h.frame,
+                        plan: h.plan,
+                        t_s: h.t_s,
+                        pose: h.pose,
+                        update_s: h.update_s,
+                        mean: parts.mean.to_vec(),
+                        variances: parts.variances.to_vec(),
+                        measurements: parts.measurements.iter().map(measurement_f64s).collect(),
+                    },
+                )?,
                 Err(e) => {
                     r.refused += 1;
                     tracing::error!("recorder: refused frame report: {e}");
-                    continue;
                 }
-            };
-            let batch = r.batches.remove(&h.frame).unwrap_or_default();
-            let m = metrics::compute(mean, variances, &truth.values, threshold);
-            r.log
-                .frame(h.frame, h.t_s, (h.pose[0], h.pose[1], h.pose[2]), &batch, m);
-            r.frames.push(FrameSnapshot {
-                t_s: h.t_s,
-                mean: mean.to_vec(),
-                variances: variances.to_vec(),
-            });
-            r.fusion_s.push(h.update_s);
-            tracing::info!(
-                "t = {:6.1} s  capture {:>3} at ({:6.2}, {:6.2}, {:5.2}) m  Tr(P) = {:9.4}  RMSE = {:.4}",
-                h.t_s,
-                h.frame,
-                h.pose[0],
-                h.pose[1],
-                h.pose[2],
-                m.trace,
-                m.rmse
-            );
+            }
         }
         while let Some(s) = snapshots.receive()? {
             let h = *s.user_header();
@@ -163,7 +317,7 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                     continue;
                 }
             };
-            if h.version == 0 {
+            if h.version == 0 && h.epoch == 0 {
                 let variances: Vec<f64> = (0..grid.cells())
                     .map(|i| cov[i * grid.cells() + i])
                     .collect();
@@ -177,9 +331,13 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         while let Some(s) = plans.receive()? {
             let h = *s.user_header();
             match decode_plan(&h, s.payload()) {
-                Ok(p) => {
-                    r.plans.insert(h.plan, (h, p));
-                }
+                Ok(_) => keep(
+                    &mut r,
+                    Received::Plan {
+                        header: h.to_words(),
+                        payload: s.payload().to_vec(),
+                    },
+                )?,
                 Err(e) => {
                     r.refused += 1;
                     tracing::error!("recorder: refused plan: {e}");
@@ -192,27 +350,36 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                 r.refused += 1;
                 continue;
             }
-            match s.kind {
-                status::PLAN_FLOWN => {
-                    r.flown.insert(
-                        s.plan,
-                        Flown {
-                            t_start_s: s.t_s,
-                            flown_s: s.value,
-                        },
-                    );
-                }
-                status::HOVER => r.hover_s += s.value,
-                status::DONE => r.done = Some((s.t_s, s.frames)),
-                _ => {}
+            if matches!(s.kind, status::PLAN_FLOWN | status::HOVER | status::DONE) {
+                keep(
+                    &mut r,
+                    Received::Status {
+                        kind: s.kind,
+                        plan: s.plan,
+                        frames: s.frames,
+                        t_s: s.t_s,
+                        value: s.value,
+                    },
+                )?;
             }
         }
         let closing = r.final_map.as_ref().map(|s| *s.user_header());
         if let (Some((_, frames_total)), Some(h)) = (r.done, closing)
-            && h.frames_fused + h.rejected_batches >= frames_total
-            && r.log.metrics.len() as u64 >= h.frames_fused
+            && h.next_frame >= frames_total
+            && r.frames.len() as u64 >= h.frames_fused
         {
-            return finish(args, config, run_dir, r, truth, grid);
+            let outcome = finish(args, config, run_dir, r, truth, grid)?;
+            announce_finished(&status_pub)?;
+            // A dropped publisher takes its unread samples along: stay until the others, who
+            // leave on FINISHED, have read it (or a few seconds).
+            let status_service = bus.status()?;
+            let t0 = std::time::Instant::now();
+            while subscribers(&status_service) > 1 && t0.elapsed() < Duration::from_secs(5) {
+                if !bus.wait(poll) {
+                    break;
+                }
+            }
+            return Ok(outcome);
         }
         if r.done.is_some() {
             waited_final += poll;
@@ -227,6 +394,15 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
     }
 }
 
+fn announce_finished(status_pub: &Pub<StatusEvent>) -> anyhow::Result<()> {
+    status_pub.send_copy(StatusEvent {
+        contract: CONTRACT_VERSION,
+        kind: status::FINISHED,
+        ..Default::default()
+    })?;
+    Ok(())
+}
+
 fn finish(
     args: &RecorderArgs,
     config: &Config,
@@ -237,7 +413,9 @@ fn finish(
 ) -> anyhow::Result<Outcome> {
     let (mission_time_s, _) = r.done.expect("finish after DONE");
     let snapshot = r.final_map.take().expect("finish with the final map");
-    let rejected = snapshot.user_header().rejected_batches;
+    let final_header = *snapshot.user_header();
+    let rejected = final_header.rejected_batches;
+    let plan_of_frames: Vec<u64> = r.frames.values().map(|f| f.plan).collect();
     let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
     let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
     map.mean = mean.to_vec();
@@ -261,6 +439,32 @@ fn finish(
         }
     };
     let opts_coeffs = config.planning.polynomial_coeffs;
+    let mut log = RunLog::new();
+    let mut frames = Vec::with_capacity(r.frames.len());
+    let mut fusion_s = Vec::with_capacity(r.frames.len());
+    for (frame, f) in &r.frames {
+        log.frame(
+            *frame,
+            f.t_s,
+            (f.pose[0], f.pose[1], f.pose[2]),
+            &f.measurements,
+            f.metrics,
+        );
+        fusion_s.push(f.update_s);
+    }
+    for f in std::mem::take(&mut r.frames).into_values() {
+        frames.push(FrameSnapshot {
+            t_s: f.t_s,
+            mean: f.mean,
+            variances: f.variances,
+        });
+    }
+    let frame_plans: Vec<(u64, f64)> = log
+        .metrics
+        .iter()
+        .zip(&plan_of_frames)
+        .map(|((t, _), p)| (*p, *t))
+        .collect();
     let mut plans = Vec::new();
     let mut path = Vec::new();
     let mut next_tick: u64 = 0;
@@ -284,11 +488,10 @@ fn finish(
             path.push((t_abs, trajectory.position(t_abs - f.t_start_s)));
             next_tick += 1;
         }
-        let times: Vec<f64> = r
-            .frame_plan
+        let times: Vec<f64> = frame_plans
             .iter()
-            .filter(|(_, p)| *p == index)
-            .filter_map(|(frame, _)| r.log.metrics.get(*frame as usize).map(|(t, _)| *t))
+            .filter(|(p, _)| p == index)
+            .map(|(_, t)| *t)
             .collect();
         planning_s.push(h.planning_s);
         plans.push(PlanRecord {
@@ -316,12 +519,12 @@ fn finish(
         truth,
         map,
         prior_metrics,
-        log: r.log,
+        log,
         trajectory: path,
         plans,
-        frames: r.frames,
+        frames,
         prior_build_s,
-        fusion_s: r.fusion_s,
+        fusion_s,
         mission_time_s,
     };
     let extra = serde_json::json!({
@@ -330,11 +533,14 @@ fn finish(
         "domain": args.common.domain,
         "pipeline": {
             "batches_refused_by_fusion": rejected,
+            "frames_skipped_by_fusion": final_header.skipped_frames,
+            "duplicate_batches_dropped_by_fusion": final_header.duplicate_batches,
+            "fusion_epoch": final_header.epoch,
             "messages_refused_by_recorder": r.refused,
-            "hover_s": r.hover_s,
+            "hover_s": r.hover_s.values().sum::<f64>(),
             "planning_wall_s": planning_s,
             "planning_charged_s": if args.common.clock == crate::common::Clock::Realtime {
-                r.hover_s
+                r.hover_s.values().sum::<f64>()
             } else {
                 0.0
             },

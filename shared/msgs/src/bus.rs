@@ -3,14 +3,14 @@
 //! whose settings disagree with its creator's).
 //!
 //! QoS: the streams that must not lose anything (captures, measurement batches, frame reports,
-//! plan requests, plans, status) have safe overflow off, publishers that retry until delivered,
+//! plan requests, plans, acks, status) have safe overflow off, publishers that retry until delivered,
 //! and buffers far larger than one plan's worth of frames. The snapshot service has safe
 //! overflow on, history 1 and a one-sample buffer: a slow planner always gets the newest map and
 //! can never hold fusion back.
 
 use crate::{
-    BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, SnapshotHeader, StatusEvent,
-    WireMeasurement, service,
+    AckEvent, BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, SnapshotHeader,
+    StatusEvent, WireMeasurement, service,
 };
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -46,6 +46,9 @@ pub const MAX_PLAN_VALUES: usize = 1 << 16;
 pub const STREAM_BUFFER: usize = 256;
 /// Processes that may subscribe to one stream service.
 pub const MAX_SUBSCRIBERS: usize = 16;
+/// Publishers of one stream: every process announces itself on `status`; a restarted process
+/// opens new ports while its dead predecessor's are being cleaned up.
+pub const MAX_PUBLISHERS: usize = 12;
 /// Processes that may subscribe to the snapshot service. iceoryx2 preallocates a data segment of
 /// about subscribers x (buffer + borrowed) + history samples of n + n^2 f64 each (20.5 MB at
 /// n = 1600), virtual until touched; keep it small for companion computers with a small /dev/shm.
@@ -57,25 +60,54 @@ pub fn domain_config(domain: &str) -> Result<Config, BusError> {
     let mut config = Config::default();
     config.global.prefix = FileName::new(format!("{domain}_").as_bytes())
         .map_err(err(format!("domain `{domain}`")))?;
+    // Processes start together and open the same services at once; on a loaded companion
+    // computer a peer's creation can take longer than iceoryx2's default second.
+    config.global.creation_timeout = Duration::from_secs(5);
     Ok(config)
 }
+
+/// Opens a service, retrying for a while when another process is creating it at the same
+/// moment (iceoryx2 reports `HangsInCreation` or a not-yet-complete service instead of waiting).
+macro_rules! open_retrying {
+    ($name:expr, $open:expr) => {{
+        let name: &str = $name;
+        let t0 = std::time::Instant::now();
+        loop {
+            match $open {
+                Ok(f) => break Ok(f),
+                Err(e) if t0.elapsed() < OPEN_RETRY => {
+                    let _ = e;
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                Err(e) => break Err(err(format!("open service `{name}`"))(e)),
+            }
+        }
+    }};
+}
+
+/// How long opening a service is retried while a peer creates it.
+const OPEN_RETRY: Duration = Duration::from_secs(10);
 
 /// Opens a non-overflowing stream service with the project's settings.
 macro_rules! stream {
     ($bus:expr, $payload:ty, $header:ty, $name:expr) => {{
         let name: &str = $name;
-        $bus.node
-            .service_builder(&name.try_into().map_err(err(format!("service `{name}`")))?)
-            .publish_subscribe::<$payload>()
-            .user_header::<$header>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(STREAM_BUFFER)
-            .history_size(0)
-            .max_subscribers(MAX_SUBSCRIBERS)
-            .max_publishers(4)
-            .max_nodes(MAX_SUBSCRIBERS + 8)
-            .open_or_create()
-            .map_err(err(format!("open service `{name}`")))
+        let service_name: ServiceName =
+            name.try_into().map_err(err(format!("service `{name}`")))?;
+        open_retrying!(
+            name,
+            $bus.node
+                .service_builder(&service_name)
+                .publish_subscribe::<$payload>()
+                .user_header::<$header>()
+                .enable_safe_overflow(false)
+                .subscriber_max_buffer_size(STREAM_BUFFER)
+                .history_size(0)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .max_publishers(MAX_PUBLISHERS)
+                .max_nodes(MAX_SUBSCRIBERS + 8)
+                .open_or_create()
+        )
     }};
 }
 
@@ -128,25 +160,33 @@ impl Bus {
         stream!(self, [f64], PlanHeader, service::PLAN)
     }
 
+    pub fn acks(&self) -> Result<PortFactory<Svc, AckEvent, ()>, BusError> {
+        stream!(self, AckEvent, (), service::ACK)
+    }
+
     pub fn status(&self) -> Result<PortFactory<Svc, StatusEvent, ()>, BusError> {
         stream!(self, StatusEvent, (), service::STATUS)
     }
 
     pub fn snapshots(&self) -> Result<PortFactory<Svc, [f64], SnapshotHeader>, BusError> {
         let name = service::SNAPSHOT;
-        self.node
-            .service_builder(&name.try_into().map_err(err(format!("service `{name}`")))?)
-            .publish_subscribe::<[f64]>()
-            .user_header::<SnapshotHeader>()
-            .enable_safe_overflow(true)
-            .subscriber_max_buffer_size(1)
-            .subscriber_max_borrowed_samples(2)
-            .history_size(1)
-            .max_subscribers(MAX_SNAPSHOT_SUBSCRIBERS)
-            .max_publishers(2)
-            .max_nodes(MAX_SUBSCRIBERS + 8)
-            .open_or_create()
-            .map_err(err(format!("open service `{name}`")))
+        let service_name: ServiceName =
+            name.try_into().map_err(err(format!("service `{name}`")))?;
+        open_retrying!(
+            name,
+            self.node
+                .service_builder(&service_name)
+                .publish_subscribe::<[f64]>()
+                .user_header::<SnapshotHeader>()
+                .enable_safe_overflow(true)
+                .subscriber_max_buffer_size(1)
+                .subscriber_max_borrowed_samples(2)
+                .history_size(1)
+                .max_subscribers(MAX_SNAPSHOT_SUBSCRIBERS)
+                .max_publishers(2)
+                .max_nodes(MAX_SUBSCRIBERS + 8)
+                .open_or_create()
+        )
     }
 }
 

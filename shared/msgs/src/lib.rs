@@ -15,7 +15,11 @@
 //! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major) | fusion -> planner, executor, recorder |
 //! | `plan_request` | [`PlanRequest`] | executor -> planner |
 //! | `plan` | [`PlanHeader`] + `[f64]` (waypoints, lattice waypoints, segment durations, coefficients) | planner -> executor, recorder |
-//! | `status` | [`StatusEvent`] | executor -> everyone |
+//! | `ack` | [`AckEvent`] | fusion -> ingest |
+//! | `status` | [`StatusEvent`] | executor (mission events), every process (STARTED), recorder (FINISHED) -> everyone |
+//!
+//! Timestamps named `*_ns` are `CLOCK_MONOTONIC` nanoseconds ([`monotonic_ns`]): one clock for
+//! every process of a machine, so a hop's latency is a difference of two of them.
 
 pub mod bus;
 
@@ -23,18 +27,32 @@ use iceoryx2::prelude::ZeroCopySend;
 use terrain_mapping::{Block, Grid, Measurement};
 
 /// Bumped whenever a payload's layout or meaning changes.
-pub const CONTRACT_VERSION: u32 = 1;
+pub const CONTRACT_VERSION: u32 = 2;
 
 /// Service names, under one root that includes the contract version.
 pub mod service {
-    pub const ROOT: &str = "terrain-ipp/v1";
-    pub const CAPTURE: &str = "terrain-ipp/v1/capture";
-    pub const MEASUREMENTS: &str = "terrain-ipp/v1/measurements";
-    pub const FRAMES: &str = "terrain-ipp/v1/frames";
-    pub const SNAPSHOT: &str = "terrain-ipp/v1/snapshot";
-    pub const PLAN_REQUEST: &str = "terrain-ipp/v1/plan_request";
-    pub const PLAN: &str = "terrain-ipp/v1/plan";
-    pub const STATUS: &str = "terrain-ipp/v1/status";
+    pub const ROOT: &str = "terrain-ipp/v2";
+    pub const CAPTURE: &str = "terrain-ipp/v2/capture";
+    pub const MEASUREMENTS: &str = "terrain-ipp/v2/measurements";
+    pub const FRAMES: &str = "terrain-ipp/v2/frames";
+    pub const SNAPSHOT: &str = "terrain-ipp/v2/snapshot";
+    pub const PLAN_REQUEST: &str = "terrain-ipp/v2/plan_request";
+    pub const PLAN: &str = "terrain-ipp/v2/plan";
+    pub const ACK: &str = "terrain-ipp/v2/ack";
+    pub const STATUS: &str = "terrain-ipp/v2/status";
+}
+
+/// `CLOCK_MONOTONIC` in nanoseconds: shared by every process of one machine.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 /// A capture the executor asks for: the camera fires at `pose` at mission time `t_s`.
@@ -51,6 +69,8 @@ pub struct CaptureEvent {
     pub t_s: f64,
     /// x, y, altitude (m).
     pub pose: [f64; 3],
+    /// When the camera fired ([`monotonic_ns`]).
+    pub capture_ns: u64,
 }
 
 /// Header of one measurement batch (one camera frame).
@@ -61,10 +81,16 @@ pub struct BatchHeader {
     pub contract: u32,
     pub _reserved: u32,
     pub frame: u64,
+    /// Plan during which the frame was taken.
+    pub plan: u64,
     pub t_s: f64,
     pub pose: [f64; 3],
     /// Must equal the payload's length.
     pub count: u64,
+    /// The capture's time, carried along ([`monotonic_ns`]).
+    pub capture_ns: u64,
+    /// When ingest published the batch (a resend carries the time of the resend).
+    pub sent_ns: u64,
 }
 
 /// One measurement: a block of cells (lowest row and column, extent), its value and variance.
@@ -93,7 +119,10 @@ impl From<&Measurement> for WireMeasurement {
     }
 }
 
-/// Header of a fused frame's report to the recorder; payload: mean (n) then variances (n).
+/// Header of a fused frame's report to the recorder; payload: mean (n), variances (n), then
+/// the frame's measurements, [`MEASUREMENT_F64S`] values each (row, col, rows, cols, value,
+/// variance): everything the run directory needs about a frame, in one message that fusion
+/// can replay from its journal.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("terrain_ipp::FrameHeader")]
@@ -101,12 +130,20 @@ pub struct FrameHeader {
     pub contract: u32,
     pub _reserved: u32,
     pub frame: u64,
+    pub plan: u64,
     pub t_s: f64,
     pub pose: [f64; 3],
     /// Wall time of the Kalman update (s).
     pub update_s: f64,
     pub cells: u64,
+    pub measurements: u64,
+    pub capture_ns: u64,
+    /// When the frame was fused ([`monotonic_ns`]).
+    pub fused_ns: u64,
 }
+
+/// f64 values per measurement in a frame report.
+pub const MEASUREMENT_F64S: usize = 6;
 
 /// Header of a map snapshot; payload: mean (n) then the full covariance (n x n, row-major).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -115,9 +152,14 @@ pub struct FrameHeader {
 pub struct SnapshotHeader {
     pub contract: u32,
     pub _reserved: u32,
-    /// 0 for the prior, +1 per published snapshot.
+    /// 0 for the prior, +1 per published snapshot (restarts at 0 when fusion restarts without
+    /// a state directory; continues from its checkpoint with one).
     pub version: u64,
+    /// Batches fused into this map.
     pub frames_fused: u64,
+    /// Frames handled in capture order: every frame below it is fused, refused or skipped. A
+    /// lockstep planner waits for `next_frame >= frames_required`.
+    pub next_frame: u64,
     /// Mission time of the last fused frame (0 for the prior).
     pub t_s: f64,
     pub rows: u64,
@@ -126,6 +168,16 @@ pub struct SnapshotHeader {
     pub origin_m: [f64; 2],
     /// Batches fusion refused so far.
     pub rejected_batches: u64,
+    /// Frames given up after `pipeline.gap_timeout_s` of waiting for them.
+    pub skipped_frames: u64,
+    /// Batches that arrived again after being handled (resends), dropped.
+    pub duplicate_batches: u64,
+    /// Fusion's incarnation: 0, +1 per restart.
+    pub epoch: u64,
+    /// Capture time of the newest fused frame (0 for the prior).
+    pub capture_ns: u64,
+    /// When the snapshot was published ([`monotonic_ns`]).
+    pub published_ns: u64,
     /// Wall time fusion took to build the prior (s).
     pub prior_build_s: f64,
 }
@@ -146,6 +198,8 @@ pub struct PlanRequest {
 
 /// Length of [`PlanHeader::note`].
 pub const NOTE_BYTES: usize = 120;
+/// Length of [`PlanHeader::to_words`].
+pub const PLAN_HEADER_WORDS: usize = 20 + NOTE_BYTES / 8;
 
 /// Header of a plan; payload: waypoints (3 w), lattice waypoints (3 l), segment durations (s),
 /// polynomial coefficients (s x 3 x coeffs, normalised time, as `Trajectory::coefficients`).
@@ -177,6 +231,10 @@ pub struct PlanHeader {
     pub optimise_s: f64,
     /// Wall time from request to publication (s).
     pub planning_s: f64,
+    /// Capture time of the newest frame in the snapshot planned on ([`monotonic_ns`]).
+    pub snapshot_capture_ns: u64,
+    /// When the plan was published.
+    pub published_ns: u64,
     /// Set when a fallback plan was flown: why (UTF-8, zero-padded).
     pub note: [u8; NOTE_BYTES],
 }
@@ -203,6 +261,8 @@ impl Default for PlanHeader {
             lattice_s: 0.0,
             optimise_s: 0.0,
             planning_s: 0.0,
+            snapshot_capture_ns: 0,
+            published_ns: 0,
             note: [0; NOTE_BYTES],
         }
     }
@@ -222,6 +282,78 @@ impl PlanHeader {
         (end > 0).then(|| String::from_utf8_lossy(&self.note[..end]).into_owned())
     }
 
+    /// The header as 64-bit words (f64 by their bits), for a process's durable plan log.
+    pub fn to_words(&self) -> Vec<u64> {
+        let mut w = vec![
+            u64::from(self.contract) | (u64::from(self.last) << 32),
+            self.plan,
+            self.waypoints,
+            self.lattice_waypoints,
+            self.segments,
+            self.coeffs,
+            self.derivative,
+            self.snapshot_version,
+            self.snapshot_newest,
+            self.evaluations,
+            self.lattice_evaluations,
+        ];
+        w.extend(
+            [
+                self.objective,
+                self.lattice_objective,
+                self.gain,
+                self.precompute_s,
+                self.lattice_s,
+                self.optimise_s,
+                self.planning_s,
+            ]
+            .map(f64::to_bits),
+        );
+        w.extend([self.snapshot_capture_ns, self.published_ns]);
+        w.extend(
+            self.note
+                .chunks_exact(8)
+                .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))),
+        );
+        w
+    }
+
+    /// Inverse of [`PlanHeader::to_words`]; None if the word count is wrong.
+    pub fn from_words(w: &[u64]) -> Option<Self> {
+        if w.len() != PLAN_HEADER_WORDS {
+            return None;
+        }
+        let f = |i: usize| f64::from_bits(w[i]);
+        let mut note = [0u8; NOTE_BYTES];
+        for (chunk, word) in note.chunks_exact_mut(8).zip(&w[20..]) {
+            chunk.copy_from_slice(&word.to_le_bytes());
+        }
+        Some(Self {
+            contract: w[0] as u32,
+            last: (w[0] >> 32) as u32,
+            plan: w[1],
+            waypoints: w[2],
+            lattice_waypoints: w[3],
+            segments: w[4],
+            coeffs: w[5],
+            derivative: w[6],
+            snapshot_version: w[7],
+            snapshot_newest: w[8],
+            evaluations: w[9],
+            lattice_evaluations: w[10],
+            objective: f(11),
+            lattice_objective: f(12),
+            gain: f(13),
+            precompute_s: f(14),
+            lattice_s: f(15),
+            optimise_s: f(16),
+            planning_s: f(17),
+            snapshot_capture_ns: w[18],
+            published_ns: w[19],
+            note,
+        })
+    }
+
     pub fn set_note(&mut self, text: &str) {
         self.note = [0; NOTE_BYTES];
         let mut end = text.len().min(NOTE_BYTES);
@@ -239,8 +371,59 @@ pub mod status {
     pub const PLAN_FLOWN: u32 = 1;
     /// The mission is over: `t_s` = mission time, `frames` = frames captured in all.
     pub const DONE: u32 = 2;
-    /// The executor hovered waiting for a late plan (realtime): `value` = seconds.
+    /// The executor hovered waiting for a late plan (realtime): `plan` = the plan waited
+    /// for, `value` = seconds.
     pub const HOVER: u32 = 3;
+    /// A process (re)started: `plan` = its [`role`](super::role) code, `frames` = where it
+    /// resumes (ingest: next capture it needs; fusion: next frame; recorder: next frame report),
+    /// `value` = its incarnation (0 first). Peers answer by resending what it may have missed.
+    pub const STARTED: u32 = 4;
+    /// The recorder wrote the run directory: everyone may exit.
+    pub const FINISHED: u32 = 5;
+}
+
+/// Role codes of [`status::STARTED`].
+pub mod role {
+    pub const INGEST: u64 = 1;
+    pub const FUSION: u64 = 2;
+    pub const PLANNER: u64 = 3;
+    pub const EXECUTOR: u64 = 4;
+    pub const RECORDER: u64 = 5;
+
+    pub fn name(code: u64) -> &'static str {
+        match code {
+            INGEST => "ingest",
+            FUSION => "fusion",
+            PLANNER => "planner",
+            EXECUTOR => "executor",
+            RECORDER => "recorder",
+            _ => "unknown",
+        }
+    }
+}
+
+/// What an [`AckEvent`] acknowledges.
+pub mod ack {
+    /// The batch of `frame` is fused and journaled.
+    pub const FUSED: u32 = 1;
+    /// The batch of `frame` was refused (it will never be fused; resending cannot help).
+    pub const REFUSED: u32 = 2;
+    /// The batch of `frame` was handled before; this copy was dropped.
+    pub const DUPLICATE: u32 = 3;
+    /// Fusion's state (on start and when asked): every frame below `next_frame` is handled.
+    pub const STATE: u32 = 4;
+}
+
+/// Fusion tells ingest what it has durably handled, so ingest can forget or resend batches.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::AckEvent")]
+pub struct AckEvent {
+    pub contract: u32,
+    pub kind: u32,
+    pub frame: u64,
+    pub next_frame: u64,
+    pub epoch: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -324,40 +507,65 @@ pub fn decode_batch(
         .iter()
         .enumerate()
         .map(|(i, w)| {
-            let block = Block {
-                row: w.row as usize,
-                col: w.col as usize,
-                rows: w.rows as usize,
-                cols: w.cols as usize,
-            };
-            if !block.fits(grid) {
-                return Err(field(
-                    format!("measurement[{i}].block"),
-                    format!("rows {}+{} cols {}+{}", w.row, w.rows, w.col, w.cols),
-                    "outside the map",
-                ));
-            }
-            if !w.value.is_finite() {
-                return Err(field(
-                    format!("measurement[{i}].value"),
-                    w.value.to_string(),
-                    "not finite",
-                ));
-            }
-            if !(w.variance.is_finite() && w.variance > 0.0) {
-                return Err(field(
-                    format!("measurement[{i}].variance"),
-                    w.variance.to_string(),
-                    "must be finite and > 0",
-                ));
-            }
-            Ok(Measurement {
-                block,
-                value: w.value,
-                variance: w.variance,
-            })
+            measurement(
+                WHAT,
+                i,
+                [w.row, w.col, w.rows, w.cols],
+                w.value,
+                w.variance,
+                grid,
+            )
         })
         .collect()
+}
+
+/// One measurement checked against the map: block on it, value finite, variance finite and > 0.
+fn measurement(
+    what: &'static str,
+    i: usize,
+    [row, col, rows, cols]: [u32; 4],
+    value: f64,
+    variance: f64,
+    grid: &Grid,
+) -> Result<Measurement, WireError> {
+    let field = |name: String, value: String, reason| WireError::Field {
+        what,
+        field: name,
+        value,
+        reason,
+    };
+    let block = Block {
+        row: row as usize,
+        col: col as usize,
+        rows: rows as usize,
+        cols: cols as usize,
+    };
+    if !block.fits(grid) {
+        return Err(field(
+            format!("measurement[{i}].block"),
+            format!("rows {row}+{rows} cols {col}+{cols}"),
+            "outside the map",
+        ));
+    }
+    if !value.is_finite() {
+        return Err(field(
+            format!("measurement[{i}].value"),
+            value.to_string(),
+            "not finite",
+        ));
+    }
+    if !(variance.is_finite() && variance > 0.0) {
+        return Err(field(
+            format!("measurement[{i}].variance"),
+            variance.to_string(),
+            "must be finite and > 0",
+        ));
+    }
+    Ok(Measurement {
+        block,
+        value,
+        variance,
+    })
 }
 
 /// Checks a snapshot against the map it should describe; returns (mean, covariance).
@@ -383,23 +591,85 @@ pub fn decode_snapshot<'a>(
     Ok(payload.split_at(n))
 }
 
-/// Checks a frame report; returns (mean, variances).
+/// A frame report's payload, checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameParts<'a> {
+    pub mean: &'a [f64],
+    pub variances: &'a [f64],
+    pub measurements: Vec<Measurement>,
+}
+
+/// Checks a frame report against the map: sizes, and every measurement as in [`decode_batch`].
 pub fn decode_frame<'a>(
     header: &FrameHeader,
     payload: &'a [f64],
     grid: &Grid,
-) -> Result<(&'a [f64], &'a [f64]), WireError> {
-    check_contract("frame report", header.contract)?;
+) -> Result<FrameParts<'a>, WireError> {
+    const WHAT: &str = "frame report";
+    check_contract(WHAT, header.contract)?;
     let n = grid.cells();
-    if header.cells != n as u64 || payload.len() != 2 * n {
+    if header.cells != n as u64 {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: "cells".into(),
+            value: header.cells.to_string(),
+            reason: "not the number of cells of this map",
+        });
+    }
+    let want = (header.measurements as usize)
+        .checked_mul(MEASUREMENT_F64S)
+        .and_then(|m| m.checked_add(2 * n));
+    if want != Some(payload.len()) {
         return Err(WireError::Length {
-            what: "frame report",
-            field: "cells",
-            header: header.cells,
+            what: WHAT,
+            field: "measurements",
+            header: header.measurements,
             payload: payload.len(),
         });
     }
-    Ok(payload.split_at(n))
+    let (mean, rest) = payload.split_at(n);
+    let (variances, wire) = rest.split_at(n);
+    let measurements = wire
+        .chunks_exact(MEASUREMENT_F64S)
+        .enumerate()
+        .map(|(i, m)| {
+            let mut coords = [0u32; 4];
+            for (k, (c, name)) in coords
+                .iter_mut()
+                .zip(["row", "col", "rows", "cols"])
+                .enumerate()
+            {
+                let v = m[k];
+                if !(v.fract() == 0.0 && (0.0..=f64::from(u32::MAX)).contains(&v)) {
+                    return Err(WireError::Field {
+                        what: WHAT,
+                        field: format!("measurement[{i}].{name}"),
+                        value: v.to_string(),
+                        reason: "not a cell index",
+                    });
+                }
+                *c = v as u32;
+            }
+            measurement(WHAT, i, coords, m[4], m[5], grid)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(FrameParts {
+        mean,
+        variances,
+        measurements,
+    })
+}
+
+/// A measurement as the [`MEASUREMENT_F64S`] values of a frame report.
+pub fn measurement_f64s(m: &Measurement) -> [f64; MEASUREMENT_F64S] {
+    [
+        m.block.row as f64,
+        m.block.col as f64,
+        m.block.rows as f64,
+        m.block.cols as f64,
+        m.value,
+        m.variance,
+    ]
 }
 
 /// A plan's payload split into its parts.
@@ -469,11 +739,11 @@ mod tests {
     fn header(count: u64) -> BatchHeader {
         BatchHeader {
             contract: CONTRACT_VERSION,
-            _reserved: 0,
             frame: 3,
             t_s: 1.0,
             pose: [0.0, 0.0, 5.0],
             count,
+            ..Default::default()
         }
     }
 
@@ -545,6 +815,37 @@ mod tests {
     }
 
     #[test]
+    fn frame_reports_carry_their_measurements_and_are_checked() {
+        let g = grid();
+        let n = g.cells();
+        let m = decode_batch(&header(1), &[good()], &g).unwrap();
+        let mut payload = vec![0.5; 2 * n];
+        payload.extend(measurement_f64s(&m[0]));
+        let h = FrameHeader {
+            contract: CONTRACT_VERSION,
+            cells: n as u64,
+            measurements: 1,
+            ..Default::default()
+        };
+        let parts = decode_frame(&h, &payload, &g).unwrap();
+        assert_eq!(parts.measurements, m);
+        assert_eq!(parts.mean.len(), n);
+        let mut frac = payload.clone();
+        frac[2 * n] = 1.5;
+        let e = decode_frame(&h, &frac, &g).unwrap_err().to_string();
+        assert!(e.contains("measurement[0].row = 1.5"), "{e}");
+        let mut var = payload.clone();
+        var[2 * n + 5] = 0.0;
+        let e = decode_frame(&h, &var, &g).unwrap_err().to_string();
+        assert!(e.contains("measurement[0].variance = 0"), "{e}");
+        let long = FrameHeader {
+            measurements: u64::MAX,
+            ..h
+        };
+        assert!(decode_frame(&long, &payload, &g).is_err());
+    }
+
+    #[test]
     fn snapshots_of_the_wrong_size_are_refused() {
         let g = grid();
         let n = g.cells();
@@ -560,6 +861,7 @@ mod tests {
             origin_m: [0.0, 0.0],
             rejected_batches: 0,
             prior_build_s: 0.0,
+            ..Default::default()
         };
         let ok = vec![0.0; n + n * n];
         let (mean, cov) = decode_snapshot(&h, &ok, &g).unwrap();
@@ -599,8 +901,12 @@ mod tests {
             optimise_s: 0.0,
             planning_s: 0.0,
             note: [0; NOTE_BYTES],
+            ..Default::default()
         };
         let payload = encode_plan(&parts);
+        h.set_note("fallback: lattice");
+        assert_eq!(PlanHeader::from_words(&h.to_words()), Some(h));
+        h.note = [0; NOTE_BYTES];
         assert_eq!(decode_plan(&h, &payload).unwrap(), parts);
         assert!(decode_plan(&h, &payload[1..]).is_err());
         assert_eq!(h.note_text(), None);

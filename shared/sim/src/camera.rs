@@ -27,6 +27,16 @@ impl Camera {
         }
     }
 
+    /// Position in the noise stream (ChaCha word offset): what a restarted ingest restores to
+    /// draw exactly the noise it would have drawn.
+    pub fn rng_position(&self) -> u128 {
+        self.rng.get_word_pos()
+    }
+
+    pub fn set_rng_position(&mut self, position: u128) {
+        self.rng.set_word_pos(position);
+    }
+
     /// One image from (x, y, h) as measurements: each block's mean of the truth plus noise with
     /// the filter's variance (or, under `authors-bug`, with the variance as standard deviation).
     pub fn capture(
