@@ -209,12 +209,22 @@ impl Default for PlanHeader {
 }
 
 impl PlanHeader {
-    /// Payload length the header announces.
+    /// Payload length the header announces: 3 w + 3 l + s + 3 s c values; `None` when the counts
+    /// overflow (no payload can be that long).
+    pub fn checked_payload_len(&self) -> Option<usize> {
+        let w = usize::try_from(self.waypoints).ok()?;
+        let l = usize::try_from(self.lattice_waypoints).ok()?;
+        let s = usize::try_from(self.segments).ok()?;
+        let c = usize::try_from(self.coeffs).ok()?;
+        let points = w.checked_add(l)?.checked_mul(3)?;
+        let coefficients = s.checked_mul(3)?.checked_mul(c)?;
+        points.checked_add(s)?.checked_add(coefficients)
+    }
+
+    /// Payload length the header announces; `usize::MAX` (longer than any payload) when the
+    /// counts overflow.
     pub fn payload_len(&self) -> usize {
-        let s = self.segments as usize;
-        3 * (self.waypoints as usize + self.lattice_waypoints as usize)
-            + s
-            + s * 3 * self.coeffs as usize
+        self.checked_payload_len().unwrap_or(usize::MAX)
     }
 
     pub fn note_text(&self) -> Option<String> {
@@ -275,7 +285,7 @@ pub enum WireError {
         reason: &'static str,
     },
     #[error(
-        "snapshot of a {rows} x {cols} map ({len} values) does not match this {want_rows} x {want_cols} map"
+        "snapshot: header says rows = {rows}, cols = {cols} and the payload holds {len} values; this map is {want_rows} x {want_cols} ({want_len} values: mean, then covariance)"
     )]
     SnapshotSize {
         rows: u64,
@@ -283,6 +293,26 @@ pub enum WireError {
         len: usize,
         want_rows: usize,
         want_cols: usize,
+        want_len: usize,
+    },
+    #[error(
+        "frame report: header says cells = {cells} and the payload holds {len} values; this map has {want_cells} cells ({want_len} values: mean, then variances)"
+    )]
+    FrameSize {
+        cells: u64,
+        len: usize,
+        want_cells: usize,
+        want_len: usize,
+    },
+    #[error(
+        "plan: header says waypoints = {waypoints}, lattice_waypoints = {lattice_waypoints}, segments = {segments}, coeffs = {coeffs} but the payload holds {len} values (needs segments >= 1, coeffs >= 1 and 3 waypoints + 3 lattice_waypoints + segments + 3 segments coeffs values)"
+    )]
+    PlanLength {
+        waypoints: u64,
+        lattice_waypoints: u64,
+        segments: u64,
+        coeffs: u64,
+        len: usize,
     },
 }
 
@@ -378,6 +408,7 @@ pub fn decode_snapshot<'a>(
             len: payload.len(),
             want_rows: grid.rows,
             want_cols: grid.cols,
+            want_len: n + n * n,
         });
     }
     Ok(payload.split_at(n))
@@ -392,11 +423,11 @@ pub fn decode_frame<'a>(
     check_contract("frame report", header.contract)?;
     let n = grid.cells();
     if header.cells != n as u64 || payload.len() != 2 * n {
-        return Err(WireError::Length {
-            what: "frame report",
-            field: "cells",
-            header: header.cells,
-            payload: payload.len(),
+        return Err(WireError::FrameSize {
+            cells: header.cells,
+            len: payload.len(),
+            want_cells: n,
+            want_len: 2 * n,
         });
     }
     Ok(payload.split_at(n))
@@ -414,12 +445,16 @@ pub struct PlanParts {
 pub fn decode_plan(header: &PlanHeader, payload: &[f64]) -> Result<PlanParts, WireError> {
     const WHAT: &str = "plan";
     check_contract(WHAT, header.contract)?;
-    if header.segments == 0 || header.coeffs == 0 || header.payload_len() != payload.len() {
-        return Err(WireError::Length {
-            what: WHAT,
-            field: "waypoints/segments/coeffs",
-            header: header.payload_len() as u64,
-            payload: payload.len(),
+    if header.segments == 0
+        || header.coeffs == 0
+        || header.checked_payload_len() != Some(payload.len())
+    {
+        return Err(WireError::PlanLength {
+            waypoints: header.waypoints,
+            lattice_waypoints: header.lattice_waypoints,
+            segments: header.segments,
+            coeffs: header.coeffs,
+            len: payload.len(),
         });
     }
     if let Some(i) = payload.iter().position(|v| !v.is_finite()) {
@@ -567,7 +602,7 @@ mod tests {
         assert!(decode_snapshot(&h, &ok[1..], &g).is_err());
         let wrong = SnapshotHeader { rows: 5, ..h };
         let e = decode_snapshot(&wrong, &ok, &g).unwrap_err().to_string();
-        assert!(e.contains("5 x 5"), "{e}");
+        assert!(e.contains("rows = 5, cols = 5"), "{e}");
     }
 
     #[test]
