@@ -19,13 +19,15 @@ pub const PAPER_SIM_TOML: &str = include_str!("../../../configs/paper-sim.toml")
 pub enum ConfigError {
     #[error("cannot read config file {path}: {reason}")]
     Io { path: String, reason: String },
-    #[error("{origin}:{line}:{column}: {table}{message}")]
+    #[error("{origin}:{line}:{column}: {table}{key}{message}")]
     Parse {
         origin: String,
         line: usize,
         column: usize,
         /// `in [section] ` prefix when the error sits inside a table.
         table: String,
+        /// ``key `section.key`: `` prefix when the error sits on a `key = value` line.
+        key: String,
         message: String,
     },
     #[error("config key `{key}` = {value}: {reason}")]
@@ -510,6 +512,22 @@ impl Config {
         let g = &self.grid;
         positive_count("grid.rows", g.rows)?;
         positive_count("grid.cols", g.cols)?;
+        // The fusion stores the n x n covariance: n^2 f64 must be addressable at all.
+        if g.rows
+            .checked_mul(g.cols)
+            .and_then(|n| n.checked_mul(n))
+            .and_then(|n2| n2.checked_mul(std::mem::size_of::<f64>()))
+            .is_none_or(|bytes| bytes > isize::MAX as usize)
+        {
+            return Err(ConfigError::invalid(
+                "grid.rows",
+                g.rows,
+                format!(
+                    "with `grid.cols` = {} the map's n x n covariance cannot be stored",
+                    g.cols
+                ),
+            ));
+        }
         positive("grid.resolution_m", g.resolution_m)?;
         finite("grid.origin_x_m", g.origin_x_m)?;
         finite("grid.origin_y_m", g.origin_y_m)?;
@@ -594,10 +612,10 @@ impl Config {
                         "the random-field source needs at least one radius",
                     ));
                 }
-                if let Some(&r) = gt.cluster_radii_cells.iter().find(|&&r| r == 0) {
+                if let Some(i) = gt.cluster_radii_cells.iter().position(|&r| r == 0) {
                     return Err(ConfigError::invalid(
-                        "ground_truth.cluster_radii_cells",
-                        r,
+                        &format!("ground_truth.cluster_radii_cells[{i}]"),
+                        gt.cluster_radii_cells[i],
                         "radii must be >= 1 cell",
                     ));
                 }
@@ -638,11 +656,24 @@ impl Config {
                 "must be > 0 (the camera needs height above the ground)",
             ));
         }
-        within("flight.start_x_m", f.start_x_m, f.x_min_m, f.x_max_m)?;
-        within("flight.start_y_m", f.start_y_m, f.y_min_m, f.y_max_m)?;
+        within(
+            "flight.start_x_m",
+            f.start_x_m,
+            ["flight.x_min_m", "flight.x_max_m"],
+            f.x_min_m,
+            f.x_max_m,
+        )?;
+        within(
+            "flight.start_y_m",
+            f.start_y_m,
+            ["flight.y_min_m", "flight.y_max_m"],
+            f.y_min_m,
+            f.y_max_m,
+        )?;
         within(
             "flight.start_altitude_m",
             f.start_altitude_m,
+            ALTITUDE_KEYS,
             f.altitude_min_m,
             f.altitude_max_m,
         )?;
@@ -732,6 +763,7 @@ impl Config {
         within(
             "coverage.altitude_m",
             cov.altitude_m,
+            ALTITUDE_KEYS,
             f.altitude_min_m,
             f.altitude_max_m,
         )?;
@@ -835,41 +867,79 @@ fn ordered(lo_key: &str, lo: f64, hi_key: &str, hi: f64) -> Result<(), ConfigErr
     }
 }
 
-fn within(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+const ALTITUDE_KEYS: [&str; 2] = ["flight.altitude_min_m", "flight.altitude_max_m"];
+
+fn within(key: &str, v: f64, bounds: [&str; 2], lo: f64, hi: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
         Err(ConfigError::invalid(
             key,
             v,
-            format!("must lie within the flight bounds [{lo}, {hi}]"),
+            format!(
+                "must lie within the flight bounds [{lo}, {hi}] (`{}`, `{}`)",
+                bounds[0], bounds[1]
+            ),
         ))
     }
 }
 
 /// Turns a toml error into one line: file, line, column, the enclosing `[table]`, the message.
 fn parse_error(e: &toml::de::Error, text: &str, origin: &str) -> ConfigError {
-    let (line, column, table) = match e.span() {
+    let (line, column, table, key) = match e.span() {
         Some(span) => {
             let before = &text[..span.start.min(text.len())];
             let line = before.matches('\n').count() + 1;
-            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
-            let table = before
-                .lines()
-                .rev()
+            let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+            let column = before.len() - line_start + 1;
+            // The enclosing table: the error's own line when it is a `[table]` header (a
+            // missing key is reported there), else the nearest header above it.
+            let line_text = text[line_start..].lines().next().unwrap_or("");
+            let header = std::iter::once(line_text)
+                .chain(before[..line_start].lines().rev())
                 .map(str::trim)
                 .find(|l| l.starts_with('['))
-                .map(|l| format!("in {} ", l.split('#').next().unwrap_or(l).trim()))
+                .map(|l| l.split('#').next().unwrap_or(l).trim());
+            let table = header.map(|h| format!("in {h} ")).unwrap_or_default();
+            // The key of the `key = value` line the error points into, under its table; an
+            // array of tables gets the index of its entry.
+            let key = line_text
+                .split_once('=')
+                .map(|(k, _)| k.trim())
+                .filter(|k| {
+                    !k.is_empty()
+                        && !k.starts_with('[')
+                        && !k.starts_with('#')
+                        && k.chars()
+                            .all(|c| c.is_ascii_alphanumeric() || "_-.\"'".contains(c))
+                })
+                .map(|k| match header {
+                    Some(h) if h.starts_with("[[") => {
+                        let index = before[..line_start]
+                            .lines()
+                            .filter(|l| l.trim().split('#').next().unwrap_or("").trim() == h)
+                            .count()
+                            .saturating_sub(1);
+                        let name = h.trim_matches(|c| c == '[' || c == ']').trim();
+                        format!("key `{name}[{index}].{k}`: ")
+                    }
+                    Some(h) => {
+                        let name = h.trim_matches(|c| c == '[' || c == ']').trim();
+                        format!("key `{name}.{k}`: ")
+                    }
+                    None => format!("key `{k}`: "),
+                })
                 .unwrap_or_default();
-            (line, column, table)
+            (line, column, table, key)
         }
-        None => (0, 0, String::new()),
+        None => (0, 0, String::new(), String::new()),
     };
     ConfigError::Parse {
         origin: origin.to_string(),
         line,
         column,
         table,
+        key,
         message: e.message().trim().replace('\n', " "),
     }
 }
