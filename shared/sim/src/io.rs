@@ -224,25 +224,34 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>, IoError> {
 }
 
 pub fn parse_poses(text: &str, path: &Path) -> Result<Vec<Pose>, IoError> {
+    // Spreadsheets save CSV with a byte-order mark; it is not part of the first column's name.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = text
         .lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let Some((_, header)) = lines.next() else {
+    let Some((header_index, header)) = lines.next() else {
         return Err(format_err(
             path,
             "empty file: expected a header `x,y,altitude`",
         ));
     };
+    let header_line = header_index + 1;
     let names: Vec<&str> = header.split(',').map(str::trim).collect();
     let find = |name: &str| names.iter().position(|n| *n == name);
-    for n in &names {
+    for (i, n) in names.iter().enumerate() {
         if !["x", "y", "altitude", "t_s"].contains(n) {
             return Err(format_err(
                 path,
                 format!(
-                    "line 1: unknown column `{n}` (expected x, y, altitude and optionally t_s)"
+                    "line {header_line}: unknown column `{n}` (expected x, y, altitude and optionally t_s)"
                 ),
+            ));
+        }
+        if names[..i].contains(n) {
+            return Err(format_err(
+                path,
+                format!("line {header_line}: column `{n}` appears twice in header `{header}`"),
             ));
         }
     }
@@ -250,7 +259,7 @@ pub fn parse_poses(text: &str, path: &Path) -> Result<Vec<Pose>, IoError> {
         find(name).ok_or_else(|| {
             format_err(
                 path,
-                format!("line 1: missing column `{name}` in header `{header}`"),
+                format!("line {header_line}: missing column `{name}` in header `{header}`"),
             )
         })
     };
