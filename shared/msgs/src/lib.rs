@@ -269,12 +269,22 @@ impl Default for PlanHeader {
 }
 
 impl PlanHeader {
-    /// Payload length the header announces.
+    /// Payload length the header announces: 3 w + 3 l + s + 3 s c values; `None` when the counts
+    /// overflow (no payload can be that long).
+    pub fn checked_payload_len(&self) -> Option<usize> {
+        let w = usize::try_from(self.waypoints).ok()?;
+        let l = usize::try_from(self.lattice_waypoints).ok()?;
+        let s = usize::try_from(self.segments).ok()?;
+        let c = usize::try_from(self.coeffs).ok()?;
+        let points = w.checked_add(l)?.checked_mul(3)?;
+        let coefficients = s.checked_mul(3)?.checked_mul(c)?;
+        points.checked_add(s)?.checked_add(coefficients)
+    }
+
+    /// Payload length the header announces; `usize::MAX` (longer than any payload) when the
+    /// counts overflow.
     pub fn payload_len(&self) -> usize {
-        let s = self.segments as usize;
-        3 * (self.waypoints as usize + self.lattice_waypoints as usize)
-            + s
-            + s * 3 * self.coeffs as usize
+        self.checked_payload_len().unwrap_or(usize::MAX)
     }
 
     pub fn note_text(&self) -> Option<String> {
@@ -458,7 +468,7 @@ pub enum WireError {
         reason: &'static str,
     },
     #[error(
-        "snapshot of a {rows} x {cols} map ({len} values) does not match this {want_rows} x {want_cols} map"
+        "snapshot: header says rows = {rows}, cols = {cols} and the payload holds {len} values; this map is {want_rows} x {want_cols} ({want_len} values: mean, then covariance)"
     )]
     SnapshotSize {
         rows: u64,
@@ -466,6 +476,27 @@ pub enum WireError {
         len: usize,
         want_rows: usize,
         want_cols: usize,
+        want_len: usize,
+    },
+    #[error(
+        "frame report: header says cells = {cells}, measurements = {measurements} and the payload holds {len} values; this map has {want_cells} cells ({want_len} values: mean, variances, then 6 per measurement)"
+    )]
+    FrameSize {
+        cells: u64,
+        measurements: u64,
+        len: usize,
+        want_cells: usize,
+        want_len: usize,
+    },
+    #[error(
+        "plan: header says waypoints = {waypoints}, lattice_waypoints = {lattice_waypoints}, segments = {segments}, coeffs = {coeffs} but the payload holds {len} values (needs segments >= 1, coeffs >= 1 and 3 waypoints + 3 lattice_waypoints + segments + 3 segments coeffs values)"
+    )]
+    PlanLength {
+        waypoints: u64,
+        lattice_waypoints: u64,
+        segments: u64,
+        coeffs: u64,
+        len: usize,
     },
 }
 
@@ -586,6 +617,7 @@ pub fn decode_snapshot<'a>(
             len: payload.len(),
             want_rows: grid.rows,
             want_cols: grid.cols,
+            want_len: n + n * n,
         });
     }
     Ok(payload.split_at(n))
@@ -608,23 +640,16 @@ pub fn decode_frame<'a>(
     const WHAT: &str = "frame report";
     check_contract(WHAT, header.contract)?;
     let n = grid.cells();
-    if header.cells != n as u64 {
-        return Err(WireError::Field {
-            what: WHAT,
-            field: "cells".into(),
-            value: header.cells.to_string(),
-            reason: "not the number of cells of this map",
-        });
-    }
     let want = (header.measurements as usize)
         .checked_mul(MEASUREMENT_F64S)
         .and_then(|m| m.checked_add(2 * n));
-    if want != Some(payload.len()) {
-        return Err(WireError::Length {
-            what: WHAT,
-            field: "measurements",
-            header: header.measurements,
-            payload: payload.len(),
+    if header.cells != n as u64 || want != Some(payload.len()) {
+        return Err(WireError::FrameSize {
+            cells: header.cells,
+            measurements: header.measurements,
+            len: payload.len(),
+            want_cells: n,
+            want_len: want.unwrap_or(usize::MAX),
         });
     }
     let (mean, rest) = payload.split_at(n);
@@ -684,12 +709,16 @@ pub struct PlanParts {
 pub fn decode_plan(header: &PlanHeader, payload: &[f64]) -> Result<PlanParts, WireError> {
     const WHAT: &str = "plan";
     check_contract(WHAT, header.contract)?;
-    if header.segments == 0 || header.coeffs == 0 || header.payload_len() != payload.len() {
-        return Err(WireError::Length {
-            what: WHAT,
-            field: "waypoints/segments/coeffs",
-            header: header.payload_len() as u64,
-            payload: payload.len(),
+    if header.segments == 0
+        || header.coeffs == 0
+        || header.checked_payload_len() != Some(payload.len())
+    {
+        return Err(WireError::PlanLength {
+            waypoints: header.waypoints,
+            lattice_waypoints: header.lattice_waypoints,
+            segments: header.segments,
+            coeffs: header.coeffs,
+            len: payload.len(),
         });
     }
     if let Some(i) = payload.iter().position(|v| !v.is_finite()) {
@@ -869,7 +898,7 @@ mod tests {
         assert!(decode_snapshot(&h, &ok[1..], &g).is_err());
         let wrong = SnapshotHeader { rows: 5, ..h };
         let e = decode_snapshot(&wrong, &ok, &g).unwrap_err().to_string();
-        assert!(e.contains("5 x 5"), "{e}");
+        assert!(e.contains("rows = 5, cols = 5"), "{e}");
     }
 
     #[test]
