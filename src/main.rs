@@ -109,6 +109,39 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Latency stress test: the real ingest, fusion and planner processes and K snapshot-holding
+    /// probes under a synthetic camera load; per-hop latency percentiles, throughput, CPU and
+    /// peak RSS per process (stress.csv, latency-*.png).
+    Stress {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Camera rate (captures per second).
+        #[arg(long, default_value_t = 0.15, allow_negative_numbers = true)]
+        camera_hz: f64,
+        /// Cells each capture measures (the camera's footprint is sized to it; no downsampling).
+        #[arg(long, default_value_t = 169)]
+        batch_cells: usize,
+        /// Map cells (a square grid of the config's resolution).
+        #[arg(long, default_value_t = 1600)]
+        map_cells: usize,
+        /// Snapshot-holding probes (planners evaluating), besides the real lattice planner.
+        #[arg(long, default_value_t = 2)]
+        planners: usize,
+        /// How long each probe holds a snapshot (ms).
+        #[arg(long, default_value_t = 500.0)]
+        hold_ms: f64,
+        /// Seconds of captures per point.
+        #[arg(long, default_value_t = 20.0, allow_negative_numbers = true)]
+        duration_s: f64,
+        /// Spin one busy thread per core beside the pipeline.
+        #[arg(long)]
+        background_load: bool,
+        /// Run the grid of rates (0.15 .. 50 Hz) x batch sizes (64, 225, 400) at --map-cells.
+        #[arg(long)]
+        sweep: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmark planners as the paper's Table I and Fig. 5: every method flies the same ground
     /// truths (trial k = seed S + k); resumable (finished runs in DIR/runs are kept).
     Bench {
@@ -207,9 +240,10 @@ fn run_process(args: &[std::ffi::OsString]) -> i32 {
         "planner" => p::planner::main_from(argv),
         "executor" => p::executor::main_from(argv),
         "recorder" => p::recorder::main_from(argv),
+        "probe" => p::probe::main_from(argv),
         other => {
             eprintln!(
-                "error: unknown process `{other}`; expected one of ingest, fusion, planner, executor, recorder"
+                "error: unknown process `{other}`; expected one of ingest, fusion, planner, executor, recorder, probe"
             );
             return 2;
         }
@@ -350,6 +384,43 @@ fn run(cli: Cli) -> Result<()> {
             kernel,
             maps,
         } => train_gp(resolution_m, kernel.into(), &maps),
+        Command::Stress {
+            config,
+            camera_hz,
+            batch_cells,
+            map_cells,
+            planners,
+            hold_ms,
+            duration_s,
+            background_load,
+            sweep,
+            out,
+        } => {
+            let base = config.load()?;
+            let points = if sweep {
+                terrain_processes::stress::sweep_points(map_cells)
+            } else {
+                vec![terrain_processes::stress::Point {
+                    camera_hz,
+                    batch_cells,
+                    map_cells,
+                }]
+            };
+            let args = terrain_processes::stress::StressArgs {
+                base,
+                points,
+                planners,
+                hold_ms,
+                duration_s,
+                background_load,
+                out: out.clone(),
+                self_exe: std::env::current_exe().context("locate the terrain-ipp executable")?,
+                log_level: cli_log_level.clone(),
+            };
+            terrain_processes::stress::run_stress(&args)?;
+            println!("stress results: {}", out.join("stress.csv").display());
+            Ok(())
+        }
         Command::Bench {
             config,
             trials,

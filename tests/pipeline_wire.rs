@@ -278,3 +278,157 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
     assert!(terrain_msgs::bus::domain_files(&dom).is_empty());
 }
+
+/// Runs a supervised fusion over `state` until it has handled `frames` batches, then ends it
+/// (DONE and FINISHED). Returns its log and the last snapshot (header, payload).
+fn supervised_fusion(
+    dom: &str,
+    state: &std::path::Path,
+    send: &[Vec<WireMeasurement>],
+    first_frame: u64,
+    frames: u64,
+) -> (bool, String, Option<(SnapshotHeader, Vec<f64>)>) {
+    let state_arg = state.display().to_string();
+    let mut fusion = spawn(
+        "fusion",
+        "configs/quick.toml",
+        dom,
+        &["--state-dir", &state_arg],
+    );
+    let mut last: Option<(SnapshotHeader, Vec<f64>)> = None;
+    {
+        let bus = Bus::new(dom, "test").unwrap();
+        let batches = slice_publisher(&bus.measurements().unwrap(), "test", 256, true).unwrap();
+        let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
+        let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
+        let acks = subscriber(&bus.acks().unwrap(), "test").unwrap();
+        let measurements = bus.measurements().unwrap();
+        let t0 = Instant::now();
+        // Fusion may refuse to start (a corrupted journal): then it never subscribes.
+        while subscribers(&measurements) < 1
+            && t0.elapsed() < Duration::from_secs(60)
+            && fusion.try_wait().unwrap().is_none()
+        {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if subscribers(&measurements) >= 1 {
+            for (k, w) in send.iter().enumerate() {
+                send_batch(&batches, header(first_frame + k as u64, w.len()), w);
+            }
+            wait_for("fusion to handle every batch", 60.0, || {
+                while let Some(s) = snaps.receive().unwrap() {
+                    last = Some((*s.user_header(), s.payload().to_vec()));
+                }
+                while acks.receive().unwrap().is_some() {}
+                last.as_ref().is_some_and(|(h, _)| h.next_frame >= frames)
+            });
+            for kind in [status::DONE, status::FINISHED] {
+                status_pub
+                    .send_copy(StatusEvent {
+                        contract: CONTRACT_VERSION,
+                        kind,
+                        frames,
+                        ..Default::default()
+                    })
+                    .unwrap();
+            }
+        }
+        let (ok, log) = finish(fusion);
+        (ok, log, last)
+    }
+}
+
+#[test]
+fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
+    let dom = domain("j");
+    let config = Config::load(&root().join("configs/quick.toml")).unwrap();
+    let grid = Grid::from_config(&config.grid);
+    let n = grid.cells();
+    let state = std::env::temp_dir().join(format!("tipp-journal-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&state);
+    let truth = GroundTruth::from_config(&config, 2).unwrap();
+    let mut camera = Camera::new(
+        SensorModel::from_config(&config.sensor),
+        config.sensor.noise_model,
+        2,
+    );
+    let shots: Vec<Vec<Measurement>> = (0..5)
+        .map(|k| camera.capture(&grid, &truth.values, -4.0 + 2.0 * k as f64, 1.0, 5.0))
+        .collect();
+    let wire: Vec<Vec<WireMeasurement>> = shots
+        .iter()
+        .map(|b| b.iter().map(WireMeasurement::from).collect())
+        .collect();
+    let mut expected: GaussianMap = prior_map(&config, Par::Seq).unwrap();
+    for b in &shots {
+        expected.fuse(b).unwrap();
+        expected.covariance();
+    }
+    let expected_cov = expected.covariance().to_vec();
+    let check = |(ok, log, last): (bool, String, Option<(SnapshotHeader, Vec<f64>)>)| {
+        assert!(ok, "{log}");
+        let (h, payload) = last.expect("a snapshot");
+        assert_eq!((h.frames_fused, h.next_frame), (5, 5), "{log}");
+        assert_eq!(&payload[..n], &expected.mean[..], "{log}");
+        assert_eq!(&payload[n..], &expected_cov[..], "{log}");
+        log
+    };
+    // Three frames, then a restart that adds two: checkpoint (every 20 frames: only the final
+    // one) plus journal.
+    let (ok, log, _) = supervised_fusion(&dom, &state, &wire[..3], 0, 3);
+    assert!(ok, "{log}");
+    let log = check(supervised_fusion(&dom, &state, &wire[3..], 3, 5));
+    assert!(log.contains("restored 3 frames"), "{log}");
+    // The same batches again are duplicates: nothing changes.
+    let log = check(supervised_fusion(&dom, &state, &wire[..2], 0, 5));
+    assert!(log.contains("2 duplicates dropped"), "{log}");
+    let fdir = state.join("fusion");
+    // A corrupted checkpoint is refused with a reason; the journal alone restores the map.
+    let ckpt = fdir.join("checkpoint.bin");
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x55;
+    std::fs::write(&ckpt, &bytes).unwrap();
+    let log = check(supervised_fusion(&dom, &state, &[], 5, 5));
+    assert!(
+        log.contains("ignoring checkpoint") && log.contains("checksum mismatch"),
+        "{log}"
+    );
+    // A truncated checkpoint: the same.
+    let bytes = std::fs::read(&ckpt).unwrap();
+    std::fs::write(&ckpt, &bytes[..100]).unwrap();
+    let log = check(supervised_fusion(&dom, &state, &[], 5, 5));
+    assert!(
+        log.contains("ignoring checkpoint") && log.contains("truncated"),
+        "{log}"
+    );
+    // A torn last journal record (a crash mid-write) is dropped; the batch it held was never
+    // acknowledged, so ingest would resend it: here the test does.
+    let journal = fdir.join("journal.bin");
+    std::fs::remove_file(&ckpt).unwrap();
+    let bytes = std::fs::read(&journal).unwrap();
+    std::fs::write(&journal, &bytes[..bytes.len() - 10]).unwrap();
+    let log = check(supervised_fusion(&dom, &state, &wire[4..], 4, 5));
+    assert!(log.contains("torn last record"), "{log}");
+    // A corrupted record inside the journal: fusion refuses to start and says where.
+    std::fs::remove_file(&ckpt).unwrap();
+    let mut bytes = std::fs::read(&journal).unwrap();
+    bytes[40] ^= 0xff;
+    std::fs::write(&journal, &bytes).unwrap();
+    let (ok, log, _) = supervised_fusion(&dom, &state, &[], 5, 5);
+    assert!(!ok, "fusion started on a corrupted journal:\n{log}");
+    assert!(
+        log.contains("journal.bin") && log.contains("record 0 at byte 16"),
+        "{log}"
+    );
+    // A journal of another format version: refused, naming the version.
+    let mut bytes = std::fs::read(&journal).unwrap();
+    bytes[40] ^= 0xff;
+    bytes[12] = 9;
+    std::fs::write(&journal, &bytes).unwrap();
+    let (ok, log, _) = supervised_fusion(&dom, &state, &[], 5, 5);
+    assert!(!ok);
+    assert!(log.contains("format version 9"), "{log}");
+    let _ = std::fs::remove_dir_all(&state);
+    let _ = terrain_msgs::bus::close_domain(&dom);
+}

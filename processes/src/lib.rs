@@ -9,4 +9,6 @@ pub mod fusion;
 pub mod ingest;
 pub mod launcher;
 pub mod planner;
+pub mod probe;
 pub mod recorder;
+pub mod stress;
