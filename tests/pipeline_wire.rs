@@ -196,7 +196,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
         let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
         let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
         // A second snapshot publisher with the wrong geometry: the planner must refuse it.
-        let bogus = slice_publisher(&bus.snapshots().unwrap(), "test", 4 + 16, false).unwrap();
+        let bogus = slice_publisher(&bus.snapshots().unwrap(), "test", n + n * n, false).unwrap();
         let (mf, rf, sf) = (
             bus.measurements().unwrap(),
             bus.plan_requests().unwrap(),
@@ -221,6 +221,21 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
             ..Default::default()
         };
         s.write_from_fn(|_| 0.0).send().unwrap();
+        // The planner polls every millisecond while idle: it reads that one before the next.
+        std::thread::sleep(Duration::from_millis(300));
+        // The right size, but a NaN in the covariance.
+        let mut s = bogus.loan_slice_uninit(n + n * n).unwrap();
+        *s.user_header_mut() = SnapshotHeader {
+            contract: CONTRACT_VERSION,
+            version: 2000,
+            rows: grid.rows as u64,
+            cols: grid.cols as u64,
+            ..Default::default()
+        };
+        s.write_from_fn(|i| if i == n + 7 { f64::NAN } else { 0.5 })
+            .send()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(300));
 
         let f = &config.flight;
         requests
@@ -273,7 +288,8 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(ok_f, "{err_f}");
     assert!(ok_p, "{err_p}");
     assert!(err_p.contains("refused snapshot"), "{err_p}");
-    assert!(err_p.contains("1 snapshots refused"), "{err_p}");
+    assert!(err_p.contains("value 1607 = NaN is not finite"), "{err_p}");
+    assert!(err_p.contains("2 snapshots refused"), "{err_p}");
     let stale = terrain_msgs::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
     assert!(terrain_msgs::bus::domain_files(&dom).is_empty());

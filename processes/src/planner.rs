@@ -71,6 +71,15 @@ impl Latest {
     fn refresh(&mut self, grid: &Grid) -> anyhow::Result<()> {
         while let Some(s) = self.sub.receive()? {
             match decode_snapshot(s.user_header(), s.payload(), grid) {
+                // A non-finite mean or covariance would make every objective NaN.
+                Ok(_) if let Some(i) = s.payload().iter().position(|v| !v.is_finite()) => {
+                    self.refused += 1;
+                    tracing::error!(
+                        "planner: refused snapshot {}: value {i} = {} is not finite",
+                        s.user_header().version,
+                        s.payload()[i]
+                    );
+                }
                 Ok(_) => self.sample = Some(s),
                 Err(e) => {
                     self.refused += 1;

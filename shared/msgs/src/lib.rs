@@ -534,6 +534,22 @@ pub fn decode_batch(
     if !header.t_s.is_finite() {
         return Err(field("t_s".into(), header.t_s.to_string(), "not finite"));
     }
+    if let Some(k) = header.pose.iter().position(|v| !v.is_finite()) {
+        return Err(field(
+            format!("pose[{k}]"),
+            header.pose[k].to_string(),
+            "not finite",
+        ));
+    }
+    // Every block covers at least one cell: a camera frame never holds more blocks than the map
+    // has cells. A larger batch is a fault (or an attack on fusion's time), not a measurement.
+    if payload.len() > grid.cells() {
+        return Err(field(
+            "count".into(),
+            payload.len().to_string(),
+            "more measurements than the map has cells",
+        ));
+    }
     payload
         .iter()
         .enumerate()
@@ -836,11 +852,33 @@ mod tests {
                 "contract version 99",
             ),
             (header(5), good(), "count = 5"),
+            (
+                BatchHeader {
+                    pose: [0.0, f64::INFINITY, 1.0],
+                    ..header(1)
+                },
+                good(),
+                "pose[1] = inf",
+            ),
         ];
         for (h, m, want) in cases {
             let e = decode_batch(&h, &[m], &g).unwrap_err().to_string();
             assert!(e.contains(want), "{e} lacks {want}");
         }
+    }
+
+    #[test]
+    fn oversized_batches_are_refused() {
+        let g = grid();
+        let many = vec![good(); g.cells() + 1];
+        let e = decode_batch(&header(many.len() as u64), &many, &g)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("count = 21: more measurements than the map has cells"),
+            "{e}"
+        );
+        assert!(decode_batch(&header(20), &many[..20], &g).is_ok());
     }
 
     #[test]

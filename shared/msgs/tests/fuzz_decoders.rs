@@ -215,6 +215,15 @@ fn batch_verdict(h: &BatchHeader, payload: &[WireMeasurement], g: &Grid) -> Verd
     if !h.t_s.is_finite() {
         return names_value("t_s = ".into(), h.t_s);
     }
+    if let Some(k) = h.pose.iter().position(|v| !v.is_finite()) {
+        return names_value(format!("pose[{k}] = "), h.pose[k]);
+    }
+    if payload.len() > g.cells() {
+        return contains(format!(
+            "count = {}: more measurements than the map has cells",
+            payload.len()
+        ));
+    }
     for (i, w) in payload.iter().enumerate() {
         if !on_map(w, g) {
             return contains(format!(
@@ -734,6 +743,7 @@ impl Case {
                         "count" => h.count = u64_of(v),
                         "frame" => h.frame = u64_of(v),
                         "t_s" => h.t_s = f(v),
+                        "pose.z" => h.pose[2] = f(v),
                         _ => return false,
                     }
                     true
