@@ -11,7 +11,7 @@ use clap::Parser;
 use std::process::ExitCode;
 use terrain_msgs::bus::{Bus, MAX_PLAN_VALUES, slice_publisher, subscriber};
 use terrain_msgs::{CONTRACT_VERSION, PlanHeader, PlanParts, encode_plan, status};
-use terrain_processes::common::{CommonArgs, Outcome, exit_code, init_tracing};
+use terrain_processes::common::{CommonArgs, Ending, Outcome, exit_code, init_tracing};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -36,11 +36,17 @@ fn run(args: &Args) -> anyhow::Result<Outcome> {
     // Subscribed so the executor counts a planner on the snapshot service; never read.
     let _snapshots = subscriber(&bus.snapshots()?, "snapshot")?;
     let plans = slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?;
+    // Under the launcher (`--state-dir`), stay until the recorder has the plan (FINISHED): a
+    // publisher that leaves takes its unread samples along.
+    let mut ending = Ending::new(args.common.state_dir.is_some(), &config);
+    let mut done = false;
     loop {
         while let Some(s) = status_sub.receive()? {
-            if s.payload().kind == status::DONE {
-                return Ok(Outcome::Done);
-            }
+            ending.observe(s.payload().kind);
+            done |= s.payload().kind == status::DONE;
+        }
+        if ending.may_exit(done) {
+            return Ok(Outcome::Done);
         }
         while let Some(r) = requests.receive()? {
             let r = *r.payload();
