@@ -136,7 +136,7 @@ enum Command {
         /// Spin one busy thread per core beside the pipeline.
         #[arg(long)]
         background_load: bool,
-        /// Run the grid of rates (0.15 .. 50 Hz) x batch sizes (64, 225, 400) at --map-cells.
+        /// Run the grid of rates (0.15 .. 50 Hz) x batch sizes (49, 225, 361) at --map-cells.
         #[arg(long)]
         sweep: bool,
         #[arg(long)]

@@ -1,14 +1,13 @@
 //! End-to-end tests of the multi-process pipeline (`terrain-ipp mission`): real OS processes over
 //! real iceoryx2 shared memory, each mission in its own domain.
 
+mod common;
+
+use common::*;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
@@ -37,18 +36,6 @@ fn run(cmd: &str, args: &[&str], config: &Path, out: &Path) -> Output {
         .unwrap()
 }
 
-fn npy(path: &Path) -> Vec<f64> {
-    let bytes = std::fs::read(path).unwrap();
-    npyz::NpyFile::new(&bytes[..])
-        .unwrap()
-        .into_vec::<f64>()
-        .unwrap()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
 /// Files of a domain still in the iceoryx2 directories.
 fn leftovers(domain: &str) -> Vec<PathBuf> {
     terrain_msgs::bus::domain_files(domain)
@@ -56,13 +43,7 @@ fn leftovers(domain: &str) -> Vec<PathBuf> {
 
 fn assert_same_run(a: &Path, b: &Path) {
     for f in ["map_mean.npy", "map_cov.npy"] {
-        let (x, y) = (npy(&a.join(f)), npy(&b.join(f)));
-        assert_eq!(x.len(), y.len(), "{f}");
-        let worst = x
-            .iter()
-            .zip(&y)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0, f64::max);
+        let worst = worst_difference(&npy(&a.join(f)), &npy(&b.join(f)));
         assert!(worst <= 1e-9, "{f} differs by {worst}");
     }
     let metrics = |d: &Path| -> Vec<Vec<f64>> {

@@ -2,6 +2,9 @@
 //! mission; the launcher restarts it, it restores itself from its state directory, and the
 //! mission ends with exactly the map of the same mission without a crash.
 
+mod common;
+
+use common::*;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -10,35 +13,11 @@ use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{Block, Measurement, Par, prior_map};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("terrain-recovery-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-fn npy(path: &Path) -> Vec<f64> {
-    let bytes = std::fs::read(path).unwrap();
-    npyz::NpyFile::new(&bytes[..])
-        .unwrap()
-        .into_vec::<f64>()
-        .unwrap()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn worst_difference(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| (p - q).abs())
-        .fold(0.0, f64::max)
 }
 
 /// A seed from the clock, printed, so a failure can be replayed with TERRAIN_RECOVERY_SEED.

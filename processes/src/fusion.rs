@@ -26,7 +26,7 @@ use terrain_mapping::{GaussianMap, Measurement, Par, prior_map};
 use terrain_msgs::bus::{Bus, Pub, slice_publisher, stream_publisher, subscriber};
 use terrain_msgs::{
     AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, SnapshotHeader, ack,
-    decode_batch, measurement_f64s, monotonic_ns, role, status,
+    decode_batch, measurement_f64s, measurement_from_f64s, monotonic_ns, role, status,
 };
 
 #[derive(Debug, Parser)]
@@ -387,19 +387,8 @@ fn restore(
                 mean,
                 ..
             } => {
-                let batch = measurements
-                    .iter()
-                    .map(|m| Measurement {
-                        block: terrain_mapping::Block {
-                            row: m[0] as usize,
-                            col: m[1] as usize,
-                            rows: m[2] as usize,
-                            cols: m[3] as usize,
-                        },
-                        value: m[4],
-                        variance: m[5],
-                    })
-                    .collect::<Vec<_>>();
+                let batch: Vec<Measurement> =
+                    measurements.iter().map(measurement_from_f64s).collect();
                 map.fuse(&batch).map_err(|e| {
                     anyhow::anyhow!("journal record {k} (frame {frame}) does not fuse: {e}")
                 })?;

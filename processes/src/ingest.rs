@@ -21,7 +21,7 @@ use terrain_mapping::{Grid, SensorModel};
 use terrain_msgs::bus::{Bus, Pub, slice_publisher, stream_publisher, subscriber};
 use terrain_msgs::{
     BatchHeader, CONTRACT_VERSION, CaptureEvent, MEASUREMENT_F64S, WireMeasurement, ack,
-    check_contract, measurement_f64s, monotonic_ns, role, status,
+    check_contract, measurement_f64s, measurement_from_f64s, monotonic_ns, role, status,
 };
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
@@ -95,17 +95,7 @@ fn publish(
         sent_ns: monotonic_ns(),
     };
     sample
-        .write_from_fn(|i| {
-            let m = &r.measurements[i];
-            WireMeasurement {
-                row: m[0] as u32,
-                col: m[1] as u32,
-                rows: m[2] as u32,
-                cols: m[3] as u32,
-                value: m[4],
-                variance: m[5],
-            }
-        })
+        .write_from_fn(|i| WireMeasurement::from(&measurement_from_f64s(&r.measurements[i])))
         .send()?;
     Ok(())
 }

@@ -24,7 +24,8 @@ use terrain_mapping::{GaussianMap, Grid, Measurement};
 use terrain_msgs::bus::{Bus, Pub, Svc, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
     CONTRACT_VERSION, MEASUREMENT_F64S, PlanHeader, PlanParts, SnapshotHeader, StatusEvent,
-    check_contract, decode_frame, decode_plan, decode_snapshot, measurement_f64s, role, status,
+    check_contract, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
+    measurement_from_f64s, role, status,
 };
 use terrain_planning::trajectory::Trajectory;
 use terrain_sim::ground_truth::GroundTruth;
@@ -129,19 +130,6 @@ struct Record {
     refused: u64,
 }
 
-fn to_measurement(m: &[f64; MEASUREMENT_F64S]) -> Measurement {
-    Measurement {
-        block: terrain_mapping::Block {
-            row: m[0] as usize,
-            col: m[1] as usize,
-            rows: m[2] as usize,
-            cols: m[3] as usize,
-        },
-        value: m[4],
-        variance: m[5],
-    }
-}
-
 impl Record {
     /// Takes one received item; false if it was known already (a resend).
     fn take(&mut self, item: &Received, truth: &[f64], threshold: f64) -> bool {
@@ -179,7 +167,7 @@ impl Record {
                         update_s: *update_s,
                         mean: mean.clone(),
                         variances: variances.clone(),
-                        measurements: measurements.iter().map(to_measurement).collect(),
+                        measurements: measurements.iter().map(measurement_from_f64s).collect(),
                         metrics: m,
                     },
                 );

@@ -717,7 +717,8 @@ fn write_png(dir: &Path, r: &PointResult) -> anyhow::Result<()> {
 /// The grid of a `--sweep`: camera rates x batch sizes at the given map size.
 pub fn sweep_points(map_cells: usize) -> Vec<Point> {
     let rates = [0.15, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0];
-    let sizes = [64, 225, 400];
+    // Square footprints: the camera images k x k cells.
+    let sizes = [49, 225, 361];
     sizes
         .iter()
         .flat_map(|&m| {

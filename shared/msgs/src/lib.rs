@@ -701,6 +701,21 @@ pub fn decode_frame<'a>(
     })
 }
 
+/// The inverse of [`measurement_f64s`], for values this project wrote itself (a journal, an
+/// outbox); values from the wire go through [`decode_frame`], which checks them.
+pub fn measurement_from_f64s(m: &[f64; MEASUREMENT_F64S]) -> Measurement {
+    Measurement {
+        block: Block {
+            row: m[0] as usize,
+            col: m[1] as usize,
+            rows: m[2] as usize,
+            cols: m[3] as usize,
+        },
+        value: m[4],
+        variance: m[5],
+    }
+}
+
 /// A measurement as the [`MEASUREMENT_F64S`] values of a frame report.
 pub fn measurement_f64s(m: &Measurement) -> [f64; MEASUREMENT_F64S] {
     [
@@ -896,6 +911,7 @@ mod tests {
         };
         let parts = decode_frame(&h, &payload, &g).unwrap();
         assert_eq!(parts.measurements, m);
+        assert_eq!(measurement_from_f64s(&measurement_f64s(&m[0])), m[0]);
         assert_eq!(parts.mean.len(), n);
         let mut frac = payload.clone();
         frac[2 * n] = 1.5;
