@@ -103,7 +103,7 @@ fn objective(c: &mut Criterion) {
             options(&cfg, Precision::F64),
             TrajectoryOptions::PAPER,
             method,
-            Par::Seq,
+            1,
         );
         let f32_ev = Evaluator::new(
             view,
@@ -111,7 +111,7 @@ fn objective(c: &mut Criterion) {
             options(&cfg, Precision::F32),
             TrajectoryOptions::PAPER,
             method,
-            Par::Seq,
+            1,
         );
         let set = plans(&cfg, &f64_ev, 8);
         let sites: Vec<Vec<[f64; 3]>> = set

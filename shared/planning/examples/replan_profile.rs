@@ -1,6 +1,7 @@
 //! One paper-setting replan on the prior map, with its time split (precompute, lattice, CMA-ES).
 //! Run: `cargo run --release -p terrain-planning --example replan_profile` (`THREADS=N` sets the
-//! CMA-ES worker threads; default all cores).
+//! planner's worker threads, default all cores; `REPEATS=N` the replans timed, default 5). Shared
+//! machines are noisy: the minimum and the median are printed.
 use terrain_config::Config;
 use terrain_mapping::{Par, SensorModel, prior_map};
 use terrain_planning::lattice::build_lattice;
@@ -52,7 +53,12 @@ fn main() {
         mean: &map.mean,
         cov: &cov,
     };
-    for _ in 0..2 {
+    let repeats: usize = std::env::var("REPEATS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
+    let mut totals = Vec::new();
+    for _ in 0..repeats.max(1) {
         let t = std::time::Instant::now();
         let p = replan(
             Refiner::Cmaes,
@@ -73,5 +79,13 @@ fn main() {
             p.evaluation.measurements,
             p.evaluation.duration_s
         );
+        totals.push(t.elapsed().as_secs_f64());
     }
+    totals.sort_by(f64::total_cmp);
+    println!(
+        "replan over {} runs: min {:.3} s, median {:.3} s",
+        totals.len(),
+        totals[0],
+        totals[totals.len() / 2]
+    );
 }

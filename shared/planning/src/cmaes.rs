@@ -39,8 +39,6 @@
 //!   the order of the candidates. They never become the best point.
 
 use std::collections::VecDeque;
-use std::num::NonZeroUsize;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use faer::{Mat, Side};
 use rand::SeedableRng;
@@ -808,56 +806,13 @@ where
     F: Fn(&[f64]) -> f64 + Sync,
 {
     let mut es = Cmaes::new(options)?;
-    let threads = match options.threads {
-        0 => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
-        t => t,
-    }
-    .min(es.lambda());
+    let threads = crate::parallel::resolve_threads(options.threads).min(es.lambda());
     while es.stop_reason().is_none() {
         let candidates = es.ask();
-        let fitness = evaluate_population(&f, &candidates, threads);
+        let fitness = crate::parallel::map(threads, &candidates, |x| f(x));
         es.tell(&fitness)?;
     }
     Ok(es.result())
-}
-
-/// Evaluates `xs` on `threads` threads that pull candidate indices from a
-/// shared counter (evaluation costs differ between candidates).
-fn evaluate_population<F>(f: &F, xs: &[Vec<f64>], threads: usize) -> Vec<f64>
-where
-    F: Fn(&[f64]) -> f64 + Sync,
-{
-    if threads <= 1 || xs.len() <= 1 {
-        return xs.iter().map(|x| f(x)).collect();
-    }
-    let next = AtomicUsize::new(0);
-    let mut out = vec![f64::NAN; xs.len()];
-    std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..threads)
-            .map(|_| {
-                scope.spawn(|| {
-                    let mut local = Vec::new();
-                    loop {
-                        let k = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(x) = xs.get(k) else { break };
-                        local.push((k, f(x)));
-                    }
-                    local
-                })
-            })
-            .collect();
-        for worker in workers {
-            match worker.join() {
-                Ok(local) => {
-                    for (k, v) in local {
-                        out[k] = v;
-                    }
-                }
-                Err(panic) => std::panic::resume_unwind(panic),
-            }
-        }
-    });
-    out
 }
 
 fn bound_vector(
@@ -935,7 +890,7 @@ fn median_positive(values: &VecDeque<f64>) -> Option<f64> {
 
 #[cfg(test)]
 mod tests {
-    use std::sync::atomic::AtomicUsize;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     use proptest::prelude::*;
 

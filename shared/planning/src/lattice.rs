@@ -58,6 +58,9 @@ pub struct GreedyInputs<'a> {
     pub kind: ObjectiveKind,
     pub max_speed_mps: f64,
     pub camera_rate_hz: f64,
+    /// Worker threads scoring a round's lattice points (0: all cores); the path does not depend
+    /// on it.
+    pub threads: usize,
 }
 
 /// Alg. 1: from `start`, pick `count` lattice points one by one, each maximising gain / cost with
@@ -84,11 +87,13 @@ pub fn greedy_search(
                 .collect()
         })
         .collect();
-    for _ in 0..count {
+    for round in 0..count {
         let prev = path[path.len() - 1];
+        let gains = crate::parallel::map(inputs.threads, &obs, |o| {
+            batch_gain(&inputs.grid, &cov, inputs.counted, o)
+        });
         let mut best: Option<(usize, f64)> = None;
-        for (i, p) in lattice.iter().enumerate() {
-            let gain = batch_gain(&inputs.grid, &cov, inputs.counted, &obs[i]);
+        for (i, (p, gain)) in lattice.iter().zip(gains).enumerate() {
             let travel = dist(prev, *p) / inputs.max_speed_mps;
             let value = match inputs.kind {
                 ObjectiveKind::Rate => gain / travel.max(1.0 / inputs.camera_rate_hz),
@@ -102,7 +107,10 @@ pub fn greedy_search(
             }
         }
         let Some((i, _)) = best else { break };
-        predict_covariance_in_place(&inputs.grid, &mut cov, &obs[i], &mut ws, Par::Seq)?;
+        // The last choice needs no prediction after it.
+        if round + 1 < count {
+            predict_covariance_in_place(&inputs.grid, &mut cov, &obs[i], &mut ws, Par::Seq)?;
+        }
         path.push(lattice[i]);
     }
     Ok(path)
@@ -168,6 +176,7 @@ mod tests {
             kind: ObjectiveKind::Rate,
             max_speed_mps: 5.0,
             camera_rate_hz: 0.15,
+            threads: 2,
         };
         let start = [7.5, 7.5, 8.66];
         let path = greedy_search(&inputs, &lattice, start, 4).unwrap();

@@ -8,6 +8,7 @@ pub mod coverage;
 pub mod interior_point;
 pub mod lattice;
 pub mod objective;
+pub mod parallel;
 pub mod planner;
 pub mod rigtree;
 pub mod trajectory;

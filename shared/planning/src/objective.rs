@@ -21,7 +21,7 @@
 //! footprint the M^3 cost roughly halves.
 
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
-use faer::linalg::solvers::DenseSolveCore;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::{Accum, MatMut, MatRef, Par, Side};
 use terrain_mapping::FusionError;
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
@@ -167,39 +167,49 @@ struct Conditioned {
 
 /// One covariance P made ready for the fast gain, by method and precision.
 enum Prepared {
-    /// P and Q = P D_I P interleaved entry by entry, so one gather reads both.
-    Gram64(Vec<[f64; 2]>),
-    Gram32(Vec<[f32; 2]>),
+    Gram64(Gram<f64>),
+    Gram32(Gram<f32>),
     Direct64(Vec<f64>),
     Direct32(Vec<f32>),
 }
 
+/// P and Q = P D_I P interleaved entry by entry, so one gather reads both, and their box sums
+/// for the sensor's coarse factor (see [`Boxes`]).
+pub struct Gram<T> {
+    pq: Vec<[T; 2]>,
+    boxes: Option<Boxes<T>>,
+}
+
+/// For the coarse factor f, with B the operator that sums the f x f block anchored at a cell:
+/// X B^T and B X B^T for X = P and Q (interleaved as in [`Gram`]). An entry of H' X H'^T between
+/// two full f x f rows is then one read of B X B^T, and between a full row and a single cell one
+/// read of X B^T, instead of f^4 or f^2 reads of X. The gather is bound by memory traffic, and on
+/// the paper preset this cuts it about fourfold. Built only when the sensor has one coarse factor
+/// and the two matrices fit in [`Boxes::MAX_BYTES`].
+struct Boxes<T> {
+    f: usize,
+    xb: Vec<[T; 2]>,
+    /// B X B^T with each column's entries stored in `phase` order.
+    bxb: Vec<[T; 2]>,
+    /// A cell's place when cells are grouped by (row mod f, col mod f), row-major within a group:
+    /// one capture's blocks all share a phase, so its anchors sit side by side in this order and
+    /// a column of B X B^T is read as one stream rather than one cache line per block.
+    phase: Vec<usize>,
+}
+
+impl<T> Boxes<T> {
+    /// Memory the two box-summed matrices may take (about 41 MB in f32 on the paper's n = 1600).
+    const MAX_BYTES: usize = 256 << 20;
+}
+
 impl Prepared {
-    fn new(
-        cov: Vec<f64>,
-        n: usize,
-        interesting: &[usize],
-        method: GainMethod,
-        precision: Precision,
-        par: Par,
-    ) -> Self {
-        match (method, precision) {
-            (GainMethod::Gram, precision) => {
-                let q = gram(&cov, n, interesting, par);
-                match precision {
-                    Precision::F64 => {
-                        Self::Gram64(cov.into_iter().zip(q).map(|(p, q)| [p, q]).collect())
-                    }
-                    Precision::F32 => Self::Gram32(
-                        cov.into_iter()
-                            .zip(q)
-                            .map(|(p, q)| [p as f32, q as f32])
-                            .collect(),
-                    ),
-                }
-            }
+    fn new(cov: Vec<f64>, n: usize, setup: &PrepareSetup<'_>) -> Self {
+        match (setup.method, setup.precision) {
+            (GainMethod::Gram, Precision::F64) => Self::Gram64(Gram::new(cov, setup)),
+            (GainMethod::Gram, Precision::F32) => Self::Gram32(Gram::new(cov, setup)),
             (GainMethod::Direct, Precision::F64) => Self::Direct64(cov),
             (GainMethod::Direct, Precision::F32) => {
+                debug_assert_eq!(cov.len(), n * n);
                 Self::Direct32(cov.into_iter().map(|v| v as f32).collect())
             }
         }
@@ -207,36 +217,228 @@ impl Prepared {
 
     fn gain(&self, grid: &Grid, interesting: &[usize], obs: &[(Block, f64)]) -> f64 {
         match self {
-            Self::Gram64(pq) => batch_gain_gram(grid, pq, interesting, obs),
-            Self::Gram32(pq) => batch_gain_gram(grid, pq, interesting, obs),
+            Self::Gram64(g) => batch_gain_gram(grid, g, interesting, obs),
+            Self::Gram32(g) => batch_gain_gram(grid, g, interesting, obs),
             Self::Direct64(p) => batch_gain(grid, p, interesting, obs),
             Self::Direct32(p) => batch_gain(grid, p, interesting, obs),
         }
     }
 }
 
+/// What [`Prepared::new`] needs besides the covariance.
+struct PrepareSetup<'a> {
+    grid: &'a Grid,
+    interesting: &'a [usize],
+    method: GainMethod,
+    precision: Precision,
+    /// Coarse downsampling factors of the sensor (> 1).
+    factors: Vec<usize>,
+    threads: usize,
+}
+
+impl<T: GainScalar> Gram<T> {
+    fn new(cov: Vec<f64>, setup: &PrepareSetup<'_>) -> Self {
+        let grid = setup.grid;
+        let n = grid.cells();
+        let q = gram(&cov, n, setup.interesting, setup.threads);
+        let fits = 2 * n * n * std::mem::size_of::<[T; 2]>() <= Boxes::<T>::MAX_BYTES;
+        let boxes = match setup.factors[..] {
+            [f] if fits && f <= grid.rows && f <= grid.cols => {
+                Some(Boxes::new(grid, &cov, &q, f, setup.threads))
+            }
+            _ => None,
+        };
+        let mut pq = huge_vec(n * n, [T::of(0.0); 2]);
+        for ((d, p), q) in pq.iter_mut().zip(cov).zip(q) {
+            *d = [T::of(p), T::of(q)];
+        }
+        Self { pq, boxes }
+    }
+}
+
+impl<T: GainScalar> Boxes<T> {
+    /// Summed in f64, then rounded to T, a column at a time on `threads`. Entries whose block
+    /// would leave the map stay zero: no row of H' is such a block.
+    fn new(grid: &Grid, p: &[f64], q: &[f64], f: usize, threads: usize) -> Self {
+        let n = grid.cells();
+        let cols = grid.cols;
+        let fits = |a: usize| a / cols + f <= grid.rows && a % cols + f <= cols;
+        let anchors: Vec<usize> = (0..n).filter(|&a| fits(a)).collect();
+        let block = |a: usize| (0..f).flat_map(move |dr| (0..f).map(move |dc| a + dr * cols + dc));
+        let mut phase = vec![0; n];
+        let mut next = 0;
+        for pr in 0..f {
+            for pc in 0..f {
+                for r in (pr..grid.rows).step_by(f) {
+                    for c in (pc..cols).step_by(f) {
+                        phase[r * cols + c] = next;
+                        next += 1;
+                    }
+                }
+            }
+        }
+        let mut xb = huge_vec(n * n, [T::of(0.0); 2]);
+        let mut bxb = huge_vec(n * n, [T::of(0.0); 2]);
+        let columns: Vec<_> = xb
+            .chunks_mut(n)
+            .zip(bxb.chunks_mut(n))
+            .enumerate()
+            .filter(|(a, _)| fits(*a))
+            .collect();
+        crate::parallel::for_each(threads, columns, |(a, (xb, bxb))| {
+            // Column a of X B^T: the sum of X's columns over block a.
+            let mut col = vec![[0.0f64; 2]; n];
+            for b in block(a) {
+                let (pc, qc) = (&p[b * n..(b + 1) * n], &q[b * n..(b + 1) * n]);
+                for ((d, x), y) in col.iter_mut().zip(pc).zip(qc) {
+                    d[0] += x;
+                    d[1] += y;
+                }
+            }
+            for (d, v) in xb.iter_mut().zip(&col) {
+                *d = [T::of(v[0]), T::of(v[1])];
+            }
+            // Column a of B X B^T: the same sum down that column.
+            for &r in &anchors {
+                let v = block(r).fold([0.0; 2], |acc, b| [acc[0] + col[b][0], acc[1] + col[b][1]]);
+                bxb[phase[r]] = [T::of(v[0]), T::of(v[1])];
+            }
+        });
+        Self { f, xb, bxb, phase }
+    }
+
+    /// The order [`Boxes::gather_lower`] wants its rows in: by class, full rows by phase.
+    fn order(&self, grid: &Grid, b: &Block) -> (u8, usize, Block) {
+        let class = self.class(b);
+        let key = if class == 0 {
+            self.phase[b.row * grid.cols + b.col]
+        } else {
+            0
+        };
+        (class, key, *b)
+    }
+
+    /// 0: a full f x f row, 1: a single cell, 2: anything else (clipped at a footprint's edge).
+    fn class(&self, b: &Block) -> u8 {
+        if b.rows == self.f && b.cols == self.f {
+            0
+        } else if b.rows == 1 && b.cols == 1 {
+            1
+        } else {
+            2
+        }
+    }
+
+    /// The lower triangles of H' P H'^T into `s` and of H' Q H'^T into `c` (column-major m x m),
+    /// for rows in [`Boxes::order`]: every entry is one read of B X B^T, X B^T or X, except those of
+    /// the few clipped rows, which sum over their cells.
+    fn gather_lower(
+        &self,
+        grid: &Grid,
+        pq: &[[T; 2]],
+        rows: &[(Block, f64)],
+        s: &mut [T],
+        c: &mut [T],
+    ) {
+        let n = grid.cells();
+        let m = rows.len();
+        let class: Vec<u8> = rows.iter().map(|r| self.class(&r.0)).collect();
+        let full = class.partition_point(|&k| k == 0);
+        let single = class.partition_point(|&k| k <= 1);
+        let anchor: Vec<usize> = rows
+            .iter()
+            .map(|(b, _)| b.row * grid.cols + b.col)
+            .collect();
+        let weight: Vec<T> = rows
+            .iter()
+            .map(|(b, _)| T::of(1.0 / b.cells() as f64))
+            .collect();
+        let clipped: Vec<Vec<usize>> = rows[single..]
+            .iter()
+            .map(|(b, _)| b.indices(grid).collect())
+            .collect();
+        let mut emit = |i: usize, j: usize, v: [T; 2]| {
+            let w = weight[i] * weight[j];
+            s[i + j * m] = w * v[0];
+            c[i + j * m] = w * v[1];
+        };
+        let sum_pair = |a: [T; 2], b: [T; 2]| [a[0] + b[0], a[1] + b[1]];
+        let sum = |col: &[[T; 2]], cells: &[usize]| {
+            cells
+                .iter()
+                .fold([T::of(0.0); 2], |acc, &b| sum_pair(acc, col[b]))
+        };
+        for j in 0..single {
+            let a = anchor[j];
+            if class[j] == 0 {
+                let bxb = &self.bxb[a * n..(a + 1) * n];
+                let xb = &self.xb[a * n..(a + 1) * n];
+                for i in j..full {
+                    emit(i, j, bxb[self.phase[anchor[i]]]);
+                }
+                for i in full..single {
+                    emit(i, j, xb[anchor[i]]);
+                }
+            } else {
+                let x = &pq[a * n..(a + 1) * n];
+                for i in j..single {
+                    emit(i, j, x[anchor[i]]);
+                }
+            }
+        }
+        // Clipped rows i against the others j < i, by symmetry from X's columns at row i's cells:
+        // read down a column, these entries stream, where reading them across the columns of
+        // the loops above would take one cache miss each.
+        let f = self.f;
+        let mut acc = vec![[T::of(0.0); 2]; single];
+        for i in single..m {
+            let cells = &clipped[i - single];
+            acc.fill([T::of(0.0); 2]);
+            for &b in cells {
+                let x = &pq[b * n..(b + 1) * n];
+                for (d, &a) in acc[..full].iter_mut().zip(&anchor[..full]) {
+                    for r in 0..f {
+                        let at = a + r * grid.cols;
+                        for v in &x[at..at + f] {
+                            *d = sum_pair(*d, *v);
+                        }
+                    }
+                }
+                for (d, &a) in acc[full..].iter_mut().zip(&anchor[full..single]) {
+                    *d = sum_pair(*d, x[a]);
+                }
+            }
+            for (j, v) in acc.iter().enumerate() {
+                emit(i, j, *v);
+            }
+            for j in single..=i {
+                let v = clipped[j - single].iter().fold([T::of(0.0); 2], |acc, &b| {
+                    sum_pair(acc, sum(&pq[b * n..(b + 1) * n], cells))
+                });
+                emit(i, j, v);
+            }
+        }
+    }
+}
+
 impl<'a> Evaluator<'a> {
     /// Prepares a replan on a snapshot (mean and covariance). The threshold set is taken from this
-    /// mean, as the authors' objective does.
+    /// mean, as the authors' objective does. `threads` share the precomputation (0: all cores); it
+    /// is split into fixed slabs, so the result does not depend on the count.
     pub fn new(
         map: MapView<'a>,
         sensor: &'a SensorModel,
         options: ObjectiveOptions,
         trajectory: TrajectoryOptions,
         method: GainMethod,
-        par: Par,
+        threads: usize,
     ) -> Self {
         let mut ev = Self::bare(map, sensor, options, trajectory);
         // Direct in f64 reads the snapshot itself.
         if !(method == GainMethod::Direct && ev.options.precision == Precision::F64) {
-            ev.prepared = Some(Prepared::new(
-                ev.cov.to_vec(),
-                ev.grid.cells(),
-                &ev.interesting,
-                method,
-                ev.options.precision,
-                par,
-            ));
+            let prepared =
+                Prepared::new(ev.cov.to_vec(), ev.grid.cells(), &ev.setup(method, threads));
+            ev.prepared = Some(prepared);
         }
         ev
     }
@@ -250,19 +452,19 @@ impl<'a> Evaluator<'a> {
         trajectory: TrajectoryOptions,
         method: GainMethod,
         start: [f64; 3],
-        par: Par,
+        threads: usize,
     ) -> Result<Self, FusionError> {
         let mut ev = Self::bare(map, sensor, options, trajectory);
         let n = ev.grid.cells();
         let mut p1 = ev.cov.to_vec();
         let obs = ev.observations(start);
-        predict_covariance_in_place(&ev.grid, &mut p1, &obs, &mut Workspace::default(), par)?;
+        predict_covariance_in_place(&ev.grid, &mut p1, &obs, &mut Workspace::default(), Par::Seq)?;
         let gain0 = ev
             .interesting
             .iter()
             .map(|&i| ev.cov[i * n + i] - p1[i * n + i])
             .sum();
-        let prepared = Prepared::new(p1, n, &ev.interesting, method, ev.options.precision, par);
+        let prepared = Prepared::new(p1, n, &ev.setup(method, threads));
         ev.start = Some(Conditioned {
             site: start,
             gain0,
@@ -294,6 +496,29 @@ impl<'a> Evaluator<'a> {
             interesting,
             prepared: None,
             start: None,
+        }
+    }
+
+    fn setup(&self, method: GainMethod, threads: usize) -> PrepareSetup<'_> {
+        let mut factors: Vec<usize> = self
+            .sensor
+            .envelopes
+            .iter()
+            .map(|e| e.1)
+            .filter(|&f| f > 1)
+            .collect();
+        factors.sort_unstable();
+        factors.dedup();
+        PrepareSetup {
+            grid: &self.grid,
+            interesting: &self.interesting,
+            method,
+            precision: self.options.precision,
+            factors,
+            threads: match threads {
+                0 => std::thread::available_parallelism().map_or(1, |t| t.get()),
+                t => t,
+            },
         }
     }
 
@@ -444,6 +669,8 @@ pub trait GainScalar:
 {
     fn of(x: f64) -> Self;
     fn to_f64(self) -> f64;
+    /// Runs `f` with this thread's [`Scratch`] for this type.
+    fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R;
 }
 
 impl GainScalar for f64 {
@@ -453,6 +680,12 @@ impl GainScalar for f64 {
     fn to_f64(self) -> f64 {
         self
     }
+    fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R {
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<Scratch<f64>> = std::cell::RefCell::new(Scratch::new());
+        }
+        SCRATCH.with_borrow_mut(f)
+    }
 }
 
 impl GainScalar for f32 {
@@ -461,6 +694,12 @@ impl GainScalar for f32 {
     }
     fn to_f64(self) -> f64 {
         f64::from(self)
+    }
+    fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R {
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<Scratch<f32>> = std::cell::RefCell::new(Scratch::new());
+        }
+        SCRATCH.with_borrow_mut(f)
     }
 }
 
@@ -492,21 +731,22 @@ pub fn batch_gain<T: GainScalar>(
     if m == 0 || interesting.is_empty() {
         return 0.0;
     }
-    let h = BlockRows::new(grid, &rows);
+    let h = BlockRows::<T>::new(grid, &rows);
     let mut s = vec![T::of(0.0); m * m];
-    h.project_lower(n, cov, &mut s);
+    let mut t = vec![T::of(0.0); h.covered.len()];
+    h.gather_lower(&mut t, cov, |at, w, v| s[at] = w * v);
     let k = interesting.len();
     let mut f = vec![T::of(0.0); k * m];
-    for (j, (cells, w)) in h.cells.iter().zip(&h.weights).enumerate() {
+    for j in 0..m {
         let dst = &mut f[j * k..(j + 1) * k];
-        for &b in cells {
+        for &b in h.cells(j) {
             let col = &cov[b * n..(b + 1) * n];
             for (d, &i) in dst.iter_mut().zip(interesting) {
                 *d += col[i];
             }
         }
         for d in dst.iter_mut() {
-            *d *= *w;
+            *d *= h.weights[j];
         }
     }
     // tr(S^-1 F^T F) = ||L^-1 F^T||_F^2: one triangular solve with k right-hand sides (k m^2 / 2)
@@ -531,39 +771,79 @@ pub fn batch_gain<T: GainScalar>(
 }
 
 /// As [`batch_gain`], with C = H' Q H'^T gathered from Q = P D_I P, stored interleaved with P.
-pub fn batch_gain_gram<T: GainScalar>(
+fn batch_gain_gram<T: GainScalar>(
     grid: &Grid,
-    pq: &[[T; 2]],
+    gram: &Gram<T>,
     interesting: &[usize],
     obs: &[(Block, f64)],
 ) -> f64 {
-    let n = grid.cells();
     let rows = merge_rows(obs);
     let m = rows.len();
     if m == 0 || interesting.is_empty() {
         return 0.0;
     }
-    let h = BlockRows::new(grid, &rows);
-    let mut s = vec![T::of(0.0); m * m];
-    let mut c = vec![T::of(0.0); m * m];
-    h.project_lower_pair(n, pq, &mut s, &mut c);
-    trace_of_solve(s, &c, &rows)
+    T::with_scratch(|scratch| match &gram.boxes {
+        Some(boxes) => {
+            let mut rows = rows;
+            rows.sort_unstable_by_key(|r| boxes.order(grid, &r.0));
+            scratch.reserve(m, 0);
+            boxes.gather_lower(grid, &gram.pq, &rows, &mut scratch.s, &mut scratch.c);
+            trace_of_solve(scratch, &rows)
+        }
+        None => {
+            let h = BlockRows::<T>::new(grid, &rows);
+            scratch.reserve(m, h.covered.len());
+            let Scratch { s, c, t, .. } = scratch;
+            h.gather_lower(t, &gram.pq, |at, w, v: [T; 2]| {
+                s[at] = w * v[0];
+                c[at] = w * v[1];
+            });
+            trace_of_solve(scratch, &rows)
+        }
+    })
 }
 
-/// tr(S^-1 C) for S = (lower of) H' P H'^T plus the rows' noise, and C symmetric (its lower
-/// triangle is read).
-fn trace_of_solve<T: GainScalar>(mut s: Vec<T>, c: &[T], rows: &[(Block, f64)]) -> f64 {
+/// tr(S^-1 C) for S = (lower of) H' P H'^T plus the rows' noise and C symmetric, both in the
+/// scratch's lower triangles: S = L L^T, X = L^-1, S^-1 = X^T X (lower), then the sum over the
+/// lower triangles. About m^3 flops, all in faer's blocked kernels, and nothing allocated.
+fn trace_of_solve<T: GainScalar>(scratch: &mut Scratch<T>, rows: &[(Block, f64)]) -> f64 {
+    use faer::linalg::matmul::triangular::{BlockStructure, matmul};
+    use faer::reborrow::{Reborrow, ReborrowMut};
     let m = rows.len();
-    let Some(llt) = factor_innovation(&mut s, rows) else {
+    let Scratch { s, c, x, stack, .. } = scratch;
+    let (s, c, x) = (&mut s[..m * m], &c[..m * m], &mut x[..m * m]);
+    for (j, (_, info)) in rows.iter().enumerate() {
+        s[j + j * m] += T::of(1.0 / info);
+    }
+    let mut sm = MatMut::from_column_major_slice_mut(s, m, m);
+    if faer::linalg::cholesky::llt::factor::cholesky_in_place(
+        sm.rb_mut(),
+        Default::default(),
+        Par::Seq,
+        MemStack::new(stack),
+        Default::default(),
+    )
+    .is_err()
+    {
         return f64::NAN;
-    };
-    let sinv = llt.inverse();
-    // Over the lower triangles (both symmetric), accumulated in f64 whatever T is: the sum has
-    // m^2 terms.
+    }
+    let mut xm = MatMut::from_column_major_slice_mut(x, m, m);
+    faer::linalg::triangular_inverse::invert_lower_triangular(xm.rb_mut(), sm.rb(), Par::Seq);
+    matmul(
+        sm.rb_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        xm.rb().transpose(),
+        BlockStructure::TriangularUpper,
+        xm.rb(),
+        BlockStructure::TriangularLower,
+        T::of(1.0),
+        Par::Seq,
+    );
+    // Accumulated in f64 whatever T is, column by column: the sum has m^2 terms.
     let mut gain = 0.0;
     for j in 0..m {
-        let sc = sinv.col(j).try_as_col_major().expect("contiguous column");
-        let sc = &sc.as_slice()[j..];
+        let sc = &s[j * m + j..(j + 1) * m];
         let cc = &c[j * m + j..(j + 1) * m];
         let mut col = T::of(0.0);
         for (a, b) in sc[1..].iter().zip(&cc[1..]) {
@@ -589,116 +869,223 @@ fn factor_innovation<T: GainScalar>(
         .ok()
 }
 
+/// A thread's buffers for [`batch_gain_gram`], grown to the largest evaluation it has seen and
+/// reused: an evaluation neither allocates nor zeroes its m x m matrices (page faults and memset
+/// were a tenth of an evaluation before).
+pub struct Scratch<T> {
+    s: Vec<T>,
+    c: Vec<T>,
+    x: Vec<T>,
+    t: Vec<[T; 2]>,
+    stack: MemBuffer,
+    stack_m: usize,
+}
+
+impl<T: GainScalar> Scratch<T> {
+    fn new() -> Self {
+        Self {
+            s: Vec::new(),
+            c: Vec::new(),
+            x: Vec::new(),
+            t: Vec::new(),
+            stack: MemBuffer::new(StackReq::EMPTY),
+            stack_m: 0,
+        }
+    }
+
+    fn reserve(&mut self, m: usize, covered: usize) {
+        for v in [&mut self.s, &mut self.c, &mut self.x] {
+            if v.len() < m * m {
+                v.resize(m * m, T::of(0.0));
+            }
+        }
+        if self.t.len() < covered {
+            self.t.resize(covered, [T::of(0.0); 2]);
+        }
+        if self.stack_m < m {
+            self.stack = MemBuffer::new(
+                faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<T>(
+                    m,
+                    Par::Seq,
+                    Default::default(),
+                ),
+            );
+            self.stack_m = m;
+        }
+        // Debug builds poison what an evaluation must overwrite before reading, so a read of a
+        // stale entry (the upper triangles are never written) turns the tests' gains into NaN.
+        if cfg!(debug_assertions) {
+            for v in [&mut self.s, &mut self.c, &mut self.x] {
+                v.fill(T::of(f64::NAN));
+            }
+            self.t.fill([T::of(f64::NAN); 2]);
+        }
+    }
+}
+
+/// An entry of the matrices gathered: one value, or P's and Q's side by side.
+trait Lane<T>: Copy {
+    fn plus(self, o: Self) -> Self;
+}
+
+impl<T: GainScalar> Lane<T> for T {
+    fn plus(self, o: Self) -> Self {
+        self + o
+    }
+}
+
+impl<T: GainScalar> Lane<T> for [T; 2] {
+    fn plus(self, o: Self) -> Self {
+        [self[0] + o[0], self[1] + o[1]]
+    }
+}
+
 /// The rows of H' as cell lists with their weights, and U, the sorted cells they cover.
 struct BlockRows<T> {
-    cells: Vec<Vec<usize>>,
+    /// Cells of the map.
+    n: usize,
+    /// Row j's map cells are `cells[ptr[j]..ptr[j + 1]]`, ascending; `local` holds their
+    /// positions in U alongside.
+    ptr: Vec<usize>,
+    cells: Vec<usize>,
+    local: Vec<usize>,
     weights: Vec<T>,
-    /// Number of cells covered.
-    covered: usize,
-    /// For each row, the positions of its cells among the covered cells.
-    local: Vec<Vec<usize>>,
-    /// The covered cells as runs of consecutive cells (start cell, length): rectangles cover
-    /// runs along grid rows, so the gathers below are contiguous, vectorised copies.
-    runs: Vec<(usize, usize)>,
+    /// U, ascending.
+    covered: Vec<usize>,
+    /// U as runs of consecutive cells (start cell, length, position in U): rectangles cover runs
+    /// along grid rows, so the gathers below are contiguous copies.
+    runs: Vec<(usize, usize, usize)>,
+    /// The lowest position in U of any cell of rows j.. (rows are sorted by their first cell, so
+    /// this is close to row j's own): the lower triangle's column j needs nothing below it.
+    from: Vec<usize>,
 }
 
 impl<T: GainScalar> BlockRows<T> {
     fn new(grid: &Grid, rows: &[(Block, f64)]) -> Self {
-        let cells: Vec<Vec<usize>> = rows
-            .iter()
-            .map(|(b, _)| b.indices(grid).collect())
-            .collect();
-        let weights = cells.iter().map(|c| T::of(1.0 / c.len() as f64)).collect();
-        let mut covered: Vec<usize> = cells.iter().flatten().copied().collect();
-        covered.sort_unstable();
-        covered.dedup();
-        let local = cells
-            .iter()
-            .map(|c| {
-                c.iter()
-                    .map(|x| covered.binary_search(x).expect("covered holds every cell"))
-                    .collect()
-            })
-            .collect();
-        let mut runs: Vec<(usize, usize)> = Vec::new();
-        for &c in &covered {
-            match runs.last_mut() {
-                Some((start, len)) if *start + *len == c => *len += 1,
-                _ => runs.push((c, 1)),
+        let n = grid.cells();
+        let mut ptr = Vec::with_capacity(rows.len() + 1);
+        ptr.push(0);
+        let mut cells = Vec::new();
+        let mut weights = Vec::with_capacity(rows.len());
+        let mut seen = vec![false; n];
+        for (b, _) in rows {
+            let before = cells.len();
+            cells.extend(b.indices(grid));
+            for &x in &cells[before..] {
+                seen[x] = true;
             }
+            weights.push(T::of(1.0 / (cells.len() - before) as f64));
+            ptr.push(cells.len());
+        }
+        let mut position = vec![usize::MAX; n];
+        let mut covered = Vec::new();
+        let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+        for (x, _) in seen.iter().enumerate().filter(|s| *s.1) {
+            position[x] = covered.len();
+            match runs.last_mut() {
+                Some((start, len, _)) if *start + *len == x => *len += 1,
+                _ => runs.push((x, 1, covered.len())),
+            }
+            covered.push(x);
+        }
+        let local: Vec<usize> = cells.iter().map(|&x| position[x]).collect();
+        let mut from = vec![0; rows.len()];
+        let mut low = usize::MAX;
+        for j in (0..rows.len()).rev() {
+            low = low.min(
+                local[ptr[j]..ptr[j + 1]]
+                    .iter()
+                    .copied()
+                    .min()
+                    .unwrap_or(low),
+            );
+            from[j] = low;
         }
         Self {
+            n,
+            ptr,
             cells,
-            weights,
-            covered: covered.len(),
             local,
+            weights,
+            covered,
             runs,
+            from,
         }
     }
 
-    /// Writes the lower triangle of H' X H'^T (column-major m x m) for symmetric n x n X into
-    /// `out`, reading X only at the covered rows of the rows' columns.
-    fn project_lower(&self, n: usize, x: &[T], out: &mut [T]) {
-        let m = self.cells.len();
-        // t = X[U, :] h_j, one column j at a time (stays in L1).
-        let mut t = vec![T::of(0.0); self.covered];
-        for j in 0..m {
-            t.fill(T::of(0.0));
-            for &b in &self.cells[j] {
-                let col = &x[b * n..(b + 1) * n];
-                let mut off = 0;
-                for &(start, len) in &self.runs {
-                    for (d, v) in t[off..off + len].iter_mut().zip(&col[start..start + len]) {
-                        *d += *v;
-                    }
-                    off += len;
-                }
-            }
-            let wj = self.weights[j];
-            for i in j..m {
-                let mut acc = T::of(0.0);
-                for &a in &self.local[i] {
-                    acc += t[a];
-                }
-                out[i + j * m] = self.weights[i] * wj * acc;
-            }
-        }
+    fn cells(&self, j: usize) -> &[usize] {
+        &self.cells[self.ptr[j]..self.ptr[j + 1]]
     }
 
-    /// [`BlockRows::project_lower`] for P and Q at once from their interleaved entries.
-    fn project_lower_pair(&self, n: usize, pq: &[[T; 2]], s: &mut [T], c: &mut [T]) {
-        let m = self.cells.len();
-        let mut t = vec![[T::of(0.0); 2]; self.covered];
+    /// Calls `emit(i + j m, w_i w_j, sum)` for every i >= j, with sum the sum of X (n x n,
+    /// symmetric) over row i's cells times row j's cells: the lower triangle of H' X H'^T
+    /// (column-major m x m), reading X only at the covered rows of row j's columns, and of those
+    /// only the ones the lower triangle needs. `t` holds at least |U| entries; nothing in it is
+    /// read before written.
+    fn gather_lower<E: Lane<T>>(&self, t: &mut [E], x: &[E], mut emit: impl FnMut(usize, T, E)) {
+        let n = self.n;
+        let m = self.weights.len();
         for j in 0..m {
-            t.fill([T::of(0.0); 2]);
-            for &b in &self.cells[j] {
-                let x = &pq[b * n..(b + 1) * n];
-                let mut off = 0;
-                for &(start, len) in &self.runs {
-                    for (d, v) in t[off..off + len].iter_mut().zip(&x[start..start + len]) {
-                        d[0] += v[0];
-                        d[1] += v[1];
+            let p0 = self.from[j];
+            // The first run reaching position p0.
+            let r0 = self.runs.partition_point(|&(_, len, off)| off + len <= p0);
+            let runs = &self.runs[r0..];
+            let mut copy = |col: &[E], add: bool| {
+                for &(start, len, off) in runs {
+                    let skip = p0.saturating_sub(off);
+                    let dst = &mut t[off + skip..off + len];
+                    let src = &col[start + skip..start + len];
+                    if add {
+                        for (d, v) in dst.iter_mut().zip(src) {
+                            *d = d.plus(*v);
+                        }
+                    } else {
+                        dst.copy_from_slice(src);
                     }
-                    off += len;
                 }
+            };
+            for (k, &b) in self.cells(j).iter().enumerate() {
+                copy(&x[b * n..(b + 1) * n], k > 0);
             }
             let wj = self.weights[j];
             for i in j..m {
-                let (mut a0, mut a1) = (T::of(0.0), T::of(0.0));
-                for &a in &self.local[i] {
-                    a0 += t[a][0];
-                    a1 += t[a][1];
-                }
-                let w = self.weights[i] * wj;
-                s[i + j * m] = w * a0;
-                c[i + j * m] = w * a1;
+                let mut at = self.local[self.ptr[i]..self.ptr[i + 1]].iter();
+                let first = t[*at.next().expect("a row covers a cell")];
+                let sum = at.fold(first, |acc, &a| acc.plus(t[a]));
+                emit(i + j * m, self.weights[i] * wj, sum);
             }
         }
     }
 }
 
-/// Q = P D_I P: column j of Q is sum over i in I of P[:, i] P[i, j].
-fn gram(cov: &[f64], n: usize, interesting: &[usize], par: Par) -> Vec<f64> {
+/// A vector of `len` copies of `value` whose pages the kernel may back with huge pages (Linux
+/// transparent huge pages in "madvise" mode). The gathers jump between columns of tens of MB of
+/// matrix, so with 4 KiB pages nearly every column costs TLB misses, and the hardware prefetcher
+/// stops at each page boundary.
+fn huge_vec<E: Copy>(len: usize, value: E) -> Vec<E> {
+    let mut v: Vec<E> = Vec::with_capacity(len);
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let bytes = len * std::mem::size_of::<E>();
+        let start = v.as_mut_ptr() as usize;
+        let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
+        if hi > lo {
+            // SAFETY: [lo, hi) lies inside the vector's own, not yet touched allocation; the
+            // advice only changes how its pages are backed. A refusal (THP off) is harmless.
+            unsafe {
+                libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    v.resize(len, value);
+    v
+}
+
+/// Q = P D_I P: column j of Q is sum over i in I of P[:, i] P[i, j]. Computed in slabs of
+/// columns shared among `threads`; the slabs are fixed, so Q is the same for any thread count.
+fn gram(cov: &[f64], n: usize, interesting: &[usize], threads: usize) -> Vec<f64> {
+    const SLAB: usize = 128;
     let k = interesting.len();
     // A = P[:, I] (n x k); Q = A A^T.
     let mut a = vec![0.0; n * k];
@@ -707,14 +1094,18 @@ fn gram(cov: &[f64], n: usize, interesting: &[usize], par: Par) -> Vec<f64> {
     }
     let am = MatRef::from_column_major_slice(&a, n, k);
     let mut q = vec![0.0; n * n];
-    faer::linalg::matmul::matmul(
-        MatMut::from_column_major_slice_mut(&mut q, n, n),
-        Accum::Replace,
-        am,
-        am.transpose(),
-        1.0,
-        par,
-    );
+    let slabs: Vec<(usize, &mut [f64])> = q.chunks_mut(SLAB * n).enumerate().collect();
+    crate::parallel::for_each(threads, slabs, |(s, out)| {
+        let cols = out.len() / n;
+        faer::linalg::matmul::matmul(
+            MatMut::from_column_major_slice_mut(out, n, cols),
+            Accum::Replace,
+            am,
+            am.subrows(s * SLAB, cols).transpose(),
+            1.0,
+            Par::Seq,
+        );
+    });
     symmetrise(&mut q, n);
     q
 }
@@ -771,6 +1162,33 @@ mod tests {
         }
     }
 
+    /// An evaluator conditioned on `start` with the 0.55 threshold.
+    #[allow(clippy::too_many_arguments)]
+    fn conditioned<'a>(
+        grid: Grid,
+        sensor: &'a SensorModel,
+        mean: &'a [f64],
+        cov: &'a [f64],
+        precision: Precision,
+        method: GainMethod,
+        start: [f64; 3],
+        threads: usize,
+    ) -> Evaluator<'a> {
+        Evaluator::with_start(
+            MapView { grid, mean, cov },
+            sensor,
+            ObjectiveOptions {
+                precision,
+                ..options(Some(0.55))
+            },
+            TrajectoryOptions::PAPER,
+            method,
+            start,
+            threads,
+        )
+        .unwrap()
+    }
+
     fn rel(a: f64, b: f64) -> f64 {
         (a - b).abs() / b.abs().max(1e-300)
     }
@@ -790,7 +1208,7 @@ mod tests {
                     options(threshold),
                     TrajectoryOptions::PAPER,
                     method,
-                    Par::Seq,
+                    1,
                 );
                 if threshold.is_some() {
                     let k = ev.interesting_cells().len();
@@ -830,23 +1248,7 @@ mod tests {
         let start = [4.0, -3.0, 8.66];
         for precision in [Precision::F64, Precision::F32] {
             for method in [GainMethod::Gram, GainMethod::Direct] {
-                let ev = Evaluator::with_start(
-                    MapView {
-                        grid,
-                        mean: &mean,
-                        cov: &cov,
-                    },
-                    &sensor,
-                    ObjectiveOptions {
-                        precision,
-                        ..options(Some(0.55))
-                    },
-                    TrajectoryOptions::PAPER,
-                    method,
-                    start,
-                    Par::Seq,
-                )
-                .unwrap();
+                let ev = conditioned(grid, &sensor, &mean, &cov, precision, method, start, 1);
                 let tol = if precision == Precision::F64 {
                     1e-9
                 } else {
@@ -878,6 +1280,112 @@ mod tests {
         }
     }
 
+    /// The box-summed gather meets every kind of row: full 2 x 2 blocks of two phases, blocks
+    /// clipped to 1 x 2, 2 x 1 and 1 x 1 at a footprint's far edges, and single cells; and the
+    /// fallback without boxes (a sensor with two coarse factors) agrees too.
+    #[test]
+    fn box_summed_gather_equals_naive_for_every_row_kind() {
+        let (grid, sensor, mean, cov) = setup(None);
+        let sites = [
+            [0.4, -1.1, 14.0],
+            [3.0, 2.6, 12.5],
+            [-7.0, 5.0, 4.0],
+            [9.9, -9.2, 11.0],
+        ];
+        let blocks: Vec<Block> = sites
+            .iter()
+            .flat_map(|p| sensor.capture_blocks(&grid, p[0], p[1], p[2]))
+            .collect();
+        for shape in [(2, 2), (1, 2), (2, 1), (1, 1)] {
+            assert!(
+                blocks.iter().any(|b| (b.rows, b.cols) == shape),
+                "no {shape:?} row among the test captures"
+            );
+        }
+        let phases: std::collections::BTreeSet<_> = blocks
+            .iter()
+            .filter(|b| b.cells() == 4)
+            .map(|b| (b.row % 2, b.col % 2))
+            .collect();
+        assert!(
+            phases.len() >= 2,
+            "full blocks of one phase only: {phases:?}"
+        );
+        let two_factors = SensorModel {
+            envelopes: vec![(10.0, 2), (13.0, 3)],
+            ..sensor.clone()
+        };
+        for (sensor, boxed) in [(&sensor, true), (&two_factors, false)] {
+            for precision in [Precision::F64, Precision::F32] {
+                let ev = Evaluator::new(
+                    MapView {
+                        grid,
+                        mean: &mean,
+                        cov: &cov,
+                    },
+                    sensor,
+                    ObjectiveOptions {
+                        precision,
+                        ..options(None)
+                    },
+                    TrajectoryOptions::PAPER,
+                    GainMethod::Gram,
+                    1,
+                );
+                let has_boxes = match &ev.prepared {
+                    Some(Prepared::Gram64(g)) => g.boxes.is_some(),
+                    Some(Prepared::Gram32(g)) => g.boxes.is_some(),
+                    _ => false,
+                };
+                assert_eq!(has_boxes, boxed);
+                let tol = if precision == Precision::F64 {
+                    1e-9
+                } else {
+                    1e-4
+                };
+                for k in 1..=sites.len() {
+                    let (fast, naive) = (ev.gain(&sites[..k]), ev.gain_naive(&sites[..k]));
+                    assert!(
+                        rel(fast, naive) < tol,
+                        "boxes {boxed} {precision:?} {k} sites: fast {fast} naive {naive}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The precomputation is split into fixed slabs, so the worker count cannot change a bit.
+    #[test]
+    fn gains_do_not_depend_on_the_thread_count() {
+        let (grid, sensor, mean, cov) = setup(Some(0.55));
+        let sites = [
+            [7.5, 7.5, 8.66],
+            [0.0, 0.0, 25.0],
+            [3.0, -2.0, 17.0],
+            [-6.0, 6.0, 9.0],
+        ];
+        let gains: Vec<Vec<u64>> = [1, 2, 3]
+            .into_iter()
+            .map(|threads| {
+                let ev = conditioned(
+                    grid,
+                    &sensor,
+                    &mean,
+                    &cov,
+                    Precision::F32,
+                    GainMethod::Gram,
+                    sites[0],
+                    threads,
+                );
+                (1..=sites.len())
+                    .map(|k| ev.gain(&sites[..k]).to_bits())
+                    .collect()
+            })
+            .collect();
+        assert_eq!(gains[0], gains[1]);
+        assert_eq!(gains[0], gains[2]);
+    }
+
     #[test]
     fn f32_gain_is_close_to_f64() {
         let (grid, sensor, mean, cov) = setup(Some(0.55));
@@ -895,7 +1403,7 @@ mod tests {
                 },
                 TrajectoryOptions::PAPER,
                 GainMethod::Gram,
-                Par::Seq,
+                1,
             )
         };
         let (a, b) = (mk(Precision::F64), mk(Precision::F32));
@@ -926,7 +1434,7 @@ mod tests {
             options(None),
             TrajectoryOptions::PAPER,
             GainMethod::Gram,
-            Par::Seq,
+            1,
         );
         let g = ev.gain(&[[7.5, 7.5, 8.66]]);
         assert!((g - (387.3199 - 331.8561)).abs() < 2e-3, "gain {g}");
@@ -946,7 +1454,7 @@ mod tests {
             opts.clone(),
             TrajectoryOptions::PAPER,
             GainMethod::Gram,
-            Par::Seq,
+            1,
         );
         let e = ev.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0], [-6.0, -6.0, 20.0]]);
         assert!(e.feasible(), "{e:?}");
@@ -966,7 +1474,7 @@ mod tests {
             opts.clone(),
             TrajectoryOptions::PAPER,
             GainMethod::Gram,
-            Par::Seq,
+            1,
         );
         let long = ev2.evaluate(&[
             [7.5, 7.5, 8.66],
@@ -1001,7 +1509,7 @@ mod tests {
             exp,
             TrajectoryOptions::PAPER,
             GainMethod::Gram,
-            Par::Seq,
+            1,
         );
         let e3 = ev3.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0]]);
         assert!((e3.value - e3.gain * (-0.01 * e3.duration_s).exp()).abs() < 1e-12);

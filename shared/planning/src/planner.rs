@@ -12,7 +12,7 @@ use crate::lattice::{GreedyInputs, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
-use terrain_mapping::{FusionError, Par, SensorModel};
+use terrain_mapping::{FusionError, SensorModel};
 
 /// The optimiser that refines the lattice solution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -159,7 +159,7 @@ pub fn replan(
             objective,
             settings.trajectory,
             GainMethod::Direct,
-            Par::Seq,
+            1,
         )
     } else {
         Evaluator::with_start(
@@ -169,7 +169,7 @@ pub fn replan(
             settings.trajectory,
             settings.gain_method,
             start,
-            Par::Seq,
+            settings.cmaes.threads,
         )?
     };
     let precompute_s = t0.elapsed().as_secs_f64();
@@ -190,6 +190,7 @@ pub fn replan(
         kind: settings.objective.kind,
         max_speed_mps: settings.trajectory.max_speed_mps,
         camera_rate_hz: settings.objective.camera_rate_hz,
+        threads: settings.cmaes.threads,
     };
     let count = settings.waypoints.saturating_sub(1).max(1);
     let lattice_path = greedy_search(&greedy, &settings.lattice, start, count)?;
@@ -426,7 +427,7 @@ mod tests {
     use crate::lattice::build_lattice;
     use crate::objective::{Bounds, ObjectiveKind};
     use terrain_config::Config;
-    use terrain_mapping::prior_map;
+    use terrain_mapping::{Par, prior_map};
 
     fn settings(lattice: Vec<[f64; 3]>) -> ReplanSettings {
         ReplanSettings {

@@ -33,7 +33,7 @@ use crate::trajectory::{
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
-use terrain_mapping::{FusionError, Par, SensorModel};
+use terrain_mapping::{FusionError, SensorModel};
 
 /// The near-radius scale of the authors' code, metres: their `50*(log(n+1)/n+1)^1/3` parses in
 /// MATLAB as (50 / 3) (log(n + 1) / n + 1), not as the cube root RRT* would take.
@@ -406,7 +406,7 @@ pub fn rig_tree_replan(
         trajectory,
         gain_method,
         start,
-        Par::Seq,
+        0,
     )?;
     let precompute_s = t0.elapsed().as_secs_f64();
     let mut plan = rig_tree_plan(&evaluator, settings, start)?;
@@ -458,7 +458,7 @@ mod tests {
     use super::*;
     use crate::objective::Precision;
     use terrain_config::Config;
-    use terrain_mapping::{GaussianMap, prior_map};
+    use terrain_mapping::{GaussianMap, Par, prior_map};
 
     /// The quick config's 16 x 16 prior (n = 256), its sensor and flight box.
     struct Setup {
@@ -521,7 +521,7 @@ mod tests {
             trajectory_options(),
             GainMethod::Gram,
             s.start,
-            Par::Seq,
+            1,
         )
         .expect("start capture")
     }
@@ -636,7 +636,7 @@ mod tests {
             trajectory_options(),
             GainMethod::Gram,
             s.start,
-            Par::Seq,
+            1,
         )
         .unwrap();
         let p = rig_tree_plan(&ev, &st, s.start).unwrap();
