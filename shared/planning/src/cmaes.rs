@@ -805,11 +805,26 @@ pub fn minimize<F>(f: F, options: &CmaesOptions) -> Result<CmaesResult, CmaesErr
 where
     F: Fn(&[f64]) -> f64 + Sync,
 {
+    minimize_with_cost(f, |_| 0.0, options)
+}
+
+/// As [`minimize`], with `cost(x)` a guess of how long `f(x)` takes: each generation is handed
+/// to the threads longest first, so they finish together. Only the wall time depends on it.
+pub fn minimize_with_cost<F, C>(
+    f: F,
+    cost: C,
+    options: &CmaesOptions,
+) -> Result<CmaesResult, CmaesError>
+where
+    F: Fn(&[f64]) -> f64 + Sync,
+    C: Fn(&[f64]) -> f64,
+{
     let mut es = Cmaes::new(options)?;
     let threads = crate::parallel::resolve_threads(options.threads).min(es.lambda());
     while es.stop_reason().is_none() {
         let candidates = es.ask();
-        let fitness = crate::parallel::map(threads, &candidates, |x| f(x));
+        let fitness =
+            crate::parallel::map_longest_first(threads, &candidates, |x| cost(x), |x| f(x));
         es.tell(&fitness)?;
     }
     Ok(es.result())

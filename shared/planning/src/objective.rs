@@ -669,7 +669,7 @@ pub trait GainScalar:
 {
     fn of(x: f64) -> Self;
     fn to_f64(self) -> f64;
-    /// Runs `f` with this thread's [`Scratch`] for this type.
+    /// Runs `f` with an idle [`Scratch`] for this type.
     fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R;
 }
 
@@ -681,10 +681,8 @@ impl GainScalar for f64 {
         self
     }
     fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R {
-        thread_local! {
-            static SCRATCH: std::cell::RefCell<Scratch<f64>> = std::cell::RefCell::new(Scratch::new());
-        }
-        SCRATCH.with_borrow_mut(f)
+        static POOL: ScratchPool<f64> = ScratchPool::new();
+        POOL.with(f)
     }
 }
 
@@ -696,10 +694,8 @@ impl GainScalar for f32 {
         f64::from(self)
     }
     fn with_scratch<R>(f: impl FnOnce(&mut Scratch<Self>) -> R) -> R {
-        thread_local! {
-            static SCRATCH: std::cell::RefCell<Scratch<f32>> = std::cell::RefCell::new(Scratch::new());
-        }
-        SCRATCH.with_borrow_mut(f)
+        static POOL: ScratchPool<f32> = ScratchPool::new();
+        POOL.with(f)
     }
 }
 
@@ -869,9 +865,9 @@ fn factor_innovation<T: GainScalar>(
         .ok()
 }
 
-/// A thread's buffers for [`batch_gain_gram`], grown to the largest evaluation it has seen and
-/// reused: an evaluation neither allocates nor zeroes its m x m matrices (page faults and memset
-/// were a tenth of an evaluation before).
+/// One evaluation's buffers for [`batch_gain_gram`], grown to the largest evaluation they have
+/// seen and reused: an evaluation neither allocates nor zeroes its m x m matrices (page faults
+/// and memset were a tenth of an evaluation before).
 pub struct Scratch<T> {
     s: Vec<T>,
     c: Vec<T>,
@@ -920,6 +916,28 @@ impl<T: GainScalar> Scratch<T> {
             }
             self.t.fill([T::of(f64::NAN); 2]);
         }
+    }
+}
+
+/// Idle [`Scratch`]es, one per evaluation running at once. A pool rather than thread-locals: the
+/// planner's workers are scoped threads that live for one CMA-ES generation, and fresh buffers
+/// each generation cost page faults on every m x m matrix again.
+pub struct ScratchPool<T>(std::sync::Mutex<Vec<Scratch<T>>>);
+
+impl<T: GainScalar> ScratchPool<T> {
+    const fn new() -> Self {
+        Self(std::sync::Mutex::new(Vec::new()))
+    }
+
+    fn with<R>(&self, f: impl FnOnce(&mut Scratch<T>) -> R) -> R {
+        // A poisoned pool (a panic mid-evaluation elsewhere) only costs fresh buffers.
+        let taken = self.0.lock().ok().and_then(|mut p| p.pop());
+        let mut scratch = taken.unwrap_or_else(Scratch::new);
+        let r = f(&mut scratch);
+        if let Ok(mut p) = self.0.lock() {
+            p.push(scratch);
+        }
+        r
     }
 }
 

@@ -20,10 +20,24 @@ where
     R: Send,
     F: Fn(&T) -> R + Sync,
 {
+    map_longest_first(threads, items, |_| 0.0, f)
+}
+
+/// As [`map`], handing out the items in decreasing `cost` (ties in item order): the last items
+/// taken are then the short ones, and the workers finish together instead of one idling through
+/// another's long last item. `cost` is only a hint; results are the same for any.
+pub fn map_longest_first<T, R, C, F>(threads: usize, items: &[T], cost: C, f: F) -> Vec<R>
+where
+    T: Sync,
+    R: Send,
+    C: Fn(&T) -> f64,
+    F: Fn(&T) -> R + Sync,
+{
     let threads = resolve_threads(threads).min(items.len());
     if threads <= 1 {
         return items.iter().map(f).collect();
     }
+    let order = hand_out_order(&items.iter().map(cost).collect::<Vec<f64>>());
     let next = AtomicUsize::new(0);
     let mut out: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
@@ -31,10 +45,8 @@ where
             .map(|_| {
                 scope.spawn(|| {
                     let mut local = Vec::new();
-                    loop {
-                        let k = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(x) = items.get(k) else { break };
-                        local.push((k, f(x)));
+                    while let Some(&k) = order.get(next.fetch_add(1, Ordering::Relaxed)) {
+                        local.push((k, f(&items[k])));
                     }
                     local
                 })
@@ -54,6 +66,14 @@ where
     out.into_iter()
         .map(|v| v.expect("every item evaluated"))
         .collect()
+}
+
+/// Item indices by decreasing cost, ties (and NaN costs, last) in item order.
+fn hand_out_order(costs: &[f64]) -> Vec<usize> {
+    let key = |c: f64| if c.is_nan() { f64::NEG_INFINITY } else { c };
+    let mut order: Vec<usize> = (0..costs.len()).collect();
+    order.sort_by(|&a, &b| key(costs[b]).total_cmp(&key(costs[a])));
+    order
 }
 
 /// Runs `f` on every item (each typically a disjoint `&mut` slab of one output) on up to
@@ -101,6 +121,19 @@ mod tests {
             );
         }
         assert!(map(3, &[] as &[u64], |x| *x).is_empty());
+    }
+
+    #[test]
+    fn longest_first_hands_out_by_decreasing_cost_and_keeps_item_order() {
+        assert_eq!(
+            hand_out_order(&[1.0, 5.0, f64::NAN, 5.0, 0.0, 9.0]),
+            vec![5, 1, 3, 0, 4, 2]
+        );
+        let items: Vec<u64> = (0..20).collect();
+        for threads in [1, 2, 3] {
+            let out = map_longest_first(threads, &items, |&x| (x % 7) as f64, |&x| x + 100);
+            assert_eq!(out, (100..120).collect::<Vec<u64>>(), "{threads} threads");
+        }
     }
 
     #[test]

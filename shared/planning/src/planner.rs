@@ -6,7 +6,7 @@
 //! anything worse than it.
 
 use crate::bayes_opt::{self, BayesOptError, BayesOptOptions};
-use crate::cmaes::{CmaesError, CmaesOptions, minimize};
+use crate::cmaes::{CmaesError, CmaesOptions, minimize_with_cost};
 use crate::interior_point::{self, InteriorPointError, InteriorPointOptions};
 use crate::lattice::{GreedyInputs, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
@@ -311,7 +311,25 @@ fn refine_cmaes(
         tol_x: Some(0.0),
         ..CmaesOptions::new(sb.x0.clone(), sigma0)
     };
-    let result = minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)?;
+    // An evaluation costs about M^3 for M merged rows; the rows of captures at the free waypoints
+    // are a cheap stand-in for the rows of the plan's captures.
+    let cost = |x: &[f64]| {
+        let rows: usize = x
+            .chunks_exact(3)
+            .map(|p| {
+                evaluator
+                    .sensor
+                    .capture_blocks(&evaluator.grid, p[0], p[1], p[2])
+                    .len()
+            })
+            .sum();
+        (rows as f64).powi(3)
+    };
+    let result = minimize_with_cost(
+        |x| -evaluator.evaluate(&sb.waypoints(x)).value,
+        cost,
+        &options,
+    )?;
     let waypoints = sb.waypoints(&result.best_x);
     let evaluation = evaluator.evaluate(&waypoints);
     Ok((waypoints, evaluation, result.evaluations))
