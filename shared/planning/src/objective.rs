@@ -248,7 +248,7 @@ impl<T: GainScalar> Gram<T> {
             }
             _ => None,
         };
-        let mut pq = huge_vec(n * n, [T::of(0.0); 2]);
+        let mut pq = vec![[T::of(0.0); 2]; n * n];
         for ((d, p), q) in pq.iter_mut().zip(cov).zip(q) {
             *d = [T::of(p), T::of(q)];
         }
@@ -277,8 +277,8 @@ impl<T: GainScalar> Boxes<T> {
                 }
             }
         }
-        let mut xb = huge_vec(n * n, [T::of(0.0); 2]);
-        let mut bxb = huge_vec(n * n, [T::of(0.0); 2]);
+        let mut xb = vec![[T::of(0.0); 2]; n * n];
+        let mut bxb = vec![[T::of(0.0); 2]; n * n];
         let columns: Vec<_> = xb
             .chunks_mut(n)
             .zip(bxb.chunks_mut(n))
@@ -1076,30 +1076,6 @@ impl<T: GainScalar> BlockRows<T> {
     }
 }
 
-/// A vector of `len` copies of `value` whose pages the kernel may back with huge pages (Linux
-/// transparent huge pages in "madvise" mode). The gathers jump between columns of tens of MB of
-/// matrix, so with 4 KiB pages nearly every column costs TLB misses, and the hardware prefetcher
-/// stops at each page boundary.
-fn huge_vec<E: Copy>(len: usize, value: E) -> Vec<E> {
-    let mut v: Vec<E> = Vec::with_capacity(len);
-    #[cfg(target_os = "linux")]
-    {
-        const HUGE: usize = 2 << 20;
-        let bytes = len * std::mem::size_of::<E>();
-        let start = v.as_mut_ptr() as usize;
-        let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
-        if hi > lo {
-            // SAFETY: [lo, hi) lies inside the vector's own, not yet touched allocation; the
-            // advice only changes how its pages are backed. A refusal (THP off) is harmless.
-            unsafe {
-                libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
-            }
-        }
-    }
-    v.resize(len, value);
-    v
-}
-
 /// Q = P D_I P: column j of Q is sum over i in I of P[:, i] P[i, j]. Computed in slabs of
 /// columns shared among `threads`; the slabs are fixed, so Q is the same for any thread count.
 fn gram(cov: &[f64], n: usize, interesting: &[usize], threads: usize) -> Vec<f64> {
@@ -1113,27 +1089,34 @@ fn gram(cov: &[f64], n: usize, interesting: &[usize], threads: usize) -> Vec<f64
     let am = MatRef::from_column_major_slice(&a, n, k);
     let mut q = vec![0.0; n * n];
     let slabs: Vec<(usize, &mut [f64])> = q.chunks_mut(SLAB * n).enumerate().collect();
+    // Q is symmetric: each slab computes its columns from the diagonal down (half the flops),
+    // and the upper triangle is mirrored afterwards.
     crate::parallel::for_each(threads, slabs, |(s, out)| {
-        let cols = out.len() / n;
+        let (c0, cols) = (s * SLAB, out.len() / n);
         faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(out, n, cols),
+            MatMut::from_column_major_slice_mut(out, n, cols).subrows_mut(c0, n - c0),
             Accum::Replace,
-            am,
-            am.subrows(s * SLAB, cols).transpose(),
+            am.subrows(c0, n - c0),
+            am.subrows(c0, cols).transpose(),
             1.0,
             Par::Seq,
         );
     });
-    symmetrise(&mut q, n);
+    mirror_lower(&mut q, n);
     q
 }
 
-fn symmetrise(a: &mut [f64], m: usize) {
-    for j in 0..m {
-        for i in j + 1..m {
-            let v = 0.5 * (a[i + j * m] + a[j + i * m]);
-            a[i + j * m] = v;
-            a[j + i * m] = v;
+/// Copies the strict lower triangle of column-major m x m `a` onto its upper one, in tiles so
+/// both sides stay in cache.
+fn mirror_lower(a: &mut [f64], m: usize) {
+    const T: usize = 64;
+    for jb in (0..m).step_by(T) {
+        for ib in (jb..m).step_by(T) {
+            for j in jb..(jb + T).min(m) {
+                for i in ib.max(j + 1)..(ib + T).min(m) {
+                    a[j + i * m] = a[i + j * m];
+                }
+            }
         }
     }
 }
