@@ -1,11 +1,9 @@
 //! End-to-end tests of `terrain-ipp bench` on the quick preset: outputs, resumption, errors.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+use std::path::PathBuf;
+use std::process::Output;
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("terrain-bench-{}-{name}", std::process::id()));
@@ -14,16 +12,8 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-fn bench(args: &[&str], out: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
-        .arg("bench")
-        .arg("--config")
-        .arg(root().join("configs/quick.toml"))
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap()
+fn bench(args: &[&str], out: &std::path::Path) -> std::process::Output {
+    common::run_quick("bench", args, out)
 }
 
 fn stderr(o: &Output) -> String {

@@ -1,12 +1,9 @@
 //! End-to-end tests of `terrain-ipp sim` on the quick preset: outputs, bounds and budget,
 //! determinism across runs and thread counts, and input errors.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+use std::path::{Path, PathBuf};
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("terrain-sim-{}-{name}", std::process::id()));
@@ -15,16 +12,8 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-fn sim(args: &[&str], out: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
-        .arg("sim")
-        .arg("--config")
-        .arg(root().join("configs/quick.toml"))
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap()
+fn sim(args: &[&str], out: &std::path::Path) -> std::process::Output {
+    common::run_quick("sim", args, out)
 }
 
 fn csv(path: &Path) -> Vec<Vec<String>> {

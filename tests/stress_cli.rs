@@ -1,23 +1,10 @@
 //! `terrain-ipp stress` end to end: the real ingest, fusion and planner processes and probes
 //! under a synthetic load in their own domain.
 
-use std::path::PathBuf;
-use std::process::Command;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
 
 fn stress(args: &[&str], out: &std::path::Path) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
-        .arg("stress")
-        .arg("--config")
-        .arg(root().join("configs/quick.toml"))
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap()
+    common::run_quick("stress", args, out)
 }
 
 #[test]

@@ -7,6 +7,19 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// Runs `terrain-ipp COMMAND --config configs/quick.toml ARGS --out OUT` to completion.
+pub fn run_quick(command: &str, args: &[&str], out: &Path) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+        .arg(command)
+        .arg("--config")
+        .arg(root().join("configs/quick.toml"))
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 pub fn npy(path: &Path) -> Vec<f64> {
     let bytes = std::fs::read(path).unwrap();
     npyz::NpyFile::new(&bytes[..])

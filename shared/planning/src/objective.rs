@@ -175,7 +175,7 @@ enum Prepared {
 
 /// P and Q = P D_I P interleaved entry by entry, so one gather reads both, and their box sums
 /// for the sensor's coarse factor (see [`Boxes`]).
-pub struct Gram<T> {
+struct Gram<T> {
     pq: Vec<[T; 2]>,
     boxes: Option<Boxes<T>>,
 }
@@ -203,13 +203,12 @@ impl<T> Boxes<T> {
 }
 
 impl Prepared {
-    fn new(cov: Vec<f64>, n: usize, setup: &PrepareSetup<'_>) -> Self {
+    fn new(cov: Vec<f64>, setup: &PrepareSetup<'_>) -> Self {
         match (setup.method, setup.precision) {
             (GainMethod::Gram, Precision::F64) => Self::Gram64(Gram::new(cov, setup)),
             (GainMethod::Gram, Precision::F32) => Self::Gram32(Gram::new(cov, setup)),
             (GainMethod::Direct, Precision::F64) => Self::Direct64(cov),
             (GainMethod::Direct, Precision::F32) => {
-                debug_assert_eq!(cov.len(), n * n);
                 Self::Direct32(cov.into_iter().map(|v| v as f32).collect())
             }
         }
@@ -436,8 +435,7 @@ impl<'a> Evaluator<'a> {
         let mut ev = Self::bare(map, sensor, options, trajectory);
         // Direct in f64 reads the snapshot itself.
         if !(method == GainMethod::Direct && ev.options.precision == Precision::F64) {
-            let prepared =
-                Prepared::new(ev.cov.to_vec(), ev.grid.cells(), &ev.setup(method, threads));
+            let prepared = Prepared::new(ev.cov.to_vec(), &ev.setup(method, threads));
             ev.prepared = Some(prepared);
         }
         ev
@@ -464,7 +462,7 @@ impl<'a> Evaluator<'a> {
             .iter()
             .map(|&i| ev.cov[i * n + i] - p1[i * n + i])
             .sum();
-        let prepared = Prepared::new(p1, n, &ev.setup(method, threads));
+        let prepared = Prepared::new(p1, &ev.setup(method, threads));
         ev.start = Some(Conditioned {
             site: start,
             gain0,
@@ -729,7 +727,7 @@ pub fn batch_gain<T: GainScalar>(
     }
     let h = BlockRows::<T>::new(grid, &rows);
     let mut s = vec![T::of(0.0); m * m];
-    let mut t = vec![T::of(0.0); h.covered.len()];
+    let mut t = vec![T::of(0.0); h.covered];
     h.gather_lower(&mut t, cov, |at, w, v| s[at] = w * v);
     let k = interesting.len();
     let mut f = vec![T::of(0.0); k * m];
@@ -788,7 +786,7 @@ fn batch_gain_gram<T: GainScalar>(
         }
         None => {
             let h = BlockRows::<T>::new(grid, &rows);
-            scratch.reserve(m, h.covered.len());
+            scratch.reserve(m, h.covered);
             let Scratch { s, c, t, .. } = scratch;
             h.gather_lower(t, &gram.pq, |at, w, v: [T; 2]| {
                 s[at] = w * v[0];
@@ -922,7 +920,7 @@ impl<T: GainScalar> Scratch<T> {
 /// Idle [`Scratch`]es, one per evaluation running at once. A pool rather than thread-locals: the
 /// planner's workers are scoped threads that live for one CMA-ES generation, and fresh buffers
 /// each generation cost page faults on every m x m matrix again.
-pub struct ScratchPool<T>(std::sync::Mutex<Vec<Scratch<T>>>);
+struct ScratchPool<T>(std::sync::Mutex<Vec<Scratch<T>>>);
 
 impl<T: GainScalar> ScratchPool<T> {
     const fn new() -> Self {
@@ -968,8 +966,8 @@ struct BlockRows<T> {
     cells: Vec<usize>,
     local: Vec<usize>,
     weights: Vec<T>,
-    /// U, ascending.
-    covered: Vec<usize>,
+    /// |U|, the cells covered.
+    covered: usize,
     /// U as runs of consecutive cells (start cell, length, position in U): rectangles cover runs
     /// along grid rows, so the gathers below are contiguous copies.
     runs: Vec<(usize, usize, usize)>,
@@ -996,15 +994,15 @@ impl<T: GainScalar> BlockRows<T> {
             ptr.push(cells.len());
         }
         let mut position = vec![usize::MAX; n];
-        let mut covered = Vec::new();
+        let mut covered = 0;
         let mut runs: Vec<(usize, usize, usize)> = Vec::new();
         for (x, _) in seen.iter().enumerate().filter(|s| *s.1) {
-            position[x] = covered.len();
+            position[x] = covered;
             match runs.last_mut() {
                 Some((start, len, _)) if *start + *len == x => *len += 1,
-                _ => runs.push((x, 1, covered.len())),
+                _ => runs.push((x, 1, covered)),
             }
-            covered.push(x);
+            covered += 1;
         }
         let local: Vec<usize> = cells.iter().map(|&x| position[x]).collect();
         let mut from = vec![0; rows.len()];
