@@ -375,7 +375,8 @@ fn restore(
             map = m;
             (c.sequence, c.snapshot_version, c.journal_records as usize)
         }
-        None => (Sequence::default(), 0, 0),
+        // The prior's snapshot was version 0.
+        None => (Sequence::default(), 1, 0),
     };
     for (k, record) in records.iter().enumerate().skip(from) {
         match record {
@@ -423,8 +424,18 @@ fn restore(
         t0.elapsed().as_secs_f64(),
         seq.next_frame
     );
-    let version = version + (records.len() - from.min(records.len())) as u64;
+    let version = next_version(version, &records[from.min(records.len())..]);
     Ok((map, seq, version, journal, prior_build_s))
+}
+
+/// The snapshot version to publish next, from the one due when `records` began: a snapshot
+/// followed each fused or refused batch, none a skipped gap.
+fn next_version(due: u64, records: &[JournalRecord]) -> u64 {
+    let published = records
+        .iter()
+        .filter(|r| !matches!(r, JournalRecord::Skipped { .. }))
+        .count();
+    due + published as u64
 }
 
 /// Replays the frame reports of journaled frames `from` onwards (for a restarted recorder).
@@ -612,5 +623,29 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
         if !bus.wait(poll) {
             return Ok(Outcome::Interrupted);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn restored_version_counts_the_snapshots_published_not_the_records() {
+        let records = [
+            JournalRecord::Refused {
+                frame: 0,
+                in_sequence: true,
+            },
+            JournalRecord::Skipped { from: 1, to: 3 },
+            JournalRecord::Refused {
+                frame: 9,
+                in_sequence: false,
+            },
+        ];
+        // Prior (0), then two refusals: 1 and 2 published, 3 is next.
+        assert_eq!(next_version(1, &records), 3);
+        assert_eq!(next_version(7, &records[1..2]), 7);
+        assert_eq!(next_version(5, &[]), 5);
     }
 }
