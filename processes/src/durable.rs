@@ -46,7 +46,7 @@ fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, String> {
     }
 }
 
-fn kind_text(kind: &[u8; 4]) -> String {
+fn kind_text(kind: &[u8]) -> String {
     String::from_utf8_lossy(kind).into_owned()
 }
 
@@ -92,25 +92,7 @@ pub fn parse_log<T: DeserializeOwned>(
             valid_len: 0,
         });
     }
-    if &bytes[..8] != LOG_MAGIC {
-        bail!(
-            "not a terrain-ipp log (starts with {:02x?}, expected {:02x?})",
-            &bytes[..8],
-            LOG_MAGIC
-        );
-    }
-    let got_kind: [u8; 4] = bytes[8..12].try_into().expect("4 bytes");
-    if &got_kind != kind {
-        bail!(
-            "log kind `{}`, expected `{}`",
-            kind_text(&got_kind),
-            kind_text(kind)
-        );
-    }
-    let version = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes"));
-    if version != FORMAT_VERSION {
-        bail!("format version {version}, this build reads version {FORMAT_VERSION}");
-    }
+    check_preamble(bytes, LOG_MAGIC, "log", kind)?;
     let mut records = Vec::new();
     let mut at = LOG_HEADER;
     loop {
@@ -190,11 +172,7 @@ impl LogWriter {
             .with_context(|| format!("truncate {}", path.display()))?;
         file.seek(SeekFrom::End(0))?;
         if contents.valid_len == 0 {
-            let mut header = Vec::with_capacity(LOG_HEADER);
-            header.extend_from_slice(LOG_MAGIC);
-            header.extend_from_slice(kind);
-            header.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-            file.write_all(&header)
+            file.write_all(&preamble(LOG_MAGIC, kind))
                 .with_context(|| format!("write {}", path.display()))?;
         }
         let writer = Self {
@@ -248,9 +226,7 @@ pub fn write_state<T: Serialize>(
 ) -> anyhow::Result<()> {
     let payload = encode(value)?;
     let mut bytes = Vec::with_capacity(28 + payload.len());
-    bytes.extend_from_slice(STATE_MAGIC);
-    bytes.extend_from_slice(kind);
-    bytes.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    bytes.extend_from_slice(&preamble(STATE_MAGIC, kind));
     bytes.extend_from_slice(&(payload.len() as u64).to_le_bytes());
     bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
     bytes.extend_from_slice(&payload);
@@ -289,6 +265,38 @@ pub fn read_state<T: DeserializeOwned>(path: &Path, kind: &[u8; 4]) -> anyhow::R
         .with_context(|| format!("state file {}", path.display()))
 }
 
+/// The 16 bytes both formats start with: magic, kind, format version (u32 LE).
+fn preamble(magic: &[u8; 8], kind: &[u8; 4]) -> [u8; 16] {
+    let mut p = [0; 16];
+    p[..8].copy_from_slice(magic);
+    p[8..12].copy_from_slice(kind);
+    p[12..].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
+    p
+}
+
+/// Checks [`preamble`] of a file at least 16 bytes long; `what` names the format in errors.
+fn check_preamble(bytes: &[u8], magic: &[u8; 8], what: &str, kind: &[u8; 4]) -> anyhow::Result<()> {
+    if &bytes[..8] != magic {
+        bail!(
+            "not a terrain-ipp {what} (starts with {:02x?}, expected {:02x?})",
+            &bytes[..8],
+            magic
+        );
+    }
+    if &bytes[8..12] != kind {
+        bail!(
+            "{what} kind `{}`, expected `{}`",
+            kind_text(&bytes[8..12]),
+            kind_text(kind)
+        );
+    }
+    let version = u32::from_le_bytes([bytes[12], bytes[13], bytes[14], bytes[15]]);
+    if version != FORMAT_VERSION {
+        bail!("format version {version}, this build reads version {FORMAT_VERSION}");
+    }
+    Ok(())
+}
+
 pub fn parse_state<T: DeserializeOwned>(bytes: &[u8], kind: &[u8; 4]) -> anyhow::Result<T> {
     if bytes.len() < 28 {
         bail!(
@@ -296,24 +304,7 @@ pub fn parse_state<T: DeserializeOwned>(bytes: &[u8], kind: &[u8; 4]) -> anyhow:
             bytes.len()
         );
     }
-    if &bytes[..8] != STATE_MAGIC {
-        bail!(
-            "not a terrain-ipp state file (starts with {:02x?})",
-            &bytes[..8]
-        );
-    }
-    let got_kind: [u8; 4] = bytes[8..12].try_into().expect("4 bytes");
-    if &got_kind != kind {
-        bail!(
-            "kind `{}`, expected `{}`",
-            kind_text(&got_kind),
-            kind_text(kind)
-        );
-    }
-    let version = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes"));
-    if version != FORMAT_VERSION {
-        bail!("format version {version}, this build reads version {FORMAT_VERSION}");
-    }
+    check_preamble(bytes, STATE_MAGIC, "state file", kind)?;
     let len = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
     let crc = u32::from_le_bytes(bytes[24..28].try_into().expect("4 bytes"));
     let payload = &bytes[28..];

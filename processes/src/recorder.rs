@@ -306,9 +306,7 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                 }
             };
             if h.version == 0 && h.epoch == 0 {
-                let variances: Vec<f64> = (0..grid.cells())
-                    .map(|i| cov[i * grid.cells() + i])
-                    .collect();
+                let variances = terrain_mapping::fusion::diagonal(cov, grid.cells());
                 let m = metrics::compute(mean, &variances, &truth.values, threshold);
                 r.prior = Some(m);
             }
@@ -414,10 +412,8 @@ fn finish(
     let prior_metrics = match r.prior {
         Some(m) => m,
         None => {
-            let mut prior = terrain_mapping::prior_map(config, terrain_mapping::Par::Seq)?;
-            let n = grid.cells();
-            let cov = prior.covariance();
-            let variances: Vec<f64> = (0..n).map(|i| cov[i * n + i]).collect();
+            let prior = terrain_mapping::prior_map(config, terrain_mapping::Par::Seq)?;
+            let variances = prior.variances();
             metrics::compute(
                 &prior.mean,
                 &variances,

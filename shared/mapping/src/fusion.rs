@@ -387,8 +387,7 @@ impl GaussianMap {
 
     /// Variance of every cell (the covariance diagonal).
     pub fn variances(&self) -> Vec<f64> {
-        let n = self.cells();
-        (0..n).map(|i| self.cov[i * n + i]).collect()
+        diagonal(&self.cov, self.cells())
     }
 
     pub fn trace(&self) -> f64 {
@@ -454,6 +453,11 @@ impl GaussianMap {
         }
         (Storage::Full, Storage::Full)
     }
+}
+
+/// The diagonal of a square n x n matrix stored densely (variances of a covariance).
+pub fn diagonal(a: &[f64], n: usize) -> Vec<f64> {
+    (0..n).map(|i| a[i * n + i]).collect()
 }
 
 /// Covariance-only update of a bare covariance buffer (a planner's local copy, say).
