@@ -153,7 +153,7 @@ pub struct SnapshotHeader {
     pub contract: u32,
     pub _reserved: u32,
     /// 0 for the prior, +1 per published snapshot (restarts at 0 when fusion restarts without
-    /// a state directory; continues from its checkpoint with one).
+    /// a state directory; with one it continues where it left off, from its checkpoint and journal).
     pub version: u64,
     /// Batches fused into this map.
     pub frames_fused: u64,
