@@ -21,7 +21,7 @@
 //! footprint the M^3 cost roughly halves.
 
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
-use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::{Accum, MatMut, MatRef, Par, Side};
 use terrain_mapping::FusionError;
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
@@ -181,19 +181,22 @@ struct Gram<T> {
 }
 
 /// For the coarse factor f, with B the operator that sums the f x f block anchored at a cell:
-/// X B^T and B X B^T for X = P and Q (interleaved as in [`Gram`]). An entry of H' X H'^T between
-/// two full f x f rows is then one read of B X B^T, and between a full row and a single cell one
-/// read of X B^T, instead of f^4 or f^2 reads of X. The gather is bound by memory traffic, and on
-/// the paper preset this cuts it about fourfold. Built only when the sensor has one coarse factor
-/// and the two matrices fit in [`Boxes::MAX_BYTES`].
+/// X B^T and B X B^T for X = P and Q (interleaved as in [`Gram`]), both with their columns (the
+/// anchors) in `phase` order. An entry of H' X H'^T between two full f x f rows is then one read
+/// of B X B^T, and between a full row and a cell one read of X B^T, instead of f^4 or f^2 reads of
+/// X. The gather is bound by memory traffic, and on the paper preset this cuts it about fourfold.
+/// Built only when the sensor has one coarse factor and the two matrices fit in
+/// [`Boxes::MAX_BYTES`].
 struct Boxes<T> {
     f: usize,
+    /// Row r of X B^T (the f x f box sums of X's row r), at anchors in `phase` order.
     xb: Vec<[T; 2]>,
-    /// B X B^T with each column's entries stored in `phase` order.
+    /// B X B^T, each column's entries in `phase` order.
     bxb: Vec<[T; 2]>,
     /// A cell's place when cells are grouped by (row mod f, col mod f), row-major within a group:
     /// one capture's blocks all share a phase, so its anchors sit side by side in this order and
-    /// a column of B X B^T is read as one stream rather than one cache line per block.
+    /// a row of X B^T or a column of B X B^T is read as one stream rather than one cache line per
+    /// block.
     phase: Vec<usize>,
 }
 
@@ -256,7 +259,7 @@ impl<T: GainScalar> Gram<T> {
 }
 
 impl<T: GainScalar> Boxes<T> {
-    /// Summed in f64, then rounded to T, a column at a time on `threads`. Entries whose block
+    /// Summed in f64, then rounded to T, a row at a time on `threads`. Entries whose block
     /// would leave the map stay zero: no row of H' is such a block.
     fn new(grid: &Grid, p: &[f64], q: &[f64], f: usize, threads: usize) -> Self {
         let n = grid.cells();
@@ -278,38 +281,43 @@ impl<T: GainScalar> Boxes<T> {
         }
         let mut xb = vec![[T::of(0.0); 2]; n * n];
         let mut bxb = vec![[T::of(0.0); 2]; n * n];
-        let columns: Vec<_> = xb
+        let rows: Vec<_> = xb
             .chunks_mut(n)
             .zip(bxb.chunks_mut(n))
             .enumerate()
-            .filter(|(a, _)| fits(*a))
             .collect();
-        crate::parallel::for_each(threads, columns, |(a, (xb, bxb))| {
-            // Column a of X B^T: the sum of X's columns over block a.
-            let mut col = vec![[0.0f64; 2]; n];
-            for b in block(a) {
-                let (pc, qc) = (&p[b * n..(b + 1) * n], &q[b * n..(b + 1) * n]);
-                for ((d, x), y) in col.iter_mut().zip(pc).zip(qc) {
-                    d[0] += x;
-                    d[1] += y;
+        crate::parallel::for_each(threads, rows, |(r, (xb, bxb))| {
+            // Row r of X B^T: box sums along X's row r (X is symmetric: also column r of B X).
+            let (pr, qr) = (&p[r * n..(r + 1) * n], &q[r * n..(r + 1) * n]);
+            for &a in &anchors {
+                let v = block(a).fold([0.0; 2], |acc, b| [acc[0] + pr[b], acc[1] + qr[b]]);
+                xb[phase[a]] = [T::of(v[0]), T::of(v[1])];
+            }
+            // Column r of B X B^T, for an anchor r: X's columns summed over block r, then boxed.
+            if fits(r) {
+                let mut col = vec![[0.0f64; 2]; n];
+                for b in block(r) {
+                    let (pb, qb) = (&p[b * n..(b + 1) * n], &q[b * n..(b + 1) * n]);
+                    for ((d, x), y) in col.iter_mut().zip(pb).zip(qb) {
+                        d[0] += x;
+                        d[1] += y;
+                    }
                 }
-            }
-            for (d, v) in xb.iter_mut().zip(&col) {
-                *d = [T::of(v[0]), T::of(v[1])];
-            }
-            // Column a of B X B^T: the same sum down that column.
-            for &r in &anchors {
-                let v = block(r).fold([0.0; 2], |acc, b| [acc[0] + col[b][0], acc[1] + col[b][1]]);
-                bxb[phase[r]] = [T::of(v[0]), T::of(v[1])];
+                for &a in &anchors {
+                    let v =
+                        block(a).fold([0.0; 2], |acc, b| [acc[0] + col[b][0], acc[1] + col[b][1]]);
+                    bxb[phase[a]] = [T::of(v[0]), T::of(v[1])];
+                }
             }
         });
         Self { f, xb, bxb, phase }
     }
 
-    /// The order [`Boxes::gather_lower`] wants its rows in: by class, full rows by phase.
+    /// The order [`Boxes::gather_lower`] wants its rows in: by class, full rows last and by
+    /// phase.
     fn order(&self, grid: &Grid, b: &Block) -> (u8, usize, Block) {
         let class = self.class(b);
-        let key = if class == 0 {
+        let key = if class == 2 {
             self.phase[b.row * grid.cols + b.col]
         } else {
             0
@@ -317,20 +325,21 @@ impl<T: GainScalar> Boxes<T> {
         (class, key, *b)
     }
 
-    /// 0: a full f x f row, 1: a single cell, 2: anything else (clipped at a footprint's edge).
+    /// 0: a block clipped at a footprint's edge, 1: a single cell, 2: a full f x f row.
     fn class(&self, b: &Block) -> u8 {
         if b.rows == self.f && b.cols == self.f {
-            0
+            2
         } else if b.rows == 1 && b.cols == 1 {
             1
         } else {
-            2
+            0
         }
     }
 
     /// The lower triangles of H' P H'^T into `s` and of H' Q H'^T into `c` (column-major m x m),
-    /// for rows in [`Boxes::order`]: every entry is one read of B X B^T, X B^T or X, except those of
-    /// the few clipped rows, which sum over their cells.
+    /// for rows in [`Boxes::order`]. Every entry below a full row is one read per cell of the
+    /// column's row, streamed along a row of X B^T or a column of B X B^T; only the few entries
+    /// among non-full rows read X.
     fn gather_lower(
         &self,
         grid: &Grid,
@@ -341,80 +350,56 @@ impl<T: GainScalar> Boxes<T> {
     ) {
         let n = grid.cells();
         let m = rows.len();
-        let class: Vec<u8> = rows.iter().map(|r| self.class(&r.0)).collect();
-        let full = class.partition_point(|&k| k == 0);
-        let single = class.partition_point(|&k| k <= 1);
-        let anchor: Vec<usize> = rows
+        let partial = rows.partition_point(|r| self.class(&r.0) < 2);
+        let key: Vec<usize> = rows[partial..]
             .iter()
-            .map(|(b, _)| b.row * grid.cols + b.col)
+            .map(|(b, _)| self.phase[b.row * grid.cols + b.col])
             .collect();
-        let weight: Vec<T> = rows
-            .iter()
-            .map(|(b, _)| T::of(1.0 / b.cells() as f64))
-            .collect();
-        let clipped: Vec<Vec<usize>> = rows[single..]
+        let cells: Vec<Vec<usize>> = rows[..partial]
             .iter()
             .map(|(b, _)| b.indices(grid).collect())
             .collect();
-        let mut emit = |i: usize, j: usize, v: [T; 2]| {
-            let w = weight[i] * weight[j];
-            s[i + j * m] = w * v[0];
-            c[i + j * m] = w * v[1];
-        };
+        let weight = |j: usize| T::of(1.0 / rows[j].0.cells() as f64);
         let sum_pair = |a: [T; 2], b: [T; 2]| [a[0] + b[0], a[1] + b[1]];
-        let sum = |col: &[[T; 2]], cells: &[usize]| {
-            cells
-                .iter()
-                .fold([T::of(0.0); 2], |acc, &b| sum_pair(acc, col[b]))
-        };
-        for j in 0..single {
-            let a = anchor[j];
-            if class[j] == 0 {
-                let bxb = &self.bxb[a * n..(a + 1) * n];
-                let xb = &self.xb[a * n..(a + 1) * n];
-                for i in j..full {
-                    emit(i, j, bxb[self.phase[anchor[i]]]);
+        let mut acc = vec![[T::of(0.0); 2]; m - partial];
+        for j in 0..partial {
+            let wj = weight(j);
+            let (sj, cj) = (&mut s[j * m..(j + 1) * m], &mut c[j * m..(j + 1) * m]);
+            for i in j..partial {
+                let v = cells[j].iter().fold([T::of(0.0); 2], |a, &b| {
+                    let x = &pq[b * n..(b + 1) * n];
+                    cells[i].iter().fold(a, |a, &d| sum_pair(a, x[d]))
+                });
+                let w = wj * weight(i);
+                sj[i] = w * v[0];
+                cj[i] = w * v[1];
+            }
+            acc.fill([T::of(0.0); 2]);
+            for &b in &cells[j] {
+                let xb = &self.xb[b * n..(b + 1) * n];
+                for (d, &k) in acc.iter_mut().zip(&key) {
+                    *d = sum_pair(*d, xb[k]);
                 }
-                for i in full..single {
-                    emit(i, j, xb[anchor[i]]);
-                }
-            } else {
-                let x = &pq[a * n..(a + 1) * n];
-                for i in j..single {
-                    emit(i, j, x[anchor[i]]);
-                }
+            }
+            let w = wj * T::of(1.0 / (self.f * self.f) as f64);
+            for ((d, e), v) in sj[partial..].iter_mut().zip(&mut cj[partial..]).zip(&acc) {
+                *d = w * v[0];
+                *e = w * v[1];
             }
         }
-        // Clipped rows i against the others j < i, by symmetry from X's columns at row i's cells:
-        // read down a column, these entries stream, where reading them across the columns of
-        // the loops above would take one cache miss each.
-        let f = self.f;
-        let mut acc = vec![[T::of(0.0); 2]; single];
-        for i in single..m {
-            let cells = &clipped[i - single];
-            acc.fill([T::of(0.0); 2]);
-            for &b in cells {
-                let x = &pq[b * n..(b + 1) * n];
-                for (d, &a) in acc[..full].iter_mut().zip(&anchor[..full]) {
-                    for r in 0..f {
-                        let at = a + r * grid.cols;
-                        for v in &x[at..at + f] {
-                            *d = sum_pair(*d, *v);
-                        }
-                    }
-                }
-                for (d, &a) in acc[full..].iter_mut().zip(&anchor[full..single]) {
-                    *d = sum_pair(*d, x[a]);
-                }
-            }
-            for (j, v) in acc.iter().enumerate() {
-                emit(i, j, *v);
-            }
-            for j in single..=i {
-                let v = clipped[j - single].iter().fold([T::of(0.0); 2], |acc, &b| {
-                    sum_pair(acc, sum(&pq[b * n..(b + 1) * n], cells))
-                });
-                emit(i, j, v);
+        let w = T::of(1.0 / (self.f * self.f * self.f * self.f) as f64);
+        for j in partial..m {
+            let a = rows[j].0.row * grid.cols + rows[j].0.col;
+            let bxb = &self.bxb[a * n..(a + 1) * n];
+            let (sj, cj) = (&mut s[j * m..(j + 1) * m], &mut c[j * m..(j + 1) * m]);
+            for ((d, e), &k) in sj[j..]
+                .iter_mut()
+                .zip(&mut cj[j..])
+                .zip(&key[j - partial..])
+            {
+                let v = bxb[k];
+                *d = w * v[0];
+                *e = w * v[1];
             }
         }
     }
@@ -797,53 +782,112 @@ fn batch_gain_gram<T: GainScalar>(
     })
 }
 
+/// Columns eliminated per step of [`trace_of_solve`]: wide enough that the rank-k updates run
+/// near the matrix-product rate, narrow enough that the step's own small solves stay cheap.
+const STEP: usize = 64;
+
 /// tr(S^-1 C) for S = (lower of) H' P H'^T plus the rows' noise and C symmetric, both in the
-/// scratch's lower triangles: S = L L^T, X = L^-1, S^-1 = X^T X (lower), then the sum over the
-/// lower triangles. About m^3 flops, all in faer's blocked kernels, and nothing allocated.
+/// scratch's lower triangles (both are overwritten).
+///
+/// Block elimination: with S = [S11 S12; S21 S22], L11 L11^T = S11 and L21 = S21 L11^-T,
+/// tr(S^-1 C) = tr(L11^-1 C11 L11^-T) + tr(T^-1 C~), where T = S22 - L21 L21^T is the Schur
+/// complement and C~ = C22 - (L21 W + W^T L21^T), W = L11^-1 C12 - Z L21^T / 2 and
+/// Z = L11^-1 C11 L11^-T; then the same on (T, C~). About m^3 flops, as for forming S^-1, but
+/// nearly all of them in rank-64 updates of lower triangles, which faer runs half as fast again
+/// as its triangular inverse and triangular product; nothing is allocated.
 fn trace_of_solve<T: GainScalar>(scratch: &mut Scratch<T>, rows: &[(Block, f64)]) -> f64 {
-    use faer::linalg::matmul::triangular::{BlockStructure, matmul};
+    use faer::linalg::matmul::matmul;
+    use faer::linalg::matmul::triangular::{BlockStructure, matmul as lower_matmul};
+    use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
     use faer::reborrow::{Reborrow, ReborrowMut};
     let m = rows.len();
     let Scratch { s, c, x, stack, .. } = scratch;
-    let (s, c, x) = (&mut s[..m * m], &c[..m * m], &mut x[..m * m]);
+    let (s, c) = (&mut s[..m * m], &mut c[..m * m]);
     for (j, (_, info)) in rows.iter().enumerate() {
         s[j + j * m] += T::of(1.0 / info);
     }
     let mut sm = MatMut::from_column_major_slice_mut(s, m, m);
-    if faer::linalg::cholesky::llt::factor::cholesky_in_place(
-        sm.rb_mut(),
-        Default::default(),
-        Par::Seq,
-        MemStack::new(stack),
-        Default::default(),
-    )
-    .is_err()
-    {
-        return f64::NAN;
-    }
-    let mut xm = MatMut::from_column_major_slice_mut(x, m, m);
-    faer::linalg::triangular_inverse::invert_lower_triangular(xm.rb_mut(), sm.rb(), Par::Seq);
-    matmul(
-        sm.rb_mut(),
-        BlockStructure::TriangularLower,
-        Accum::Replace,
-        xm.rb().transpose(),
-        BlockStructure::TriangularUpper,
-        xm.rb(),
-        BlockStructure::TriangularLower,
-        T::of(1.0),
-        Par::Seq,
-    );
-    // Accumulated in f64 whatever T is, column by column: the sum has m^2 terms.
+    let mut cm = MatMut::from_column_major_slice_mut(c, m, m);
     let mut gain = 0.0;
-    for j in 0..m {
-        let sc = &s[j * m + j..(j + 1) * m];
-        let cc = &c[j * m + j..(j + 1) * m];
-        let mut col = T::of(0.0);
-        for (a, b) in sc[1..].iter().zip(&cc[1..]) {
-            col += *a * *b;
+    let mut k0 = 0;
+    while k0 < m {
+        let b = STEP.min(m - k0);
+        let rest = m - k0;
+        let (s11, _, mut s21, mut s22) = sm
+            .rb_mut()
+            .submatrix_mut(k0, k0, rest, rest)
+            .split_at_mut(b, b);
+        let (c11, _, mut c21, mut c22) = cm
+            .rb_mut()
+            .submatrix_mut(k0, k0, rest, rest)
+            .split_at_mut(b, b);
+        let mut l11 = s11;
+        if faer::linalg::cholesky::llt::factor::cholesky_in_place(
+            l11.rb_mut(),
+            Default::default(),
+            Par::Seq,
+            MemStack::new(stack),
+            Default::default(),
+        )
+        .is_err()
+        {
+            return f64::NAN;
         }
-        gain += 2.0 * col.to_f64() + (sc[0] * cc[0]).to_f64();
+        let l11 = l11.rb();
+        // Z = L11^-1 C11 L11^-T, from C11's lower triangle made whole.
+        let mut z = MatMut::from_column_major_slice_mut(&mut x[..b * b], b, b);
+        for j in 0..b {
+            for i in j..b {
+                let v = c11[(i, j)];
+                z[(i, j)] = v;
+                z[(j, i)] = v;
+            }
+        }
+        solve_lower_triangular_in_place(l11, z.rb_mut(), Par::Seq);
+        solve_lower_triangular_in_place(l11, z.rb_mut().transpose_mut(), Par::Seq);
+        for j in 0..b {
+            gain += z[(j, j)].to_f64();
+        }
+        if b == rest {
+            break;
+        }
+        // L21 = S21 L11^-T, then C21 := W^T = C21 L11^-T - L21 Z / 2.
+        solve_lower_triangular_in_place(l11, s21.rb_mut().transpose_mut(), Par::Seq);
+        solve_lower_triangular_in_place(l11, c21.rb_mut().transpose_mut(), Par::Seq);
+        matmul(
+            c21.rb_mut(),
+            Accum::Add,
+            s21.rb(),
+            z.rb(),
+            T::of(-0.5),
+            Par::Seq,
+        );
+        let (l21, w_t) = (s21.rb(), c21.rb());
+        lower_matmul(
+            s22.rb_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            l21,
+            BlockStructure::Rectangular,
+            l21.transpose(),
+            BlockStructure::Rectangular,
+            T::of(-1.0),
+            Par::Seq,
+        );
+        for (lhs, rhs) in [(l21, w_t), (w_t, l21)] {
+            lower_matmul(
+                c22.rb_mut(),
+                BlockStructure::TriangularLower,
+                Accum::Add,
+                lhs,
+                BlockStructure::Rectangular,
+                rhs.transpose(),
+                BlockStructure::Rectangular,
+                T::of(-1.0),
+                Par::Seq,
+            );
+        }
+        k0 += b;
     }
     gain
 }
@@ -871,8 +915,8 @@ pub struct Scratch<T> {
     c: Vec<T>,
     x: Vec<T>,
     t: Vec<[T; 2]>,
+    /// Workspace of the Cholesky factorisation of one diagonal block.
     stack: MemBuffer,
-    stack_m: usize,
 }
 
 impl<T: GainScalar> Scratch<T> {
@@ -882,29 +926,28 @@ impl<T: GainScalar> Scratch<T> {
             c: Vec::new(),
             x: Vec::new(),
             t: Vec::new(),
-            stack: MemBuffer::new(StackReq::EMPTY),
-            stack_m: 0,
+            stack: MemBuffer::new(
+                faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<T>(
+                    STEP,
+                    Par::Seq,
+                    Default::default(),
+                ),
+            ),
         }
     }
 
     fn reserve(&mut self, m: usize, covered: usize) {
-        for v in [&mut self.s, &mut self.c, &mut self.x] {
-            if v.len() < m * m {
-                v.resize(m * m, T::of(0.0));
+        for (v, len) in [
+            (&mut self.s, m * m),
+            (&mut self.c, m * m),
+            (&mut self.x, STEP * STEP),
+        ] {
+            if v.len() < len {
+                v.resize(len, T::of(0.0));
             }
         }
         if self.t.len() < covered {
             self.t.resize(covered, [T::of(0.0); 2]);
-        }
-        if self.stack_m < m {
-            self.stack = MemBuffer::new(
-                faer::linalg::cholesky::llt::factor::cholesky_in_place_scratch::<T>(
-                    m,
-                    Par::Seq,
-                    Default::default(),
-                ),
-            );
-            self.stack_m = m;
         }
         // Debug builds poison what an evaluation must overwrite before reading, so a read of a
         // stale entry (the upper triangles are never written) turns the tests' gains into NaN.
@@ -1190,6 +1233,53 @@ mod tests {
 
     fn rel(a: f64, b: f64) -> f64 {
         (a - b).abs() / b.abs().max(1e-300)
+    }
+
+    /// The blocked elimination against a dense solve, for sizes below, at and across the step
+    /// width, with a C that is symmetric but indefinite (the method must not assume C >= 0).
+    #[test]
+    fn trace_of_solve_equals_a_dense_solve() {
+        use faer::linalg::solvers::Solve;
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for m in [1, 2, STEP - 1, STEP, STEP + 1, 2 * STEP + 5] {
+            let a = faer::Mat::<f64>::from_fn(m, m + 3, |_, _| rng.random_range(-1.0..1.0));
+            let s = &a * a.transpose();
+            let c = faer::Mat::<f64>::from_fn(m, m, |_, _| rng.random_range(-1.0..1.0));
+            let c = &c + c.transpose();
+            let rows: Vec<(Block, f64)> = (0..m)
+                .map(|j| {
+                    let b = Block {
+                        row: j,
+                        col: 0,
+                        rows: 1,
+                        cols: 1,
+                    };
+                    (b, rng.random_range(0.5..4.0))
+                })
+                .collect();
+            let mut noisy = s.clone();
+            for (j, (_, info)) in rows.iter().enumerate() {
+                noisy[(j, j)] += 1.0 / info;
+            }
+            let want: f64 = {
+                let x = noisy.llt(Side::Lower).unwrap().solve(&c);
+                (0..m).map(|j| x[(j, j)]).sum()
+            };
+            let mut scratch = Scratch::<f64>::new();
+            scratch.reserve(m, 0);
+            for j in 0..m {
+                for i in j..m {
+                    scratch.s[i + j * m] = s[(i, j)];
+                    scratch.c[i + j * m] = c[(i, j)];
+                }
+            }
+            let got = trace_of_solve(&mut scratch, &rows);
+            assert!(
+                (got - want).abs() <= 1e-10 * (1.0 + want.abs()),
+                "m {m}: blocked {got}, dense {want}"
+            );
+        }
     }
 
     #[test]
