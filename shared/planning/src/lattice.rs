@@ -1,6 +1,6 @@
 //! The 3-D multiresolution lattice and the greedy grid search of Alg. 1.
 
-use crate::objective::{Bounds, ObjectiveKind, batch_gain};
+use crate::objective::{Bounds, ObjectiveKind, Precision, batch_gain};
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
 use terrain_mapping::{FusionError, Grid, Par, SensorModel};
 
@@ -61,6 +61,8 @@ pub struct GreedyInputs<'a> {
     /// Worker threads scoring a round's lattice points (0: all cores); the path does not depend
     /// on it.
     pub threads: usize,
+    /// Precision of the gains (the covariance and its predictions stay f64): the objective's.
+    pub precision: Precision,
 }
 
 /// Alg. 1: from `start`, pick `count` lattice points one by one, each maximising gain / cost with
@@ -75,6 +77,11 @@ pub fn greedy_search(
     let mut cov = inputs.cov.to_vec();
     let mut ws = Workspace::default();
     let mut path = vec![start];
+    let mut cov32 = (inputs.precision == Precision::F32).then(|| {
+        let mut c = vec![0.0f32; cov.len()];
+        rounded(&mut c, &cov);
+        c
+    });
     let obs: Vec<Vec<(terrain_mapping::Block, f64)>> = lattice
         .iter()
         .map(|p| {
@@ -89,9 +96,14 @@ pub fn greedy_search(
         .collect();
     for round in 0..count {
         let prev = path[path.len() - 1];
-        let gains = crate::parallel::map(inputs.threads, &obs, |o| {
-            batch_gain(&inputs.grid, &cov, inputs.counted, o)
-        });
+        let gains = match &cov32 {
+            Some(c) => crate::parallel::map(inputs.threads, &obs, |o| {
+                batch_gain(&inputs.grid, c, inputs.counted, o)
+            }),
+            None => crate::parallel::map(inputs.threads, &obs, |o| {
+                batch_gain(&inputs.grid, &cov, inputs.counted, o)
+            }),
+        };
         let mut best: Option<(usize, f64)> = None;
         for (i, (p, gain)) in lattice.iter().zip(gains).enumerate() {
             let travel = dist(prev, *p) / inputs.max_speed_mps;
@@ -110,10 +122,19 @@ pub fn greedy_search(
         // The last choice needs no prediction after it.
         if round + 1 < count {
             predict_covariance_in_place(&inputs.grid, &mut cov, &obs[i], &mut ws, Par::Seq)?;
+            if let Some(c) = &mut cov32 {
+                rounded(c, &cov);
+            }
         }
         path.push(lattice[i]);
     }
     Ok(path)
+}
+
+fn rounded(dst: &mut [f32], src: &[f64]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = *s as f32;
+    }
 }
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -177,9 +198,19 @@ mod tests {
             max_speed_mps: 5.0,
             camera_rate_hz: 0.15,
             threads: 2,
+            precision: Precision::F64,
         };
         let start = [7.5, 7.5, 8.66];
         let path = greedy_search(&inputs, &lattice, start, 4).unwrap();
+        // f32 gains round differently but pick the same points here.
+        let f32_inputs = GreedyInputs {
+            precision: Precision::F32,
+            ..inputs
+        };
+        assert_eq!(
+            greedy_search(&f32_inputs, &lattice, start, 4).unwrap(),
+            path
+        );
         assert_eq!(path.len(), 5);
         assert_eq!(path[0], start);
         // Brute force the first choice.

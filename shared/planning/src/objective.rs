@@ -1235,6 +1235,22 @@ mod tests {
         (a - b).abs() / b.abs().max(1e-300)
     }
 
+    /// Rows of single cells down the first column, with these informations.
+    fn cell_rows(info: Vec<f64>) -> Vec<(Block, f64)> {
+        info.into_iter()
+            .enumerate()
+            .map(|(j, v)| {
+                let b = Block {
+                    row: j,
+                    col: 0,
+                    rows: 1,
+                    cols: 1,
+                };
+                (b, v)
+            })
+            .collect()
+    }
+
     /// The blocked elimination against a dense solve, for sizes below, at and across the step
     /// width, with a C that is symmetric but indefinite (the method must not assume C >= 0).
     #[test]
@@ -1247,17 +1263,7 @@ mod tests {
             let s = &a * a.transpose();
             let c = faer::Mat::<f64>::from_fn(m, m, |_, _| rng.random_range(-1.0..1.0));
             let c = &c + c.transpose();
-            let rows: Vec<(Block, f64)> = (0..m)
-                .map(|j| {
-                    let b = Block {
-                        row: j,
-                        col: 0,
-                        rows: 1,
-                        cols: 1,
-                    };
-                    (b, rng.random_range(0.5..4.0))
-                })
-                .collect();
+            let rows = cell_rows((0..m).map(|_| rng.random_range(0.5..4.0)).collect());
             let mut noisy = s.clone();
             for (j, (_, info)) in rows.iter().enumerate() {
                 noisy[(j, j)] += 1.0 / info;
@@ -1279,6 +1285,28 @@ mod tests {
                 (got - want).abs() <= 1e-10 * (1.0 + want.abs()),
                 "m {m}: blocked {got}, dense {want}"
             );
+        }
+    }
+
+    /// S not positive definite in the first or a later elimination step gives NaN, as a failed
+    /// factorisation always has, never a partial trace.
+    #[test]
+    fn trace_of_solve_is_nan_when_s_is_not_positive_definite() {
+        let m = STEP + 6;
+        for bad in [3, STEP + 2] {
+            // Noise -2 on one row: its pivot is 1 - 2 < 0.
+            let rows = cell_rows((0..m).map(|j| if j == bad { -0.5 } else { 1.0 }).collect());
+            let mut scratch = Scratch::<f64>::new();
+            scratch.reserve(m, 0);
+            for j in 0..m {
+                for i in j..m {
+                    let v = if i == j { 1.0 } else { 0.0 };
+                    scratch.s[i + j * m] = v;
+                    scratch.c[i + j * m] = v;
+                }
+            }
+            let got = trace_of_solve(&mut scratch, &rows);
+            assert!(got.is_nan(), "row {bad} not positive: got {got}");
         }
     }
 

@@ -151,6 +151,7 @@ pub fn replan(
     {
         objective.precision = p;
     }
+    let precision = objective.precision;
     // Lattice-only scores one plan: no per-replan precomputation pays off.
     let evaluator = if refiner == Refiner::None {
         Evaluator::new(
@@ -191,6 +192,7 @@ pub fn replan(
         max_speed_mps: settings.trajectory.max_speed_mps,
         camera_rate_hz: settings.objective.camera_rate_hz,
         threads: settings.cmaes.threads,
+        precision,
     };
     let count = settings.waypoints.saturating_sub(1).max(1);
     let lattice_path = greedy_search(&greedy, &settings.lattice, start, count)?;
