@@ -338,8 +338,9 @@ impl<T: GainScalar> Boxes<T> {
 
     /// The lower triangles of H' P H'^T into `s` and of H' Q H'^T into `c` (column-major m x m),
     /// for rows in [`Boxes::order`]. Every entry below a full row is one read per cell of the
-    /// column's row, streamed along a row of X B^T or a column of B X B^T; only the few entries
-    /// among non-full rows read X.
+    /// column's row, streamed along a row of X B^T or a column of B X B^T; entries against a
+    /// single cell are one read of X per cell, along X's rows; only entries between two clipped
+    /// rows sum over both rows' cells.
     fn gather_lower(
         &self,
         grid: &Grid,
@@ -359,13 +360,20 @@ impl<T: GainScalar> Boxes<T> {
             .iter()
             .map(|(b, _)| b.indices(grid).collect())
             .collect();
+        // Single cells follow the clipped rows; below the coarse envelope they are most rows.
+        let clipped = rows[..partial].partition_point(|r| self.class(&r.0) == 0);
+        let single: Vec<usize> = rows[clipped..partial]
+            .iter()
+            .map(|(b, _)| b.row * grid.cols + b.col)
+            .collect();
         let weight = |j: usize| T::of(1.0 / rows[j].0.cells() as f64);
         let sum_pair = |a: [T; 2], b: [T; 2]| [a[0] + b[0], a[1] + b[1]];
         let mut acc = vec![[T::of(0.0); 2]; m - partial];
+        let mut acc1 = vec![[T::of(0.0); 2]; partial - clipped];
         for j in 0..partial {
             let wj = weight(j);
             let (sj, cj) = (&mut s[j * m..(j + 1) * m], &mut c[j * m..(j + 1) * m]);
-            for i in j..partial {
+            for i in j..clipped {
                 let v = cells[j].iter().fold([T::of(0.0); 2], |a, &b| {
                     let x = &pq[b * n..(b + 1) * n];
                     cells[i].iter().fold(a, |a, &d| sum_pair(a, x[d]))
@@ -373,6 +381,24 @@ impl<T: GainScalar> Boxes<T> {
                 let w = wj * weight(i);
                 sj[i] = w * v[0];
                 cj[i] = w * v[1];
+            }
+            // Against single cells: one read of X per cell of row j, along X's rows.
+            let i0 = j.max(clipped);
+            let (acc1, at) = (&mut acc1[i0 - clipped..], &single[i0 - clipped..]);
+            acc1.fill([T::of(0.0); 2]);
+            for &b in &cells[j] {
+                let x = &pq[b * n..(b + 1) * n];
+                for (d, &a) in acc1.iter_mut().zip(at) {
+                    *d = sum_pair(*d, x[a]);
+                }
+            }
+            for ((d, e), v) in sj[i0..partial]
+                .iter_mut()
+                .zip(&mut cj[i0..partial])
+                .zip(acc1.iter())
+            {
+                *d = wj * v[0];
+                *e = wj * v[1];
             }
             acc.fill([T::of(0.0); 2]);
             for &b in &cells[j] {
