@@ -208,6 +208,13 @@ impl Record {
         }
     }
 
+    /// Plans the executor reports flown but not on record. A restarted recorder can hear the
+    /// executor's whole status history, DONE last, before the planner's resend of the plans
+    /// arrives on its own service; finishing then would cut the trajectory short.
+    fn plans_missing(&self) -> Vec<u64> {
+        keys_missing(&self.flown, &self.plans)
+    }
+
     /// The lowest frame not on record: where a restarted recorder asks fusion to replay from.
     fn first_missing(&self) -> u64 {
         let mut k = 0;
@@ -219,6 +226,15 @@ impl Record {
         }
         k
     }
+}
+
+/// Keys of `wanted` that `have` lacks, ascending.
+fn keys_missing<A, B>(wanted: &BTreeMap<u64, A>, have: &BTreeMap<u64, B>) -> Vec<u64> {
+    wanted
+        .keys()
+        .filter(|k| !have.contains_key(k))
+        .copied()
+        .collect()
 }
 
 pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -353,6 +369,7 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         if let (Some((_, frames_total)), Some(h)) = (r.done, closing)
             && h.next_frame >= frames_total
             && r.frames.len() as u64 >= h.frames_fused
+            && r.plans_missing().is_empty()
         {
             let outcome = finish(args, config, run_dir, r, truth, grid)?;
             announce_finished(&status_pub)?;
@@ -370,6 +387,10 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         if r.done.is_some() {
             waited_final += poll;
             if waited_final > Duration::from_secs_f64(config.pipeline.startup_timeout_s) {
+                let missing = r.plans_missing();
+                if !missing.is_empty() {
+                    anyhow::bail!("the mission ended but flown plans {missing:?} never arrived");
+                }
                 anyhow::bail!("the mission ended but the final snapshot never arrived");
             }
         }
@@ -547,5 +568,19 @@ fn finish(
             run_dir.discard();
             Err(e.into())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flown_plans_not_on_record_are_missing() {
+        let flown: BTreeMap<u64, ()> = [(0, ()), (1, ()), (3, ())].into();
+        let mut plans: BTreeMap<u64, ()> = [(0, ())].into();
+        assert_eq!(keys_missing(&flown, &plans), vec![1, 3]);
+        plans.extend([(1, ()), (2, ()), (3, ())]);
+        assert!(keys_missing(&flown, &plans).is_empty());
     }
 }
