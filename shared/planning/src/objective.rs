@@ -12,7 +12,7 @@
 //!   gain = tr_I(P H'^T S^-1 H' P) = tr(S^-1 C),  S = H' P H'^T + R',  C = H' Q H'^T,
 //!
 //! where Q = P D_I P (D_I selects the interesting cells) is computed once per replan. An evaluation
-//! then costs about M^3 / 2 instead of n^2 per predicted measurement.
+//! then costs about M^3 flops instead of n^2 per predicted measurement.
 //!
 //! Every candidate of one replan starts at the UAV's position and captures there at t = 0, so that
 //! capture is common to all of them. [`Evaluator::with_start`] fuses it once into P (and Q) per
@@ -356,16 +356,22 @@ impl<T: GainScalar> Boxes<T> {
             .iter()
             .map(|(b, _)| self.phase[b.row * grid.cols + b.col])
             .collect();
-        let cells: Vec<Vec<usize>> = rows[..partial]
+        // Single cells follow the clipped rows; below the coarse envelope they are most rows.
+        let clipped = rows[..partial].partition_point(|r| self.class(&r.0) == 0);
+        let clipped_cells: Vec<Vec<usize>> = rows[..clipped]
             .iter()
             .map(|(b, _)| b.indices(grid).collect())
             .collect();
-        // Single cells follow the clipped rows; below the coarse envelope they are most rows.
-        let clipped = rows[..partial].partition_point(|r| self.class(&r.0) == 0);
         let single: Vec<usize> = rows[clipped..partial]
             .iter()
             .map(|(b, _)| b.row * grid.cols + b.col)
             .collect();
+        let cells = |j: usize| -> &[usize] {
+            match clipped_cells.get(j) {
+                Some(c) => c,
+                None => std::slice::from_ref(&single[j - clipped]),
+            }
+        };
         let weight = |j: usize| T::of(1.0 / rows[j].0.cells() as f64);
         let sum_pair = |a: [T; 2], b: [T; 2]| [a[0] + b[0], a[1] + b[1]];
         let mut acc = vec![[T::of(0.0); 2]; m - partial];
@@ -374,9 +380,9 @@ impl<T: GainScalar> Boxes<T> {
             let wj = weight(j);
             let (sj, cj) = (&mut s[j * m..(j + 1) * m], &mut c[j * m..(j + 1) * m]);
             for i in j..clipped {
-                let v = cells[j].iter().fold([T::of(0.0); 2], |a, &b| {
+                let v = cells(j).iter().fold([T::of(0.0); 2], |a, &b| {
                     let x = &pq[b * n..(b + 1) * n];
-                    cells[i].iter().fold(a, |a, &d| sum_pair(a, x[d]))
+                    cells(i).iter().fold(a, |a, &d| sum_pair(a, x[d]))
                 });
                 let w = wj * weight(i);
                 sj[i] = w * v[0];
@@ -386,7 +392,7 @@ impl<T: GainScalar> Boxes<T> {
             let i0 = j.max(clipped);
             let (acc1, at) = (&mut acc1[i0 - clipped..], &single[i0 - clipped..]);
             acc1.fill([T::of(0.0); 2]);
-            for &b in &cells[j] {
+            for &b in cells(j) {
                 let x = &pq[b * n..(b + 1) * n];
                 for (d, &a) in acc1.iter_mut().zip(at) {
                     *d = sum_pair(*d, x[a]);
@@ -401,7 +407,7 @@ impl<T: GainScalar> Boxes<T> {
                 *e = wj * v[1];
             }
             acc.fill([T::of(0.0); 2]);
-            for &b in &cells[j] {
+            for &b in cells(j) {
                 let xb = &self.xb[b * n..(b + 1) * n];
                 for (d, &k) in acc.iter_mut().zip(&key) {
                     *d = sum_pair(*d, xb[k]);
