@@ -367,6 +367,23 @@ pub struct CmaesConfig {
     pub step_altitude_m: f64,
     /// Threads evaluating a population (0: all cores).
     pub threads: usize,
+    /// Which point of the search a replan flies; absent: `last-generation`, as the authors ran.
+    #[serde(default)]
+    pub result: CmaesResult,
+}
+
+/// The point a CMA-ES replan returns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CmaesResult {
+    /// What MATLAB `cmaes.m` returns as `xmin` and the authors flew: the last generation's best
+    /// point, or the final mean (projected into the bounds, one more evaluation) if it scores
+    /// higher.
+    #[default]
+    LastGeneration,
+    /// The best point evaluated in the whole search (a deviation). It never scores lower than
+    /// `last-generation` in one replan, but over a mission that is not better (README).
+    BestEvaluated,
 }
 
 /// The lawnmower baseline.
@@ -1120,6 +1137,27 @@ mod tests {
         );
         bad("[rig_tree]\nexpansion = \"all\"", "unknown variant `all`");
         bad("[rig_tree]\nbranches = 3", "branches");
+    }
+
+    #[test]
+    fn the_cmaes_result_is_read_and_defaults_to_the_authors_choice() {
+        assert_eq!(
+            Config::paper_sim().cmaes.result,
+            CmaesResult::LastGeneration
+        );
+        let c = with(|t| {
+            t.replace(
+                "result = \"last-generation\"",
+                "result = \"best-evaluated\"",
+            )
+        })
+        .unwrap();
+        assert_eq!(c.cmaes.result, CmaesResult::BestEvaluated);
+        let c = with(|t| t.replace("result = \"last-generation\"\n", "")).unwrap();
+        assert_eq!(c.cmaes.result, CmaesResult::LastGeneration);
+        let e =
+            with(|t| t.replace("result = \"last-generation\"", "result = \"best\"")).unwrap_err();
+        assert!(e.to_string().contains("unknown variant `best`"), "{e}");
     }
 
     #[test]

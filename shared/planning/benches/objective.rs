@@ -174,6 +174,7 @@ fn full_replan(c: &mut Criterion) {
                 max_iterations: 45,
                 step_m: [3.0, 3.0, 4.0],
                 threads: 0,
+                result: Default::default(),
             },
             ip: Default::default(),
             bo: Default::default(),

@@ -43,6 +43,7 @@ fn main() {
                 .ok()
                 .and_then(|v| v.parse().ok())
                 .unwrap_or(0),
+            result: Default::default(),
         },
         ip: Default::default(),
         bo: Default::default(),

@@ -178,6 +178,12 @@ pub struct CmaesResult {
     pub best_x: Vec<f64>,
     /// Objective value at `best_x` (without penalty).
     pub best_f: f64,
+    /// The last generation's point of lowest raw (unpenalised) finite value, which MATLAB
+    /// `cmaes.m` returns as `xmin` (with the final mean, if that evaluates lower); the
+    /// last generation's first point, and `+inf`, when none was finite or before any `tell`.
+    pub generation_best_x: Vec<f64>,
+    /// Objective value at `generation_best_x`.
+    pub generation_best_f: f64,
     /// Objective evaluations, always `lambda * iterations`.
     pub evaluations: usize,
     /// Completed generations.
@@ -260,6 +266,8 @@ pub struct Cmaes {
     evaluations: usize,
     best_x: Vec<f64>,
     best_f: f64,
+    generation_best_x: Vec<f64>,
+    generation_best_f: f64,
     evaluated_any: bool,
     /// Best ranked value of each recent generation, for `tol_fun`.
     best_history: VecDeque<f64>,
@@ -387,6 +395,7 @@ impl Cmaes {
             chi_n,
             eigen_gap,
             best_x: mean.clone(),
+            generation_best_x: mean.clone(),
             previous_mean: mean.clone(),
             mean,
             sigma,
@@ -411,6 +420,7 @@ impl Cmaes {
             iterations: 0,
             evaluations: 0,
             best_f: f64::INFINITY,
+            generation_best_f: f64::INFINITY,
             evaluated_any: false,
             best_history: VecDeque::new(),
             best_history_len: 10 + (30 * n).div_ceil(lambda),
@@ -469,6 +479,8 @@ impl Cmaes {
         CmaesResult {
             best_x: self.best_x.clone(),
             best_f: self.best_f,
+            generation_best_x: self.generation_best_x.clone(),
+            generation_best_f: self.generation_best_f,
             evaluations: self.evaluations,
             iterations: self.iterations,
             mean: self.mean.clone(),
@@ -540,6 +552,15 @@ impl Cmaes {
             }
             self.evaluated_any = true;
         }
+        let generation_best = fitness
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.is_finite())
+            // First of equal values, as a stable sort would rank them.
+            .min_by(|a, b| a.1.total_cmp(b.1).then(a.0.cmp(&b.0)));
+        let (k, f) = generation_best.map_or((0, f64::INFINITY), |(k, &f)| (k, f));
+        self.generation_best_x.clone_from(&pending.feasible[k]);
+        self.generation_best_f = f;
 
         // Ranking values: raw fitness plus the boundary penalty; every
         // non-finite value ranks worst.
@@ -1229,6 +1250,48 @@ mod tests {
         assert_eq!(r.best_f, f64::INFINITY);
         assert_inside(&r.best_x, &o);
         assert!(r.sigma.is_finite() && r.mean.iter().all(|m| m.is_finite()));
+    }
+
+    #[test]
+    fn the_last_generation_best_is_its_lowest_finite_raw_value() {
+        let o = boxed(
+            CmaesOptions {
+                lambda: Some(5),
+                ..opts(0.5, 2.0, 2)
+            },
+            -1.0,
+            1.0,
+        );
+        let mut es = Cmaes::new(&o).expect("valid options");
+        let first = es.ask();
+        es.tell(&[3.0, f64::NAN, 1.0, 1.0, f64::NEG_INFINITY])
+            .unwrap();
+        let r = es.result();
+        // Ties go to the earlier candidate; non-finite values never count.
+        assert_eq!(
+            (r.generation_best_x.as_slice(), r.generation_best_f),
+            (first[2].as_slice(), 1.0)
+        );
+        assert_eq!(r.best_f, 1.0);
+
+        let second = es.ask();
+        es.tell(&[5.0, 4.0, f64::INFINITY, 6.0, 4.5]).unwrap();
+        let r = es.result();
+        // The generation's best, not the best ever.
+        assert_eq!(
+            (r.generation_best_x.as_slice(), r.generation_best_f),
+            (second[1].as_slice(), 4.0)
+        );
+        assert_eq!((r.best_x.as_slice(), r.best_f), (first[2].as_slice(), 1.0));
+
+        let third = es.ask();
+        es.tell(&[f64::NAN; 5]).unwrap();
+        let r = es.result();
+        assert_eq!(
+            (r.generation_best_x.as_slice(), r.generation_best_f),
+            (third[0].as_slice(), f64::INFINITY)
+        );
+        assert_eq!(r.best_f, 1.0);
     }
 
     #[test]

@@ -12,6 +12,7 @@ use crate::lattice::{GreedyInputs, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
+use terrain_config::CmaesResult;
 use terrain_mapping::{FusionError, SensorModel};
 
 /// The optimiser that refines the lattice solution.
@@ -86,6 +87,7 @@ pub struct CmaesSettings {
     pub step_m: [f64; 3],
     /// Worker threads for the population (0: all cores).
     pub threads: usize,
+    pub result: CmaesResult,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -332,9 +334,33 @@ fn refine_cmaes(
         cost,
         &options,
     )?;
-    let waypoints = sb.waypoints(&result.best_x);
-    let evaluation = evaluator.evaluate(&waypoints);
-    Ok((waypoints, evaluation, result.evaluations))
+    match settings.cmaes.result {
+        CmaesResult::BestEvaluated => {
+            let waypoints = sb.waypoints(&result.best_x);
+            let evaluation = evaluator.evaluate(&waypoints);
+            Ok((waypoints, evaluation, result.evaluations))
+        }
+        CmaesResult::LastGeneration => {
+            // As `cmaes.m`: the final mean, projected into the box, is evaluated once more and
+            // replaces the generation's best only if it scores strictly higher.
+            let generation = sb.waypoints(&result.generation_best_x);
+            let generation_eval = evaluator.evaluate(&generation);
+            let mean: Vec<f64> = result
+                .mean
+                .iter()
+                .zip(sb.lower.iter().zip(&sb.upper))
+                .map(|(&m, (&lo, &hi))| m.max(lo).min(hi))
+                .collect();
+            let mean = sb.waypoints(&mean);
+            let mean_eval = evaluator.evaluate(&mean);
+            let evaluations = result.evaluations + 1;
+            if mean_eval.feasible() && mean_eval.value > generation_eval.value {
+                Ok((mean, mean_eval, evaluations))
+            } else {
+                Ok((generation, generation_eval, evaluations))
+            }
+        }
+    }
 }
 
 /// The interior-point baseline: minimises the negated objective over the box from the lattice
@@ -447,7 +473,7 @@ mod tests {
     use crate::lattice::build_lattice;
     use crate::objective::{Bounds, ObjectiveKind};
     use terrain_config::Config;
-    use terrain_mapping::{Par, prior_map};
+    use terrain_mapping::{GaussianMap, Par, prior_map};
 
     fn settings(lattice: Vec<[f64; 3]>) -> ReplanSettings {
         ReplanSettings {
@@ -472,6 +498,7 @@ mod tests {
                 max_iterations: 6,
                 step_m: [3.0, 3.0, 4.0],
                 threads: 2,
+                result: Default::default(),
             },
             ip: IpSettings {
                 max_evaluations: 60,
@@ -486,18 +513,27 @@ mod tests {
         }
     }
 
-    #[test]
-    fn cmaes_plan_is_feasible_and_no_worse_than_the_lattice() {
+    /// The paper preset's prior map (its covariance copied out), sensor and test settings.
+    fn paper_prior() -> (GaussianMap, Vec<f64>, SensorModel, ReplanSettings) {
         let c = Config::paper_sim();
         let mut map = prior_map(&c, Par::Seq).unwrap();
         let cov = map.covariance().to_vec();
         let sensor = SensorModel::from_config(&c.sensor);
-        let b = Bounds {
-            min: [-15.0, -15.0, 1.0],
-            max: [15.0, 15.0, 26.0],
-        };
-        let lattice = build_lattice(&map.grid, &sensor, &b, &[1.0, 9.0, 17.0, 25.0], 16);
-        let s = settings(lattice);
+        let s = settings(Vec::new());
+        let lattice = build_lattice(
+            &map.grid,
+            &sensor,
+            &s.objective.bounds,
+            &[1.0, 9.0, 17.0, 25.0],
+            16,
+        );
+        (map, cov, sensor, ReplanSettings { lattice, ..s })
+    }
+
+    #[test]
+    fn cmaes_plan_is_feasible_and_no_worse_than_the_lattice() {
+        let (map, cov, sensor, s) = paper_prior();
+        let b = s.objective.bounds;
         let view = MapView {
             grid: map.grid,
             mean: &map.mean,
@@ -507,7 +543,8 @@ mod tests {
         let p = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
         assert!(p.evaluation.feasible(), "{:?}", p.evaluation);
         assert_eq!(p.waypoints[0], start);
-        assert_eq!(p.evaluations, 8 * 6);
+        // The population's, plus the final mean's (the authors' `cmaes.m` result, the default).
+        assert_eq!(p.evaluations, 8 * 6 + 1);
         if p.lattice_evaluation.feasible() {
             assert!(p.evaluation.value >= p.lattice_evaluation.value);
         }
@@ -527,6 +564,33 @@ mod tests {
                 "{pos:?}"
             );
         }
+    }
+
+    #[test]
+    fn cmaes_flies_the_last_generation_or_the_best_evaluated_point_as_configured() {
+        let (map, cov, sensor, mut s) = paper_prior();
+        let view = MapView {
+            grid: map.grid,
+            mean: &map.mean,
+            cov: &cov,
+        };
+        let start = [7.5, 7.5, 8.66];
+        s.cmaes.max_iterations = 12;
+        s.cmaes.result = CmaesResult::LastGeneration;
+        let last = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
+        s.cmaes.result = CmaesResult::BestEvaluated;
+        let best = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
+        assert_eq!(last.evaluations, best.evaluations + 1);
+        // After twelve generations of eight the search has not converged: the best point came
+        // from an earlier generation and scores higher than anything the last one offers.
+        assert_ne!(last.waypoints, best.waypoints);
+        assert!(
+            best.evaluation.value > last.evaluation.value,
+            "best evaluated {} vs last generation {}",
+            best.evaluation.value,
+            last.evaluation.value
+        );
+        assert!(last.evaluation.value >= last.lattice_evaluation.value);
     }
 
     #[test]

@@ -228,6 +228,7 @@ pub fn replan_settings(
                 config.cmaes.step_altitude_m,
             ],
             threads: config.cmaes.threads,
+            result: config.cmaes.result,
         },
         ip: IpSettings {
             max_evaluations: config.ip.max_evaluations,
