@@ -54,7 +54,12 @@ struct Mission {
 
 impl Mission {
     fn start(args: &[&str], config: &Path, out: &Path) -> Self {
+        Self::start_with_env(args, config, out, &[])
+    }
+
+    fn start_with_env(args: &[&str], config: &Path, out: &Path, env: &[(&str, &str)]) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+            .envs(env.iter().copied())
             .arg("mission")
             .arg("--config")
             .arg(config)
@@ -130,12 +135,13 @@ const ROLES: [&str; 5] = ["ingest", "fusion", "planner", "executor", "recorder"]
 #[test]
 fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
     let d = scratch("lockstep");
-    // Checkpoints every 4 frames, so a restart restores checkpoint + journal tail.
+    // Checkpoints every 4 frames, so a restart restores checkpoint + journal tail. A short
+    // startup timeout makes a recorder that waits for a report in vain fail fast.
     let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
     let config = d.join("quick.toml");
     std::fs::write(
         &config,
-        format!("{text}\n[pipeline]\ncheckpoint_every = 4\n"),
+        format!("{text}\n[pipeline]\ncheckpoint_every = 4\nstartup_timeout_s = 30\n"),
     )
     .unwrap();
     let baseline = d.join("baseline");
@@ -170,29 +176,12 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
             log.contains(&format!("restarted {role} (pid")),
             "{role} was not restarted:\n{log}"
         );
-        let s = json(&out.join("summary.json"));
-        assert_eq!(
-            s["supervision"]["restarts"][role], 1,
-            "{}",
-            s["supervision"]
-        );
-        assert_eq!(
-            s["supervision"]["total_restarts"], 1,
-            "{}\n{log}",
-            s["supervision"]
-        );
+        only_restart(&out, role, &log);
         for f in ["map_mean.npy", "map_cov.npy"] {
             let worst = worst_difference(&npy(&out.join(f)), &npy(&baseline.join(f)));
             assert!(worst <= 1e-9, "{role} killed: {f} differs by {worst}");
         }
-        // The same frames, each fused once, with the same measurements and metrics.
-        for f in ["measurements.csv", "metrics.csv", "trajectory.csv"] {
-            assert_eq!(
-                std::fs::read_to_string(out.join(f)).unwrap(),
-                std::fs::read_to_string(baseline.join(f)).unwrap(),
-                "{role} killed: {f} differs"
-            );
-        }
+        same_record(&out, &baseline, &format!("{role} killed"));
         let procs = json(&out.join("processes.json"));
         let entry = procs["processes"]
             .as_array()
@@ -210,7 +199,46 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
             "{procs}"
         );
     }
+
+    // The narrowest window: fusion dies after journaling a frame but before its report goes
+    // out. The restarted fusion restores that frame and must still get its report to the
+    // recorder; otherwise the recorder waits out its timeout and restarts.
+    let out = d.join("abort-after-journal");
+    let frame = (frames / 2).to_string();
+    let m = Mission::start_with_env(
+        &[],
+        &config,
+        &out,
+        &[(
+            "TERRAIN_IPP_FAULT_FUSION_ABORT_AFTER_JOURNAL",
+            frame.as_str(),
+        )],
+    );
+    let (ok, log) = m.finish();
+    assert!(ok, "fusion aborted after journaling frame {frame}:\n{log}");
+    assert!(log.contains("aborting before its report"), "{log}");
+    only_restart(&out, "fusion", &log);
+    same_record(&out, &baseline, "abort after journal");
     std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// `role` was restarted once, and nothing else was.
+fn only_restart(out: &Path, role: &str, log: &str) {
+    let s = json(&out.join("summary.json"));
+    let supervision = &s["supervision"];
+    assert_eq!(supervision["restarts"][role], 1, "{supervision}");
+    assert_eq!(supervision["total_restarts"], 1, "{supervision}\n{log}");
+}
+
+/// The same frames, each fused once, with the same measurements, metrics and flown path.
+fn same_record(out: &Path, baseline: &Path, what: &str) {
+    for f in ["measurements.csv", "metrics.csv", "trajectory.csv"] {
+        assert_eq!(
+            std::fs::read_to_string(out.join(f)).unwrap(),
+            std::fs::read_to_string(baseline.join(f)).unwrap(),
+            "{what}: {f} differs"
+        );
+    }
 }
 
 /// Measurements of `measurements.csv` by frame, in frame order.

@@ -100,8 +100,9 @@ fn every_planner_stays_in_bounds_and_budget() {
         assert_eq!(plans.len() as u64, summary["plans"].as_u64().unwrap());
         let evaluations: Vec<usize> = plans.iter().map(|p| p[8].parse().unwrap()).collect();
         match planner {
-            // quick.toml's CMA-ES: population 8, 8 iterations, flying the best evaluated point.
-            "cmaes" => assert!(evaluations.iter().all(|&n| n == 64), "{plans:?}"),
+            // quick.toml's CMA-ES: population 8, 8 iterations, and the final mean (the
+            // authors' `cmaes.m` result).
+            "cmaes" => assert!(evaluations.iter().all(|&n| n == 65), "{plans:?}"),
             // [ip] max_evaluations = 64 is a hard limit.
             "ip" => assert!(
                 evaluations.iter().all(|&n| (1..=64).contains(&n)),

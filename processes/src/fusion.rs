@@ -230,6 +230,13 @@ impl Fusion {
             variances,
         };
         self.journal(&record)?;
+        if abort_after_journal() == Some(header.frame) {
+            tracing::warn!(
+                "fusion: {ABORT_AFTER_JOURNAL_ENV} = {}: aborting before its report",
+                header.frame
+            );
+            std::process::abort();
+        }
         publish_report(ports, &record, self.map.cells())?;
         self.snapshot(ports)?;
         self.ack(ports, ack::FUSED, header.frame)?;
@@ -274,6 +281,15 @@ impl Fusion {
         );
         Ok(())
     }
+}
+
+/// Fault injection for the recovery tests: fusion aborts right after journaling this frame,
+/// before its frame report goes out (the narrowest window a crash can hit).
+pub const ABORT_AFTER_JOURNAL_ENV: &str = "TERRAIN_IPP_FAULT_FUSION_ABORT_AFTER_JOURNAL";
+
+fn abort_after_journal() -> Option<u64> {
+    static FRAME: std::sync::OnceLock<Option<u64>> = std::sync::OnceLock::new();
+    *FRAME.get_or_init(|| std::env::var(ABORT_AFTER_JOURNAL_ENV).ok()?.parse().ok())
 }
 
 fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Result<()> {

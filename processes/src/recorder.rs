@@ -352,6 +352,13 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
                 r.refused += 1;
                 continue;
             }
+            // A fusion killed after journaling a frame but before publishing its report restores
+            // the frame without sending it; announcing again makes it replay what is missing.
+            if s.kind == status::STARTED && s.plan == role::FUSION && s.value > 0.0 {
+                let from = r.first_missing();
+                tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
+                announce(&status_pub, role::RECORDER, from, common.incarnation)?;
+            }
             if matches!(s.kind, status::PLAN_FLOWN | status::HOVER | status::DONE) {
                 keep(
                     &mut r,
