@@ -190,6 +190,8 @@ pub struct CmaesResult {
     pub iterations: usize,
     /// Final distribution mean; may lie slightly outside the bounds.
     pub mean: Vec<f64>,
+    /// `mean` projected into the bounds, the point `cmaes.m` evaluates at the end.
+    pub mean_in_bounds: Vec<f64>,
     /// Final global step size.
     pub sigma: f64,
     /// `None` while the termination criteria are not met.
@@ -484,6 +486,12 @@ impl Cmaes {
             evaluations: self.evaluations,
             iterations: self.iterations,
             mean: self.mean.clone(),
+            mean_in_bounds: self
+                .mean
+                .iter()
+                .zip(self.lower.iter().zip(&self.upper))
+                .map(|(&m, (&lo, &hi))| project(m, lo, hi))
+                .collect(),
             sigma: self.sigma,
             stop_reason: self.stop_reason,
         }
@@ -556,8 +564,8 @@ impl Cmaes {
             .iter()
             .enumerate()
             .filter(|(_, f)| f.is_finite())
-            // First of equal values, as a stable sort would rank them.
-            .min_by(|a, b| a.1.total_cmp(b.1).then(a.0.cmp(&b.0)));
+            // `min_by` keeps the first of equal values, as a stable sort would rank them.
+            .min_by(|a, b| a.1.total_cmp(b.1));
         let (k, f) = generation_best.map_or((0, f64::INFINITY), |(k, &f)| (k, f));
         self.generation_best_x.clone_from(&pending.feasible[k]);
         self.generation_best_f = f;
@@ -982,6 +990,7 @@ mod tests {
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         bits(&a.best_x) == bits(&b.best_x)
             && a.best_f.to_bits() == b.best_f.to_bits()
+            && bits(&a.generation_best_x) == bits(&b.generation_best_x)
             && bits(&a.mean) == bits(&b.mean)
             && a.sigma.to_bits() == b.sigma.to_bits()
             && a.evaluations == b.evaluations
@@ -1273,6 +1282,10 @@ mod tests {
             (first[2].as_slice(), 1.0)
         );
         assert_eq!(r.best_f, 1.0);
+        assert_inside(&r.mean_in_bounds, &o);
+        for (p, m) in r.mean_in_bounds.iter().zip(&r.mean) {
+            assert_eq!(*p, m.clamp(-1.0, 1.0));
+        }
 
         let second = es.ask();
         es.tell(&[5.0, 4.0, f64::INFINITY, 6.0, 4.5]).unwrap();

@@ -345,13 +345,7 @@ fn refine_cmaes(
             // replaces the generation's best only if it scores strictly higher.
             let generation = sb.waypoints(&result.generation_best_x);
             let generation_eval = evaluator.evaluate(&generation);
-            let mean: Vec<f64> = result
-                .mean
-                .iter()
-                .zip(sb.lower.iter().zip(&sb.upper))
-                .map(|(&m, (&lo, &hi))| m.max(lo).min(hi))
-                .collect();
-            let mean = sb.waypoints(&mean);
+            let mean = sb.waypoints(&result.mean_in_bounds);
             let mean_eval = evaluator.evaluate(&mean);
             let evaluations = result.evaluations + 1;
             if mean_eval.feasible() && mean_eval.value > generation_eval.value {
