@@ -115,9 +115,9 @@ def main():
                 if every:
                     bad = [s for s, a, b in zip(seed_list, c, o) if not a < b]
                     ok = not bad
-                    what = f"CMA-ES final {m} below {other} on every seed"
-                    if bad:
-                        what += f" (fails on seeds {bad})"
+                    what = (f"CMA-ES final {m} below {other} on every seed "
+                            f"(below on {len(seed_list) - len(bad)} of {len(seed_list)}")
+                    what += f"; fails on seeds {bad})" if bad else ")"
                 else:
                     ok = statistics.mean(c) < statistics.mean(o)
                     what = (f"CMA-ES final {m} below {other} on average "
@@ -126,6 +126,14 @@ def main():
                 lines.append(f"- [{'x' if ok else ' '}] {what}")
                 if not ok:
                     failures.append(what)
+        if "coverage" in planners:
+            # Per seed, both final metrics at once: the rate a run of k seeds would need.
+            both = [s for s in seed_list
+                    if all(results[("cmaes", s)]["final"][m] < results[("coverage", s)]["final"][m]
+                           for m in ["trace", "rmse"])]
+            lines.append("")
+            lines.append(f"CMA-ES below coverage in final Tr(P) and RMSE together on {len(both)} "
+                         f"of {len(seed_list)} seeds.")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if failures:

@@ -340,6 +340,10 @@ pub struct PlanningConfig {
     pub use_threshold: bool,
     /// The lattice search scores the thresholded trace too (the authors' search used the full trace).
     pub lattice_uses_threshold: bool,
+    /// Fly the lattice solution when the refiner's result scores lower (a deviation; absent:
+    /// false, the authors flew what the optimiser returned).
+    #[serde(default)]
+    pub never_worse_than_lattice: bool,
     /// Lattice levels; the point count falls linearly from `lattice_points_lowest` to 1.
     pub lattice_altitudes_m: Vec<f64>,
     pub lattice_points_lowest: usize,
@@ -1158,6 +1162,18 @@ mod tests {
         let e =
             with(|t| t.replace("result = \"last-generation\"", "result = \"best\"")).unwrap_err();
         assert!(e.to_string().contains("unknown variant `best`"), "{e}");
+    }
+
+    #[test]
+    fn the_lattice_fallback_is_read_and_defaults_to_the_authors_choice() {
+        assert!(!Config::paper_sim().planning.never_worse_than_lattice);
+        let key = "never_worse_than_lattice = false";
+        let c = with(|t| t.replace(key, "never_worse_than_lattice = true")).unwrap();
+        assert!(c.planning.never_worse_than_lattice);
+        let c = with(|t| t.replace(&format!("{key}\n"), "")).unwrap();
+        assert!(!c.planning.never_worse_than_lattice);
+        let e = with(|t| t.replace(key, "never_worse_than_lattice = \"yes\"")).unwrap_err();
+        assert!(e.to_string().contains("never_worse_than_lattice"), "{e}");
     }
 
     #[test]

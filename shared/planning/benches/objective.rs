@@ -169,6 +169,7 @@ fn full_replan(c: &mut Criterion) {
             objective: options(&cfg, precision),
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,
+            never_worse_than_lattice: false,
             cmaes: CmaesSettings {
                 population: 25,
                 max_iterations: 45,

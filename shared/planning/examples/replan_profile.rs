@@ -35,6 +35,7 @@ fn main() {
         },
         trajectory: TrajectoryOptions::PAPER,
         lattice_uses_threshold: false,
+        never_worse_than_lattice: false,
         cmaes: CmaesSettings {
             population: 25,
             max_iterations: 45,

@@ -2,8 +2,9 @@
 //! CMA-ES (the paper's method), or the interior-point or Bayesian-optimisation baseline.
 //!
 //! Every refiner searches the same box (the free waypoints' coordinates within the flight
-//! bounds, 12 variables on the paper preset), starts from the lattice solution, and never flies
-//! anything worse than it.
+//! bounds, 12 variables on the paper preset) and starts from the lattice solution; its result is
+//! flown unless it cannot be, or scores lower than the lattice solution and
+//! `never_worse_than_lattice` is set.
 
 use crate::bayes_opt::{self, BayesOptError, BayesOptOptions};
 use crate::cmaes::{CmaesError, CmaesOptions, minimize_with_cost};
@@ -99,6 +100,9 @@ pub struct ReplanSettings {
     pub trajectory: TrajectoryOptions,
     /// The authors' lattice search scores the whole trace; true counts only interesting cells.
     pub lattice_uses_threshold: bool,
+    /// Fly the lattice solution when the refiner's result scores lower (a deviation: the authors
+    /// flew the optimiser's result whatever its score).
+    pub never_worse_than_lattice: bool,
     pub cmaes: CmaesSettings,
     pub ip: IpSettings,
     pub bo: BoSettings,
@@ -226,15 +230,16 @@ pub fn replan(
             seed,
         )?),
     };
-    let (mut waypoints, mut evaluation, evaluations) = match refined {
-        None => (lattice_path.clone(), lattice_eval.clone(), 0),
-        // Every refiner starts from the lattice solution; never fly something worse than it.
-        Some((w, e, n)) if e.value >= lattice_eval.value => (w, e, n),
-        Some((_, _, n)) => (lattice_path.clone(), lattice_eval.clone(), n),
+    let (mut waypoints, mut evaluation, mut fallback, evaluations) = match refined {
+        None => (lattice_path.clone(), lattice_eval.clone(), None, 0),
+        Some((w, e, n)) => {
+            let lattice = (lattice_path.as_slice(), &lattice_eval);
+            let (w, e, why) = flown_result((w, e), lattice, settings.never_worse_than_lattice);
+            (w, e, why, n)
+        }
     };
     let optimise_s = t2.elapsed().as_secs_f64();
 
-    let mut fallback = None;
     if !evaluation.feasible() {
         let (w, e, why) = feasible_fallback(&evaluator, &lattice_path, start);
         waypoints = w;
@@ -422,6 +427,26 @@ fn refine_bayes(
     Ok((best, best_eval, evaluations))
 }
 
+/// What a replan flies of a refiner's `result`, given the lattice solution it started from:
+/// the result, unless it cannot be flown (rejected, or NaN from a failed factorisation) or, with
+/// `never_worse_than_lattice`, scores lower; then the lattice solution, with the reason. Falling
+/// back costs nothing: the lattice solution was evaluated before the refiner ran.
+fn flown_result(
+    result: (Vec<[f64; 3]>, Evaluation),
+    lattice: (&[[f64; 3]], &Evaluation),
+    never_worse_than_lattice: bool,
+) -> (Vec<[f64; 3]>, Evaluation, Option<String>) {
+    let (w, e) = result;
+    let why = if !e.feasible() || e.value.is_nan() {
+        "the optimiser's result was rejected; flew the lattice path"
+    } else if never_worse_than_lattice && e.value < lattice.1.value {
+        "the optimiser's result scored lower; flew the lattice path"
+    } else {
+        return (w, e, None);
+    };
+    (lattice.0.to_vec(), lattice.1.clone(), Some(why.into()))
+}
+
 /// The longest feasible prefix of the lattice path, else a hover in place for one camera period.
 fn feasible_fallback(
     evaluator: &Evaluator<'_>,
@@ -487,6 +512,7 @@ mod tests {
             },
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,
+            never_worse_than_lattice: false,
             cmaes: CmaesSettings {
                 population: 8,
                 max_iterations: 6,
@@ -507,8 +533,30 @@ mod tests {
         }
     }
 
-    /// The paper preset's prior map (its covariance copied out), sensor and test settings.
-    fn paper_prior() -> (GaussianMap, Vec<f64>, SensorModel, ReplanSettings) {
+    /// The paper preset's prior map (its covariance copied out) and sensor.
+    struct Prior {
+        map: GaussianMap,
+        cov: Vec<f64>,
+        sensor: SensorModel,
+    }
+
+    /// The paper start, (7.5, 7.5, 8.66) m.
+    const START: [f64; 3] = [7.5, 7.5, 8.66];
+
+    impl Prior {
+        /// One CMA-ES replan from the paper start.
+        fn cmaes(&self, s: &ReplanSettings, seed: u64) -> Plan {
+            let view = MapView {
+                grid: self.map.grid,
+                mean: &self.map.mean,
+                cov: &self.cov,
+            };
+            replan(Refiner::Cmaes, s, view, &self.sensor, START, seed).unwrap()
+        }
+    }
+
+    /// The paper prior and the test settings with the paper lattice.
+    fn paper_prior() -> (Prior, ReplanSettings) {
         let c = Config::paper_sim();
         let mut map = prior_map(&c, Par::Seq).unwrap();
         let cov = map.covariance().to_vec();
@@ -521,22 +569,17 @@ mod tests {
             &[1.0, 9.0, 17.0, 25.0],
             16,
         );
-        (map, cov, sensor, ReplanSettings { lattice, ..s })
+        (Prior { map, cov, sensor }, ReplanSettings { lattice, ..s })
     }
 
     #[test]
     fn cmaes_plan_is_feasible_and_no_worse_than_the_lattice() {
-        let (map, cov, sensor, s) = paper_prior();
+        let (prior, mut s) = paper_prior();
+        s.never_worse_than_lattice = true;
         let b = s.objective.bounds;
-        let view = MapView {
-            grid: map.grid,
-            mean: &map.mean,
-            cov: &cov,
-        };
-        let start = [7.5, 7.5, 8.66];
-        let p = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
+        let p = prior.cmaes(&s, 3);
         assert!(p.evaluation.feasible(), "{:?}", p.evaluation);
-        assert_eq!(p.waypoints[0], start);
+        assert_eq!(p.waypoints[0], START);
         // The population's, plus the final mean's (the authors' `cmaes.m` result, the default).
         assert_eq!(p.evaluations, 8 * 6 + 1);
         if p.lattice_evaluation.feasible() {
@@ -545,7 +588,7 @@ mod tests {
         // Same seed, same plan, whatever the thread count.
         let mut one = s.clone();
         one.cmaes.threads = 1;
-        let q = replan(Refiner::Cmaes, &one, view, &sensor, start, 3).unwrap();
+        let q = prior.cmaes(&one, 3);
         assert_eq!(p.waypoints, q.waypoints);
         // Every flown position stays inside the bounds.
         let steps = (p.trajectory.duration() / 0.05).ceil() as usize;
@@ -562,18 +605,12 @@ mod tests {
 
     #[test]
     fn cmaes_flies_the_last_generation_or_the_best_evaluated_point_as_configured() {
-        let (map, cov, sensor, mut s) = paper_prior();
-        let view = MapView {
-            grid: map.grid,
-            mean: &map.mean,
-            cov: &cov,
-        };
-        let start = [7.5, 7.5, 8.66];
+        let (prior, mut s) = paper_prior();
         s.cmaes.max_iterations = 12;
         s.cmaes.result = CmaesResult::LastGeneration;
-        let last = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
+        let last = prior.cmaes(&s, 3);
         s.cmaes.result = CmaesResult::BestEvaluated;
-        let best = replan(Refiner::Cmaes, &s, view, &sensor, start, 3).unwrap();
+        let best = prior.cmaes(&s, 3);
         assert_eq!(last.evaluations, best.evaluations + 1);
         // After twelve generations of eight the search has not converged: the best point came
         // from an earlier generation and scores higher than anything the last one offers.
@@ -584,7 +621,36 @@ mod tests {
             best.evaluation.value,
             last.evaluation.value
         );
-        assert!(last.evaluation.value >= last.lattice_evaluation.value);
+    }
+
+    #[test]
+    fn the_lattice_fallback_is_a_switch_and_off_cmaes_result_is_flown_as_returned() {
+        let (prior, mut s) = paper_prior();
+        // One generation of four wide steps: its best point is close to a blind guess, which the
+        // greedy lattice path outscores for most seeds.
+        s.cmaes.population = 4;
+        s.cmaes.max_iterations = 1;
+        s.cmaes.step_m = [10.0, 10.0, 10.0];
+        s.never_worse_than_lattice = false;
+        let (seed, flown) = (1..=20)
+            .find_map(|seed| {
+                let p = prior.cmaes(&s, seed);
+                (p.fallback.is_none() && p.evaluation.value < p.lattice_evaluation.value)
+                    .then_some((seed, p))
+            })
+            .expect("some seed's CMA-ES result scores below the lattice and is flown anyway");
+        assert_ne!(flown.waypoints, flown.lattice_waypoints);
+        assert_eq!(flown.fallback, None);
+        s.never_worse_than_lattice = true;
+        let kept = prior.cmaes(&s, seed);
+        assert_eq!(kept.waypoints, kept.lattice_waypoints);
+        assert!(
+            kept.fallback
+                .as_deref()
+                .is_some_and(|f| f.contains("scored lower"))
+        );
+        assert_eq!(kept.evaluation.value, kept.lattice_evaluation.value);
+        assert_eq!(kept.evaluations, flown.evaluations);
     }
 
     #[test]
@@ -615,7 +681,7 @@ mod tests {
             assert!(p.evaluation.feasible(), "{refiner:?}: {:?}", p.evaluation);
             assert_eq!(p.waypoints[0], start);
             assert_eq!(p.waypoints.len(), s.waypoints);
-            // Both improve on the lattice solution here (and never do worse anywhere).
+            // Both improve on the lattice solution here.
             assert!(
                 p.evaluation.value > p.lattice_evaluation.value,
                 "{refiner:?}: {} vs lattice {}",
@@ -640,6 +706,41 @@ mod tests {
             let q = replan(refiner, &s, view, &sensor, start, 3).unwrap();
             assert_eq!(p.waypoints, q.waypoints, "{refiner:?}");
             assert_eq!(p.evaluations, q.evaluations);
+        }
+    }
+
+    #[test]
+    fn a_rejected_or_nan_result_flies_the_lattice_and_a_lower_one_only_with_the_switch() {
+        let eval = |value: f64, rejected: bool| Evaluation {
+            value,
+            gain: 1.0,
+            duration_s: 10.0,
+            measurements: 2,
+            rejection: rejected.then_some(crate::objective::Rejection::TooManyMeasurements(11)),
+        };
+        let lattice_path = [START, [0.0, 0.0, 9.0]];
+        let lattice = (&lattice_path[..], &eval(1.0, false));
+        let refined = vec![START, [1.0, 1.0, 9.0]];
+        for switch in [false, true] {
+            let fly = |e: Evaluation| flown_result((refined.clone(), e), lattice, switch);
+            // Higher or equal: the result, whatever the switch.
+            for v in [2.0, 1.0] {
+                assert_eq!(fly(eval(v, false)), (refined.clone(), eval(v, false), None));
+            }
+            // Rejected or NaN: the lattice path, whatever the switch.
+            for e in [eval(f64::NEG_INFINITY, true), eval(f64::NAN, false)] {
+                let (w, e, why) = fly(e);
+                assert_eq!((w, e), (lattice_path.to_vec(), eval(1.0, false)));
+                assert!(why.unwrap().contains("rejected"));
+            }
+            // Lower: flown as returned (the authors), or replaced by the lattice path.
+            let (w, e, why) = fly(eval(0.5, false));
+            if switch {
+                assert_eq!((w, e), (lattice_path.to_vec(), eval(1.0, false)));
+                assert!(why.unwrap().contains("scored lower"));
+            } else {
+                assert_eq!((w, e, why), (refined.clone(), eval(0.5, false), None));
+            }
         }
     }
 

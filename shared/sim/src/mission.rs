@@ -219,6 +219,7 @@ pub fn replan_settings(
         },
         trajectory: trajectory_options(config),
         lattice_uses_threshold: p.lattice_uses_threshold,
+        never_worse_than_lattice: p.never_worse_than_lattice,
         cmaes: CmaesSettings {
             population: config.cmaes.population,
             max_iterations: config.cmaes.max_iterations,
