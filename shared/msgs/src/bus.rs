@@ -16,6 +16,9 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory as _;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::fmt::Debug;
 use std::time::Duration;
@@ -66,27 +69,74 @@ pub fn domain_config(domain: &str) -> Result<Config, BusError> {
     Ok(config)
 }
 
-/// Opens a service, retrying for a while when another process is creating it at the same
-/// moment (iceoryx2 reports `HangsInCreation` or a not-yet-complete service instead of waiting).
+/// Opens a service, retrying for a while when another process is creating or removing it at the
+/// same moment (iceoryx2 then reports `HangsInCreation`, `IsMarkedForDestruction` or a
+/// not-yet-complete service instead of waiting). A refusal that waiting cannot cure, such as a
+/// swapped-in process asking for another payload type or QoS, fails at once.
 macro_rules! open_retrying {
     ($name:expr, $open:expr) => {{
         let name: &str = $name;
-        let t0 = std::time::Instant::now();
-        loop {
-            match $open {
-                Ok(f) => break Ok(f),
-                Err(e) if t0.elapsed() < OPEN_RETRY => {
-                    let _ = e;
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-                Err(e) => break Err(err(format!("open service `{name}`"))(e)),
-            }
-        }
+        retry_open(|| $open, is_permanent, OPEN_RETRY)
+            .map_err(|e| err(format!("open service `{name}`"))(e))
     }};
 }
 
 /// How long opening a service is retried while a peer creates it.
 const OPEN_RETRY: Duration = Duration::from_secs(10);
+
+/// Calls `open` until it succeeds, fails with an error `permanent` accepts, or `limit` has passed.
+fn retry_open<T, E>(
+    mut open: impl FnMut() -> Result<T, E>,
+    permanent: impl Fn(&E) -> bool,
+    limit: Duration,
+) -> Result<T, E> {
+    let t0 = std::time::Instant::now();
+    loop {
+        match open() {
+            Ok(f) => return Ok(f),
+            Err(e) if permanent(&e) || t0.elapsed() >= limit => return Err(e),
+            Err(_) => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+}
+
+/// Open-or-create failures that retrying cannot cure: the other side's settings, types or
+/// iceoryx2 version disagree with ours, permissions, or a signal to stop. Everything else
+/// (creation in progress, a dead creator's leftovers being cleaned up, a full node table that a
+/// dead peer's cleanup frees) is retried.
+fn is_permanent(e: &PublishSubscribeOpenOrCreateError) -> bool {
+    use PublishSubscribeCreateError as C;
+    use PublishSubscribeOpenError as O;
+    match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) => matches!(
+            o,
+            O::Interrupt
+                | O::IncompatibleTypes
+                | O::IncompatibleMessagingPattern
+                | O::IncompatibleAttributes
+                | O::DoesNotSupportRequestedMinBufferSize
+                | O::DoesNotSupportRequestedMinHistorySize
+                | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+                | O::DoesNotSupportRequestedAmountOfPublishers
+                | O::DoesNotSupportRequestedAmountOfSubscribers
+                | O::DoesNotSupportRequestedAmountOfNodes
+                | O::IncompatibleOverflowBehavior
+                | O::InsufficientPermissions
+                | O::VersionMismatch
+                | O::UnableToAcquireTypeDefinition
+                | O::InvalidTypeDefinition
+        ),
+        PublishSubscribeOpenOrCreateError::PublishSubscribeCreateError(c) => matches!(
+            c,
+            C::Interrupt
+                | C::SubscriberBufferMustBeLargerThanHistorySize
+                | C::InsufficientPermissions
+                | C::UnableToAcquireTypeDefinition
+                | C::InvalidTypeDefinition
+        ),
+        PublishSubscribeOpenOrCreateError::SystemInFlux => false,
+    }
+}
 
 /// Opens a non-overflowing stream service with the project's settings.
 macro_rules! stream {
@@ -303,4 +353,98 @@ pub fn close_domain(domain: &str) -> Vec<std::path::PathBuf> {
         let _ = std::fs::remove_file(&f);
     }
     stale
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cell::Cell;
+
+    // Long enough that a retried permanent error would be called again; the transient case
+    // ends by succeeding, never by the limit.
+    const LIMIT: Duration = Duration::from_secs(1);
+
+    #[test]
+    fn a_permanent_refusal_is_not_retried_and_a_transient_one_is() {
+        let calls = Cell::new(0);
+        let refused = retry_open(
+            || -> Result<(), _> {
+                calls.set(calls.get() + 1);
+                Err(
+                    PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                        PublishSubscribeOpenError::IncompatibleTypes,
+                    ),
+                )
+            },
+            is_permanent,
+            LIMIT,
+        );
+        assert!(refused.is_err());
+        assert_eq!(calls.get(), 1);
+
+        calls.set(0);
+        let opened = retry_open(
+            || {
+                calls.set(calls.get() + 1);
+                match calls.get() {
+                    1 => Err(
+                        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                            PublishSubscribeOpenError::HangsInCreation,
+                        ),
+                    ),
+                    2 => Err(
+                        PublishSubscribeOpenOrCreateError::PublishSubscribeCreateError(
+                            PublishSubscribeCreateError::IsBeingCreatedByAnotherInstance,
+                        ),
+                    ),
+                    3 => Err(PublishSubscribeOpenOrCreateError::SystemInFlux),
+                    _ => Ok(7),
+                }
+            },
+            is_permanent,
+            LIMIT,
+        );
+        assert_eq!(opened.unwrap(), 7);
+        assert_eq!(calls.get(), 4);
+    }
+
+    #[test]
+    fn a_transient_failure_gives_up_at_the_limit() {
+        let calls = Cell::new(0);
+        let r = retry_open(
+            || -> Result<(), _> {
+                calls.set(calls.get() + 1);
+                Err(PublishSubscribeOpenOrCreateError::SystemInFlux)
+            },
+            is_permanent,
+            Duration::ZERO,
+        );
+        assert!(matches!(
+            r,
+            Err(PublishSubscribeOpenOrCreateError::SystemInFlux)
+        ));
+        assert_eq!(calls.get(), 1);
+    }
+
+    #[test]
+    fn a_peer_with_another_payload_type_is_refused_with_the_service_named() {
+        let domain = format!("bustypes{}", std::process::id());
+        let bus = Bus::new(&domain, "mismatch").unwrap();
+        // A swapped-in process that publishes captures as bare integers.
+        let name: ServiceName = service::CAPTURE.try_into().unwrap();
+        let theirs = bus
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<u64>()
+            .open_or_create()
+            .unwrap();
+        let Err(e) = bus.captures() else {
+            panic!("a capture service of another payload type was opened");
+        };
+        assert!(e.context.contains(service::CAPTURE), "{e}");
+        assert!(e.detail.contains("IncompatibleTypes"), "{e}");
+        drop(theirs);
+        drop(bus);
+        close_domain(&domain);
+    }
 }
