@@ -77,7 +77,7 @@ macro_rules! open_retrying {
     ($name:expr, $open:expr) => {{
         let name: &str = $name;
         retry_open(|| $open, is_permanent, OPEN_RETRY)
-            .map_err(|e| err(format!("open service `{name}`"))(e))
+            .map_err(err(format!("open service `{name}`")))
     }};
 }
 
