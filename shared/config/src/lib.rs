@@ -390,18 +390,38 @@ pub enum CmaesResult {
     BestEvaluated,
 }
 
+/// How the lawnmower's waypoints are laid out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CoverageLayout {
+    /// The authors' `GP_coverage.m` of the IROS runs (flourish_ipp 5f5a181), in cell units: the
+    /// first waypoint half a footprint edge (in whole cells, as the sensor model rounds it) in
+    /// from the map's corner, legs along y of four equal steps spanning the map less one edge,
+    /// legs one edge apart in x. With the paper's map and 0.78 m/s it reproduces Table I's
+    /// time-averaged coverage Tr(P) (165.10 against 165.121).
+    #[default]
+    Cells,
+    /// The authors' later `GP_coverage.m` (5bdcc48), in metres from the exact footprint: the
+    /// first waypoint half a footprint in from the flight bounds' corner, waypoints every half
+    /// footprint along a leg, legs one footprint apart (or the configured spacings).
+    Metres,
+}
+
 /// The lawnmower baseline.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CoverageConfig {
     pub altitude_m: f64,
+    /// Waypoint layout; absent: the IROS runs' `cells`.
+    #[serde(default)]
+    pub layout: CoverageLayout,
     /// Reference speed; absent: the speed at which the pattern takes the whole budget.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub speed_mps: Option<f64>,
-    /// Distance between legs; absent: one footprint width.
+    /// Distance between legs (`metres` layout only); absent: one footprint width.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub leg_spacing_m: Option<f64>,
-    /// Distance between waypoints along a leg; absent: half a footprint.
+    /// Distance between waypoints along a leg (`metres` layout only); absent: half a footprint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub waypoint_spacing_m: Option<f64>,
 }
@@ -870,6 +890,14 @@ impl Config {
         ] {
             if let Some(v) = v {
                 positive(key, v)?;
+                if cov.layout == CoverageLayout::Cells && key != "coverage.speed_mps" {
+                    return Err(ConfigError::invalid(
+                        key,
+                        v,
+                        "applies only to coverage.layout = \"metres\" (the \"cells\" layout \
+                         derives its spacings from the footprint in cells)",
+                    ));
+                }
             }
         }
         self.validate_baselines()
@@ -1174,6 +1202,34 @@ mod tests {
         assert!(!c.planning.never_worse_than_lattice);
         let e = with(|t| t.replace(key, "never_worse_than_lattice = \"yes\"")).unwrap_err();
         assert!(e.to_string().contains("never_worse_than_lattice"), "{e}");
+    }
+
+    #[test]
+    fn coverage_layout_defaults_to_cells_and_spacings_need_metres() {
+        let c = Config::paper_sim();
+        assert_eq!(c.coverage.layout, CoverageLayout::Cells);
+        assert_eq!(c.coverage.speed_mps, Some(0.78));
+        let key = "layout = \"cells\"\n";
+        let c = with(|t| t.replace(key, "")).unwrap();
+        assert_eq!(c.coverage.layout, CoverageLayout::Cells);
+        let metres =
+            |extra: &str| with(|t| t.replace(key, &format!("layout = \"metres\"\n{extra}")));
+        let c = metres("leg_spacing_m = 9.0\n").unwrap();
+        assert_eq!(
+            (c.coverage.layout, c.coverage.leg_spacing_m),
+            (CoverageLayout::Metres, Some(9.0))
+        );
+        let e = with(|t| t.replace(key, "layout = \"cells\"\nwaypoint_spacing_m = 4.0\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`coverage.waypoint_spacing_m` = 4") && e.contains("layout = \"metres\""),
+            "{e}"
+        );
+        let e = with(|t| t.replace(key, "layout = \"spiral\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("spiral") && e.contains("layout"), "{e}");
     }
 
     #[test]

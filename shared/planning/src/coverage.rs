@@ -1,9 +1,11 @@
-//! The "lawnmower" coverage baseline (the authors' `GP_coverage.m`): legs along y one footprint
-//! apart in x, waypoints every half footprint along a leg, starting in the lowest corner with the
-//! footprint inside the bounds, one polynomial through all waypoints.
+//! The "lawnmower" coverage baseline (the authors' `GP_coverage.m`): legs along y about one
+//! footprint apart in x, starting in the lowest corner, one polynomial through all waypoints. Two
+//! layouts: [`cells_waypoints`], the IROS runs' version in cell units, and
+//! [`CoveragePattern`], their later version in metres.
 
 use crate::objective::Bounds;
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
+use terrain_mapping::{Grid, SensorModel};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct CoveragePattern {
@@ -76,6 +78,49 @@ impl CoveragePattern {
     }
 }
 
+/// The lawnmower of the authors' IROS runs (`GP_coverage.m` at flourish_ipp 5f5a181), laid out
+/// in their fractional 1-based cell coordinates and mapped to the world as
+/// origin + (c - 1) resolution: the first waypoint half a footprint edge (the sensor model's odd
+/// edge in cells) in from the map's corner, legs along y of four equal steps of
+/// (rows - edge) / 4 cells, the next leg one edge further in x for as long as it starts on the
+/// map. On the paper's map at 8.66 m (edge 15 cells) that is three legs at x = -9.375, 1.875 and
+/// 13.125 m with waypoints 4.6875 m apart, fifteen in all. Waypoints are clamped into `bounds`;
+/// consecutive repeats (a footprint as large as the map) are dropped.
+pub fn cells_waypoints(
+    grid: &Grid,
+    sensor: &SensorModel,
+    altitude_m: f64,
+    bounds: &Bounds,
+) -> Vec<[f64; 3]> {
+    let (edge_rows, edge_cols) = sensor.footprint_edges(altitude_m, grid.resolution_m);
+    let (rows, cols) = (grid.rows as f64, grid.cols as f64);
+    let step_y = (rows - edge_rows as f64).max(0.0) / 4.0;
+    let to_world = |cx: f64, cy: f64| {
+        bounds.clamp([
+            grid.origin_x_m + (cx - 1.0) * grid.resolution_m,
+            grid.origin_y_m + (cy - 1.0) * grid.resolution_m,
+            altitude_m,
+        ])
+    };
+    let (mut cx, mut cy) = (edge_cols as f64 / 2.0, edge_rows as f64 / 2.0);
+    let mut out = vec![to_world(cx, cy)];
+    let mut up = true;
+    while cx < cols {
+        for _ in 0..4 {
+            cy += if up { step_y } else { -step_y };
+            out.push(to_world(cx, cy));
+        }
+        // The next leg's first waypoint; the authors drop the one that lands off the map.
+        cx += edge_cols as f64;
+        if cx < cols {
+            out.push(to_world(cx, cy));
+        }
+        up = !up;
+    }
+    out.dedup();
+    out
+}
+
 /// The coverage trajectory at a given reference speed.
 pub fn coverage_trajectory(
     waypoints: &[[f64; 3]],
@@ -145,6 +190,40 @@ mod tests {
         // Boustrophedon: the second leg runs down.
         assert!(w[5][1] > w[6][1]);
         assert!(w.iter().all(|p| bounds().contains(*p)));
+    }
+
+    #[test]
+    fn iros_cells_pattern_on_the_paper_map() {
+        let c = terrain_config::Config::paper_sim();
+        let (grid, sensor) = (
+            Grid::from_config(&c.grid),
+            SensorModel::from_config(&c.sensor),
+        );
+        let w = cells_waypoints(&grid, &sensor, 8.66, &bounds());
+        // Cells 7.5 + 15 k across, 7.5 + 6.25 j along, at -15 + 0.75 c metres.
+        let legs = [-9.375, 1.875, 13.125];
+        let along = [-9.375, -4.6875, 0.0, 4.6875, 9.375];
+        let mut want = Vec::new();
+        for (k, &x) in legs.iter().enumerate() {
+            for j in 0..5 {
+                let y = if k % 2 == 0 { along[j] } else { along[4 - j] };
+                want.push([x, y, 8.66]);
+            }
+        }
+        assert_eq!(w.len(), 15, "{w:?}");
+        for (got, want) in w.iter().zip(&want) {
+            assert!(
+                (0..3).all(|i| (got[i] - want[i]).abs() < 1e-12),
+                "{got:?} != {want:?}"
+            );
+        }
+        // At the IROS runs' 0.78 m/s the pattern takes just over the 200 s budget.
+        let t = coverage_trajectory(&w, 0.78, &TrajectoryOptions::PAPER).unwrap();
+        assert!((t.duration() - 201.92).abs() < 0.01, "{}", t.duration());
+        // A footprint covering the whole map: one waypoint, clamped into the bounds.
+        let w = cells_waypoints(&grid, &sensor, 26.0, &bounds());
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(bounds().contains(w[0]));
     }
 
     #[test]

@@ -10,10 +10,12 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
-use terrain_config::{BoCost, Config, ObjectiveForm, RigTreeExpansion};
+use terrain_config::{BoCost, Config, CoverageLayout, ObjectiveForm, RigTreeExpansion};
 use terrain_mapping::metrics::{self, MapMetrics};
-use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, prior_map};
-use terrain_planning::coverage::{CoveragePattern, coverage_trajectory, speed_for_budget};
+use terrain_mapping::{FusionError, GaussianMap, Grid, Par, PriorError, SensorModel, prior_map};
+use terrain_planning::coverage::{
+    CoveragePattern, cells_waypoints, coverage_trajectory, speed_for_budget,
+};
 use terrain_planning::lattice::build_lattice;
 use terrain_planning::objective::{
     Bounds, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
@@ -302,22 +304,39 @@ pub fn plan_seed(seed: u64, plan: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The coverage plan of a config: the authors' pattern (or the configured spacings) at the
+/// The lawnmower's waypoints in the configured layout.
+pub fn coverage_waypoints(config: &Config) -> Vec<[f64; 3]> {
+    let c = &config.coverage;
+    let bounds = flight_bounds(config);
+    match c.layout {
+        CoverageLayout::Cells => cells_waypoints(
+            &Grid::from_config(&config.grid),
+            &SensorModel::from_config(&config.sensor),
+            c.altitude_m,
+            &bounds,
+        ),
+        CoverageLayout::Metres => {
+            let mut pattern = CoveragePattern::authors(
+                c.altitude_m,
+                config.sensor.fov_x_deg,
+                config.sensor.fov_y_deg,
+            );
+            if let Some(s) = c.leg_spacing_m {
+                pattern.leg_spacing_m = s;
+            }
+            if let Some(s) = c.waypoint_spacing_m {
+                pattern.waypoint_spacing_m = s;
+            }
+            pattern.waypoints(&bounds)
+        }
+    }
+}
+
+/// The coverage plan of a config: the lawnmower in the configured layout at the
 /// configured speed, or at the speed that spends the budget.
 pub fn coverage_plan(config: &Config) -> Result<Trajectory, TrajectoryError> {
+    let waypoints = coverage_waypoints(config);
     let c = &config.coverage;
-    let mut pattern = CoveragePattern::authors(
-        c.altitude_m,
-        config.sensor.fov_x_deg,
-        config.sensor.fov_y_deg,
-    );
-    if let Some(s) = c.leg_spacing_m {
-        pattern.leg_spacing_m = s;
-    }
-    if let Some(s) = c.waypoint_spacing_m {
-        pattern.waypoint_spacing_m = s;
-    }
-    let waypoints = pattern.waypoints(&flight_bounds(config));
     let opts = trajectory_options(config);
     let speed = match c.speed_mps {
         Some(v) => v,
@@ -870,6 +889,28 @@ mod tests {
             assert_eq!(p.name(), *name);
             assert!(PlannerChoice::TABLE_ORDER.contains(&p));
         }
+    }
+
+    /// Tr(P) does not depend on the measured values, so coverage's curve is the same for every
+    /// seed and noise model: Table I's coverage row checks the layout, speed and time average.
+    #[test]
+    fn iros_coverage_reproduces_table_one_trace() {
+        let mut config = Config::paper_sim();
+        let avg = |config: &Config| {
+            let outcome = fly(config, PlannerChoice::Coverage, 1, &mut |_| {}).unwrap();
+            let captures = outcome.log.metrics.len();
+            (time_averaged_metrics(&outcome.log, 200.0).trace, captures)
+        };
+        let (trace, captures) = avg(&config);
+        // 31 captures: t = 0 to 200 s, the pattern's last 1.9 s cut at the budget.
+        assert_eq!(captures, 31);
+        assert!((trace - 165.103).abs() < 1e-3, "{trace}");
+        assert!((trace - 165.121).abs() / 165.121 < 2e-4, "{trace}");
+        // The later layout in metres, at the speed that spends the budget, is 6 % above it.
+        config.coverage.layout = CoverageLayout::Metres;
+        config.coverage.speed_mps = None;
+        let (trace, _) = avg(&config);
+        assert!((trace - 175.223).abs() < 1e-3, "{trace}");
     }
 
     #[test]
