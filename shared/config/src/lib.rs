@@ -398,12 +398,13 @@ pub enum CoverageLayout {
     /// first waypoint half a footprint edge (in whole cells, as the sensor model rounds it) in
     /// from the map's corner, legs along y of four equal steps spanning the map less one edge,
     /// legs one edge apart in x. With the paper's map and 0.78 m/s it reproduces Table I's
-    /// time-averaged coverage Tr(P) (165.10 against 165.121).
-    #[default]
+    /// time-averaged coverage Tr(P) (165.10 against 165.121). The paper preset's choice.
     Cells,
     /// The authors' later `GP_coverage.m` (5bdcc48), in metres from the exact footprint: the
     /// first waypoint half a footprint in from the flight bounds' corner, waypoints every half
-    /// footprint along a leg, legs one footprint apart (or the configured spacings).
+    /// footprint along a leg, legs one footprint apart (or the configured spacings). The default
+    /// when the key is absent, so files written before the key existed keep their meaning.
+    #[default]
     Metres,
 }
 
@@ -412,7 +413,7 @@ pub enum CoverageLayout {
 #[serde(deny_unknown_fields)]
 pub struct CoverageConfig {
     pub altitude_m: f64,
-    /// Waypoint layout; absent: the IROS runs' `cells`.
+    /// Waypoint layout; absent: `metres` (what this project flew before the key existed).
     #[serde(default)]
     pub layout: CoverageLayout,
     /// Reference speed; absent: the speed at which the pattern takes the whole budget.
@@ -1205,27 +1206,44 @@ mod tests {
     }
 
     #[test]
-    fn coverage_layout_defaults_to_cells_and_spacings_need_metres() {
+    fn coverage_layout_is_read_absent_means_metres_and_spacings_need_metres() {
         let c = Config::paper_sim();
         assert_eq!(c.coverage.layout, CoverageLayout::Cells);
         assert_eq!(c.coverage.speed_mps, Some(0.78));
         let key = "layout = \"cells\"\n";
-        let c = with(|t| t.replace(key, "")).unwrap();
-        assert_eq!(c.coverage.layout, CoverageLayout::Cells);
-        let metres =
-            |extra: &str| with(|t| t.replace(key, &format!("layout = \"metres\"\n{extra}")));
-        let c = metres("leg_spacing_m = 9.0\n").unwrap();
+        // A file from before the key existed keeps its meaning, spacings included.
+        let c = with(|t| t.replace(key, "leg_spacing_m = 9.0\n")).unwrap();
         assert_eq!(
             (c.coverage.layout, c.coverage.leg_spacing_m),
             (CoverageLayout::Metres, Some(9.0))
         );
-        let e = with(|t| t.replace(key, "layout = \"cells\"\nwaypoint_spacing_m = 4.0\n"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("`coverage.waypoint_spacing_m` = 4") && e.contains("layout = \"metres\""),
-            "{e}"
+        let c = with(|t| {
+            t.replace(
+                key,
+                "layout = \"metres\"\nwaypoint_spacing_m = 4.0\nleg_spacing_m = 9.0\n",
+            )
+        })
+        .unwrap();
+        assert_eq!(c.coverage.waypoint_spacing_m, Some(4.0));
+        assert_eq!(
+            Config::from_toml_str(&c.to_toml_string(), "round-trip").unwrap(),
+            c
         );
+        for (spacing, shown) in [
+            (
+                "waypoint_spacing_m = 4.0",
+                "`coverage.waypoint_spacing_m` = 4",
+            ),
+            ("leg_spacing_m = 9.5", "`coverage.leg_spacing_m` = 9.5"),
+        ] {
+            let e = with(|t| t.replace(key, &format!("{key}{spacing}\n")))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(shown) && e.contains("layout = \"metres\""),
+                "{e}"
+            );
+        }
         let e = with(|t| t.replace(key, "layout = \"spiral\"\n"))
             .unwrap_err()
             .to_string();

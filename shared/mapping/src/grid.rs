@@ -118,7 +118,7 @@ mod tests {
         let g = paper();
         // (7.5, 7.5): column and row 30 counted from 1, i.e. 29 from 0.
         assert_eq!(g.cell_at(7.5, 7.5), Some((29, 29)));
-        // The coverage start (-10, -10): cell 7 counted from 1.
+        // The metres layout's coverage start (-10, -10): cell 7 counted from 1.
         assert_eq!(g.cell_at(-10.0, -10.0), Some((6, 6)));
         // x is a column, y is a row.
         assert_eq!(g.cell_at(7.5, -10.0), Some((6, 29)));

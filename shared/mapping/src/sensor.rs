@@ -197,7 +197,7 @@ mod tests {
         // (7.5, 7.5, 8.66): rows/cols 23..37 counted from 1.
         let fp = s.footprint(&g, 7.5, 7.5, 8.66).unwrap();
         assert_eq!((fp.row, fp.rows, fp.col, fp.cols), (22, 15, 22, 15));
-        // The coverage start: cells 1..14 counted from 1.
+        // The metres layout's coverage start (-10, -10): cells 1..14 counted from 1.
         let fp = s.footprint(&g, -10.0, -10.0, 8.66).unwrap();
         assert_eq!((fp.row, fp.rows, fp.col, fp.cols), (0, 14, 0, 14));
     }

@@ -84,8 +84,9 @@ impl CoveragePattern {
 /// edge in cells) in from the map's corner, legs along y of four equal steps of
 /// (rows - edge) / 4 cells, the next leg one edge further in x for as long as it starts on the
 /// map. On the paper's map at 8.66 m (edge 15 cells) that is three legs at x = -9.375, 1.875 and
-/// 13.125 m with waypoints 4.6875 m apart, fifteen in all. Waypoints are clamped into `bounds`;
-/// consecutive repeats (a footprint as large as the map) are dropped.
+/// 13.125 m with waypoints 4.6875 m apart, fifteen in all. A footprint larger than the map makes
+/// the step negative, as in the authors' loop (a short leg backwards); one exactly as large makes
+/// it zero, and the repeated waypoints are dropped. Waypoints are clamped into `bounds`.
 pub fn cells_waypoints(
     grid: &Grid,
     sensor: &SensorModel,
@@ -94,7 +95,7 @@ pub fn cells_waypoints(
 ) -> Vec<[f64; 3]> {
     let (edge_rows, edge_cols) = sensor.footprint_edges(altitude_m, grid.resolution_m);
     let (rows, cols) = (grid.rows as f64, grid.cols as f64);
-    let step_y = (rows - edge_rows as f64).max(0.0) / 4.0;
+    let step_y = (rows - edge_rows as f64) / 4.0;
     let to_world = |cx: f64, cy: f64| {
         bounds.clamp([
             grid.origin_x_m + (cx - 1.0) * grid.resolution_m,
@@ -220,10 +221,41 @@ mod tests {
         // At the IROS runs' 0.78 m/s the pattern takes just over the 200 s budget.
         let t = coverage_trajectory(&w, 0.78, &TrajectoryOptions::PAPER).unwrap();
         assert!((t.duration() - 201.92).abs() < 0.01, "{}", t.duration());
-        // A footprint covering the whole map: one waypoint, clamped into the bounds.
+        // At 26 m the 41-cell footprint is larger than the map: the authors' leg runs backwards
+        // by a quarter cell per step from cell 20.5.
         let w = cells_waypoints(&grid, &sensor, 26.0, &bounds());
-        assert_eq!(w.len(), 1, "{w:?}");
-        assert!(bounds().contains(w[0]));
+        assert_eq!(w.len(), 5, "{w:?}");
+        for (k, p) in w.iter().enumerate() {
+            let y = -14.25 + (19.5 - 0.25 * k as f64) * 0.75;
+            assert!(
+                (p[0] - 0.375).abs() < 1e-12 && (p[1] - y).abs() < 1e-12,
+                "{w:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn cells_pattern_ties_x_to_columns_and_y_to_rows() {
+        // 20 rows x 40 columns, a camera twice as wide in x as in y: edges 7 rows x 15 columns.
+        let grid = Grid::new(20, 40, 0.75, -14.25, -6.75);
+        let sensor = SensorModel {
+            fov_y_deg: 30.0,
+            ..SensorModel::from_config(&terrain_config::Config::paper_sim().sensor)
+        };
+        assert_eq!(sensor.footprint_edges(8.66, 0.75), (7, 15));
+        let wide = Bounds {
+            min: [-15.0, -7.5, 1.0],
+            max: [15.0, 7.5, 26.0],
+        };
+        let w = cells_waypoints(&grid, &sensor, 8.66, &wide);
+        assert_eq!(w.len(), 15, "{w:?}");
+        // x: cells 7.5, 22.5, 37.5; y: cell 3.5 in steps of (20 - 7) / 4 = 3.25 cells.
+        let x = |c: f64| -14.25 + (c - 1.0) * 0.75;
+        let y = |c: f64| -6.75 + (c - 1.0) * 0.75;
+        assert_eq!(w[0], [x(7.5), y(3.5), 8.66]);
+        assert_eq!(w[4], [x(7.5), y(3.5 + 13.0), 8.66]);
+        assert_eq!(w[5], [x(22.5), y(3.5 + 13.0), 8.66]);
+        assert_eq!(w[14], [x(37.5), y(3.5 + 13.0), 8.66]);
     }
 
     #[test]
@@ -234,7 +266,7 @@ mod tests {
         let v = speed_for_budget(&w, 200.0, 5.0, &opts).unwrap();
         let t = coverage_trajectory(&w, v, &opts).unwrap();
         assert!((t.duration() - 200.0).abs() < 1e-6, "{}", t.duration());
-        // The paper's figure: about 0.78 m/s for this pattern and budget.
+        // About 0.80 m/s for this pattern and budget (the IROS runs flew their cells layout at 0.78).
         assert!(v > 0.5 && v < 1.1, "{v}");
     }
 }
