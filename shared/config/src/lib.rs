@@ -891,7 +891,14 @@ impl Config {
         ] {
             if let Some(v) = v {
                 positive(key, v)?;
-                if cov.layout == CoverageLayout::Cells && key != "coverage.speed_mps" {
+            }
+        }
+        if cov.layout == CoverageLayout::Cells {
+            for (key, v) in [
+                ("coverage.leg_spacing_m", cov.leg_spacing_m),
+                ("coverage.waypoint_spacing_m", cov.waypoint_spacing_m),
+            ] {
+                if let Some(v) = v {
                     return Err(ConfigError::invalid(
                         key,
                         v,
