@@ -1,12 +1,36 @@
 #!/usr/bin/env bash
 # The whole test suite: what README.md tells a newcomer to run and what .ci/run runs.
-# Installs what the tests need beyond Rust (numpy, to prove run directories load in Python).
+# The tests load run directories in Python with numpy. It goes into the project's own virtual
+# environment, .venv, because the system pip refuses to install packages on Debian 12 and
+# Ubuntu 24.04 (PEP 668). Arguments are passed on to cargo test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! python3 -c 'import numpy' 2>/dev/null; then
-    echo "installing numpy (the run-directory check loads every file with it)" >&2
-    python3 -m pip install --quiet --disable-pip-version-check numpy
+venv=.venv
+
+if [ ! -x "$venv/bin/python3" ]; then
+    if ! python3 -c 'import venv, ensurepip' 2>/dev/null; then
+        if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null 2>&1; then
+            echo "test.sh: python3 cannot create a virtual environment; installing python3-venv with apt-get" >&2
+            DEBIAN_FRONTEND=noninteractive apt-get update -qq </dev/null >&2
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv </dev/null >&2
+        else
+            echo "test.sh: python3 cannot create a virtual environment: install python3-venv (Debian, Ubuntu) and run again" >&2
+            exit 1
+        fi
+    fi
+    echo "test.sh: creating the virtual environment $venv" >&2
+    rm -rf "$venv"
+    python3 -m venv "$venv"
 fi
+
+if ! "$venv/bin/python3" -c 'import numpy' 2>/dev/null; then
+    echo "test.sh: installing numpy into $venv (the run-directory tests load every file with it)" >&2
+    "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check --no-input numpy </dev/null
+fi
+
+# The tests call `python3`: the venv's, with numpy.
+PATH="$PWD/$venv/bin:$PATH"
+export PATH
 
 cargo test --workspace "$@"
