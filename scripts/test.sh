@@ -8,7 +8,8 @@ cd "$(dirname "$0")/.."
 
 venv=.venv
 
-if [ ! -x "$venv/bin/python3" ]; then
+# A venv whose interpreter no longer runs (moved, or its Python removed) is made again.
+if ! "$venv/bin/python3" -c "" 2>/dev/null; then
     if ! python3 -c 'import venv, ensurepip' 2>/dev/null; then
         if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null 2>&1; then
             echo "test.sh: python3 cannot create a virtual environment; installing python3-venv with apt-get" >&2
