@@ -97,10 +97,10 @@ pub fn greedy_search(
     for round in 0..count {
         let prev = path[path.len() - 1];
         let gains = match &cov32 {
-            Some(c) => crate::parallel::map(inputs.threads, &obs, |o| {
+            Some(c) => terrain_optim::parallel::map(inputs.threads, &obs, |o| {
                 batch_gain(&inputs.grid, c, inputs.counted, o)
             }),
-            None => crate::parallel::map(inputs.threads, &obs, |o| {
+            None => terrain_optim::parallel::map(inputs.threads, &obs, |o| {
                 batch_gain(&inputs.grid, &cov, inputs.counted, o)
             }),
         };

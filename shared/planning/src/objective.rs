@@ -286,7 +286,7 @@ impl<T: GainScalar> Boxes<T> {
             .zip(bxb.chunks_mut(n))
             .enumerate()
             .collect();
-        crate::parallel::for_each(threads, rows, |(r, (xb, bxb))| {
+        terrain_optim::parallel::for_each(threads, rows, |(r, (xb, bxb))| {
             // Row r of X B^T: box sums along X's row r (X is symmetric: also column r of B X).
             let (pr, qr) = (&p[r * n..(r + 1) * n], &q[r * n..(r + 1) * n]);
             for &a in &anchors {
@@ -1164,7 +1164,7 @@ fn gram(cov: &[f64], n: usize, interesting: &[usize], threads: usize) -> Vec<f64
     let slabs: Vec<(usize, &mut [f64])> = q.chunks_mut(SLAB * n).enumerate().collect();
     // Q is symmetric: each slab computes its columns from the diagonal down (half the flops),
     // and the upper triangle is mirrored afterwards.
-    crate::parallel::for_each(threads, slabs, |(s, out)| {
+    terrain_optim::parallel::for_each(threads, slabs, |(s, out)| {
         let (c0, cols) = (s * SLAB, out.len() / n);
         faer::linalg::matmul::matmul(
             MatMut::from_column_major_slice_mut(out, n, cols).subrows_mut(c0, n - c0),

@@ -6,15 +6,16 @@
 //! flown unless it cannot be, or scores lower than the lattice solution and
 //! `never_worse_than_lattice` is set.
 
-use crate::bayes_opt::{self, BayesOptError, BayesOptOptions};
-use crate::cmaes::{CmaesError, CmaesOptions, minimize_with_cost};
-use crate::interior_point::{self, InteriorPointError, InteriorPointOptions};
 use crate::lattice::{GreedyInputs, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
 use terrain_config::CmaesResult;
 use terrain_mapping::{FusionError, SensorModel};
+use terrain_optim::OptimError;
+use terrain_optim::bayes_opt::{self, BayesOptOptions};
+use terrain_optim::cmaes::{CmaesOptions, minimize_with_cost};
+use terrain_optim::interior_point::{self, InteriorPointOptions};
 
 /// The optimiser that refines the lattice solution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,12 +116,16 @@ pub enum PlanError {
     Fusion(#[from] FusionError),
     #[error("trajectory: {0}")]
     Trajectory(#[from] TrajectoryError),
-    #[error("CMA-ES: {0}")]
-    Cmaes(#[from] CmaesError),
-    #[error("interior point: {0}")]
-    InteriorPoint(#[from] InteriorPointError),
-    #[error("Bayesian optimisation: {0}")]
-    Bayes(#[from] BayesOptError),
+    /// `optimiser` is "CMA-ES", "interior point" or "Bayesian optimisation".
+    #[error("{optimiser}: {source}")]
+    Optimiser {
+        optimiser: &'static str,
+        source: OptimError,
+    },
+}
+
+fn optimiser_error(optimiser: &'static str) -> impl Fn(OptimError) -> PlanError {
+    move |source| PlanError::Optimiser { optimiser, source }
 }
 
 /// A chosen plan and how it was found.
@@ -338,7 +343,8 @@ fn refine_cmaes(
         |x| -evaluator.evaluate(&sb.waypoints(x)).value,
         cost,
         &options,
-    )?;
+    )
+    .map_err(optimiser_error("CMA-ES"))?;
     match settings.cmaes.result {
         CmaesResult::BestEvaluated => {
             let waypoints = sb.waypoints(&result.best_x);
@@ -378,7 +384,8 @@ fn refine_interior_point(
         ..InteriorPointOptions::new(sb.x0.clone(), sb.lower.clone(), sb.upper.clone())
     };
     let result =
-        interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)?;
+        interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)
+            .map_err(optimiser_error("interior point"))?;
     let waypoints = sb.waypoints(&result.best_x);
     let evaluation = evaluator.evaluate(&waypoints);
     Ok((waypoints, evaluation, result.evaluations))
@@ -412,7 +419,8 @@ fn refine_bayes(
             (-e.value, c)
         },
         &options,
-    )?;
+    )
+    .map_err(optimiser_error("Bayesian optimisation"))?;
     let best = sb.waypoints(&result.best_x);
     let best_eval = evaluator.evaluate(&best);
     let mut evaluations = result.evaluations;

@@ -51,15 +51,14 @@
 
 use std::time::Instant;
 
+use crate::cmaes::{self, CmaesOptions};
+use crate::interior_point::{self, InteriorPointOptions};
+use crate::problem::{BoundsRule, BoxProblem, OptimError, setting};
 use faer::linalg::solvers::{DenseSolveCore, Solve};
 use faer::{Mat, Side};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use thiserror::Error;
-
-use crate::cmaes::{self, CmaesOptions};
-use crate::interior_point::{self, InteriorPointOptions};
 
 /// Bounds of the log hyperparameters: length scales (in units of the box width), signal
 /// variance and noise variance (in units of the data variance).
@@ -88,35 +87,6 @@ pub enum SurrogateKernel {
     /// Matern 5/2, the usual BO default (Snoek et al. 2012, MATLAB `bayesopt`).
     Matern52,
     SquaredExponential,
-}
-
-/// Errors in the options.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum BayesOptError {
-    #[error("the search space must have at least one dimension")]
-    EmptyDimension,
-    #[error("{what} has length {got}, expected {expected}")]
-    LengthMismatch {
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
-    #[error("x0[{index}] = {value} is not finite")]
-    NonFiniteX0 { index: usize, value: f64 },
-    #[error(
-        "bounds of coordinate {index}: lower {lower} must be finite and less than finite upper {upper}"
-    )]
-    InvalidBounds {
-        index: usize,
-        lower: f64,
-        upper: f64,
-    },
-    #[error("{name} = {value} is invalid: must be {expected}")]
-    InvalidSetting {
-        name: &'static str,
-        value: f64,
-        expected: &'static str,
-    },
 }
 
 /// Options of a BO run. Build with [`BayesOptOptions::new`] and override fields with
@@ -170,71 +140,25 @@ impl BayesOptOptions {
         }
     }
 
+    /// The start point and box.
+    pub fn problem(&self) -> BoxProblem<'_> {
+        BoxProblem::new(&self.x0, &self.lower, &self.upper)
+    }
+
     /// Checks every field; the run itself never panics on options that pass.
-    pub fn validate(&self) -> Result<(), BayesOptError> {
-        let n = self.x0.len();
-        if n == 0 {
-            return Err(BayesOptError::EmptyDimension);
-        }
-        for (what, v) in [("lower", &self.lower), ("upper", &self.upper)] {
-            if v.len() != n {
-                return Err(BayesOptError::LengthMismatch {
-                    what,
-                    expected: n,
-                    got: v.len(),
-                });
-            }
-        }
-        if let Some((index, &value)) = self.x0.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(BayesOptError::NonFiniteX0 { index, value });
-        }
-        for (index, (&lower, &upper)) in self.lower.iter().zip(&self.upper).enumerate() {
-            if !(lower.is_finite() && upper.is_finite() && lower < upper) {
-                return Err(BayesOptError::InvalidBounds {
-                    index,
-                    lower,
-                    upper,
-                });
-            }
-        }
-        let at_least = |name, value: usize, min: usize, expected| {
-            if value >= min {
-                Ok(())
-            } else {
-                Err(BayesOptError::InvalidSetting {
-                    name,
-                    value: value as f64,
-                    expected,
-                })
-            }
-        };
-        at_least("max_evaluations", self.max_evaluations, 1, "at least 1")?;
-        if self.initial_points >= self.max_evaluations {
-            return Err(BayesOptError::InvalidSetting {
-                name: "initial_points",
-                value: self.initial_points as f64,
-                expected: "less than max_evaluations (x0 is evaluated too)",
-            });
-        }
-        at_least(
-            "acquisition_samples",
-            self.acquisition_samples,
-            1,
-            "at least 1",
+    pub fn validate(&self) -> Result<(), OptimError> {
+        self.problem().validate(BoundsRule::Finite)?;
+        setting::at_least_one("max_evaluations", self.max_evaluations)?;
+        setting::check(
+            "initial_points",
+            self.initial_points as f64,
+            self.initial_points < self.max_evaluations,
+            "less than max_evaluations (x0 is evaluated too)",
         )?;
-        at_least(
-            "acquisition_starts",
-            self.acquisition_starts,
-            1,
-            "at least 1",
-        )?;
-        at_least(
-            "acquisition_evaluations",
-            self.acquisition_evaluations,
-            1,
-            "at least 1",
-        )?;
-        at_least("hyper_evaluations", self.hyper_evaluations, 1, "at least 1")?;
+        setting::at_least_one("acquisition_samples", self.acquisition_samples)?;
+        setting::at_least_one("acquisition_starts", self.acquisition_starts)?;
+        setting::at_least_one("acquisition_evaluations", self.acquisition_evaluations)?;
+        setting::at_least_one("hyper_evaluations", self.hyper_evaluations)?;
         Ok(())
     }
 }
@@ -279,7 +203,7 @@ pub struct BayesOptResult {
 /// box. Errors only on invalid options. With `time_weighted = true` the choice of points depends
 /// on the measured times; use [`minimize_with_cost`] or `time_weighted = false` for
 /// reproducible runs.
-pub fn minimize<F>(mut f: F, options: &BayesOptOptions) -> Result<BayesOptResult, BayesOptError>
+pub fn minimize<F>(mut f: F, options: &BayesOptOptions) -> Result<BayesOptResult, OptimError>
 where
     F: FnMut(&[f64]) -> f64,
 {
@@ -298,7 +222,7 @@ where
 pub fn minimize_with_cost<F>(
     mut f: F,
     options: &BayesOptOptions,
-) -> Result<BayesOptResult, BayesOptError>
+) -> Result<BayesOptResult, OptimError>
 where
     F: FnMut(&[f64]) -> (f64, f64),
 {
@@ -1204,14 +1128,14 @@ mod tests {
         assert!(good().validate().is_ok());
         assert_eq!(
             err(BayesOptOptions::new(vec![], vec![], vec![])),
-            Some(BayesOptError::EmptyDimension)
+            Some(OptimError::EmptyDimension)
         );
         assert_eq!(
             err(BayesOptOptions {
                 lower: vec![-1.0; 3],
                 ..good()
             }),
-            Some(BayesOptError::LengthMismatch {
+            Some(OptimError::LengthMismatch {
                 what: "lower",
                 expected: 2,
                 got: 3
@@ -1222,7 +1146,7 @@ mod tests {
                 x0: vec![f64::NAN, 0.0],
                 ..good()
             }),
-            Some(BayesOptError::NonFiniteX0 { index: 0, .. })
+            Some(OptimError::NonFiniteX0 { index: 0, .. })
         ));
         for (l, u) in [
             (1.0, 1.0),
@@ -1236,7 +1160,7 @@ mod tests {
                     upper: vec![1.0, u],
                     ..good()
                 }),
-                Some(BayesOptError::InvalidBounds { index: 1, .. })
+                Some(OptimError::InvalidBounds { index: 1, .. })
             ));
         }
         let cases = [
@@ -1285,7 +1209,7 @@ mod tests {
         ];
         for (o, field) in cases {
             match err(o) {
-                Some(e @ BayesOptError::InvalidSetting { name, .. }) => {
+                Some(e @ OptimError::InvalidSetting { name, .. }) => {
                     assert_eq!(name, field);
                     assert!(e.to_string().starts_with(field), "{e}");
                 }

@@ -40,11 +40,11 @@
 
 use std::collections::VecDeque;
 
+use crate::problem::{BoundsRule, BoxProblem, OptimError, project, setting};
 use faer::{Mat, Side};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use thiserror::Error;
 
 /// Threshold on `max(eig C) / min(eig C)` above which the search stops:
 /// beyond it the eigendecomposition loses too much relative accuracy.
@@ -52,39 +52,6 @@ const MAX_CONDITION: f64 = 1e14;
 /// `sigma * sqrt(max eig C)` growing by this factor over the initial step
 /// means the search diverges (e.g. an objective unbounded below).
 const TOL_UP_SIGMA: f64 = 1e20;
-
-/// Errors in the options or in the use of the ask/tell interface.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum CmaesError {
-    #[error("the search space must have at least one dimension")]
-    EmptyDimension,
-    #[error("{what} has length {got}, expected {expected}")]
-    LengthMismatch {
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
-    #[error("x0[{index}] = {value} is not finite")]
-    NonFiniteX0 { index: usize, value: f64 },
-    #[error("sigma0[{index}] = {value} must be finite and positive")]
-    InvalidSigma { index: usize, value: f64 },
-    #[error("bounds of coordinate {index}: lower {lower} must be less than upper {upper}")]
-    InvalidBounds {
-        index: usize,
-        lower: f64,
-        upper: f64,
-    },
-    #[error("population size {0} must be at least 2")]
-    InvalidPopulationSize(usize),
-    #[error("{0} must be at least 1")]
-    ZeroBudget(&'static str),
-    #[error("{what} = {value} must be finite and non-negative")]
-    InvalidTolerance { what: &'static str, value: f64 },
-    #[error("target fitness must not be NaN")]
-    NanTarget,
-    #[error("tell() called without a pending population from ask()")]
-    NoPendingPopulation,
-}
 
 /// Why the search stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -285,19 +252,22 @@ pub struct Cmaes {
 
 impl Cmaes {
     /// Validates the options and sets up the initial distribution.
-    pub fn new(options: &CmaesOptions) -> Result<Self, CmaesError> {
+    pub fn new(options: &CmaesOptions) -> Result<Self, OptimError> {
         let n = options.x0.len();
-        if n == 0 {
-            return Err(CmaesError::EmptyDimension);
-        }
-        if let Some((index, &value)) = options.x0.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(CmaesError::NonFiniteX0 { index, value });
-        }
+        let lower = options
+            .lower
+            .clone()
+            .unwrap_or_else(|| vec![f64::NEG_INFINITY; n]);
+        let upper = options
+            .upper
+            .clone()
+            .unwrap_or_else(|| vec![f64::INFINITY; n]);
+        BoxProblem::new(&options.x0, &lower, &upper).validate(BoundsRule::Ordered)?;
         let sigma0 = match options.sigma0.len() {
             1 => vec![options.sigma0[0]; n],
             len if len == n => options.sigma0.clone(),
             got => {
-                return Err(CmaesError::LengthMismatch {
+                return Err(OptimError::LengthMismatch {
                     what: "sigma0",
                     expected: n,
                     got,
@@ -309,36 +279,22 @@ impl Cmaes {
             .enumerate()
             .find(|(_, v)| !(v.is_finite() && **v > 0.0))
         {
-            return Err(CmaesError::InvalidSigma { index, value });
-        }
-        let lower = bound_vector(options.lower.as_deref(), n, f64::NEG_INFINITY, "lower")?;
-        let upper = bound_vector(options.upper.as_deref(), n, f64::INFINITY, "upper")?;
-        for (index, (&l, &u)) in lower.iter().zip(&upper).enumerate() {
-            // Also rejects NaN and empty infinite intervals such as [inf, inf].
-            if l.partial_cmp(&u) != Some(std::cmp::Ordering::Less) {
-                return Err(CmaesError::InvalidBounds {
-                    index,
-                    lower: l,
-                    upper: u,
-                });
-            }
+            return Err(OptimError::InvalidSigma { index, value });
         }
         let lambda = options.lambda.unwrap_or_else(|| default_population_size(n));
-        if lambda < 2 {
-            return Err(CmaesError::InvalidPopulationSize(lambda));
+        setting::check("lambda", lambda as f64, lambda >= 2, "at least 2")?;
+        if let Some(m) = options.max_iterations {
+            setting::at_least_one("max_iterations", m)?;
         }
-        if options.max_iterations == Some(0) {
-            return Err(CmaesError::ZeroBudget("max_iterations"));
+        if let Some(m) = options.max_evaluations {
+            setting::at_least_one("max_evaluations", m)?;
         }
-        if options.max_evaluations == Some(0) {
-            return Err(CmaesError::ZeroBudget("max_evaluations"));
-        }
-        check_tolerance("tol_fun", options.tol_fun)?;
+        setting::non_negative("tol_fun", options.tol_fun)?;
         if let Some(t) = options.tol_x {
-            check_tolerance("tol_x", t)?;
+            setting::non_negative("tol_x", t)?;
         }
-        if options.target.is_some_and(f64::is_nan) {
-            return Err(CmaesError::NanTarget);
+        if let Some(t) = options.target {
+            setting::check("target", t, !t.is_nan(), "a number (not NaN)")?;
         }
 
         let nf = n as f64;
@@ -539,15 +495,15 @@ impl Cmaes {
 
     /// Reports the objective values of the population of the last `ask`, in
     /// the same order, and updates the distribution.
-    pub fn tell(&mut self, fitness: &[f64]) -> Result<(), CmaesError> {
+    pub fn tell(&mut self, fitness: &[f64]) -> Result<(), OptimError> {
         if fitness.len() != self.lambda {
-            return Err(CmaesError::LengthMismatch {
+            return Err(OptimError::LengthMismatch {
                 what: "fitness",
                 expected: self.lambda,
                 got: fitness.len(),
             });
         }
-        let pending = self.pending.take().ok_or(CmaesError::NoPendingPopulation)?;
+        let pending = self.pending.take().ok_or(OptimError::NoPendingPopulation)?;
         self.iterations += 1;
         self.evaluations += self.lambda;
 
@@ -830,7 +786,7 @@ impl Cmaes {
 /// All randomness is drawn by `ask` on the calling thread and values are
 /// collected by candidate index, so the result is bit-identical for every
 /// thread count. A panic in `f` is propagated.
-pub fn minimize<F>(f: F, options: &CmaesOptions) -> Result<CmaesResult, CmaesError>
+pub fn minimize<F>(f: F, options: &CmaesOptions) -> Result<CmaesResult, OptimError>
 where
     F: Fn(&[f64]) -> f64 + Sync,
 {
@@ -843,7 +799,7 @@ pub fn minimize_with_cost<F, C>(
     f: F,
     cost: C,
     options: &CmaesOptions,
-) -> Result<CmaesResult, CmaesError>
+) -> Result<CmaesResult, OptimError>
 where
     F: Fn(&[f64]) -> f64 + Sync,
     C: Fn(&[f64]) -> f64,
@@ -857,37 +813,6 @@ where
         es.tell(&fitness)?;
     }
     Ok(es.result())
-}
-
-fn bound_vector(
-    given: Option<&[f64]>,
-    n: usize,
-    default: f64,
-    what: &'static str,
-) -> Result<Vec<f64>, CmaesError> {
-    match given {
-        None => Ok(vec![default; n]),
-        Some(v) if v.len() == n => Ok(v.to_vec()),
-        Some(v) => Err(CmaesError::LengthMismatch {
-            what,
-            expected: n,
-            got: v.len(),
-        }),
-    }
-}
-
-fn check_tolerance(what: &'static str, value: f64) -> Result<(), CmaesError> {
-    if value.is_finite() && value >= 0.0 {
-        Ok(())
-    } else {
-        Err(CmaesError::InvalidTolerance { what, value })
-    }
-}
-
-/// Projection onto `[lower, upper]` (validated `lower < upper`; `f64::clamp`
-/// would panic otherwise, so avoid it).
-fn project(x: f64, lower: f64, upper: f64) -> f64 {
-    x.max(lower).min(upper)
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
@@ -1321,14 +1246,14 @@ mod tests {
         assert!(Cmaes::new(&good()).is_ok());
         assert_eq!(
             err(CmaesOptions::new(vec![], vec![1.0])),
-            Some(CmaesError::EmptyDimension)
+            Some(OptimError::EmptyDimension)
         );
         assert!(matches!(
             err(CmaesOptions {
                 sigma0: vec![1.0; 2],
                 ..good()
             }),
-            Some(CmaesError::LengthMismatch {
+            Some(OptimError::LengthMismatch {
                 what: "sigma0",
                 expected: 3,
                 got: 2
@@ -1339,7 +1264,7 @@ mod tests {
                 x0: vec![0.0, f64::NAN, 0.0],
                 ..good()
             }),
-            Some(CmaesError::NonFiniteX0 { index: 1, .. })
+            Some(OptimError::NonFiniteX0 { index: 1, .. })
         ));
         for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
             assert!(matches!(
@@ -1347,7 +1272,7 @@ mod tests {
                     sigma0: vec![1.0, 1.0, bad],
                     ..good()
                 }),
-                Some(CmaesError::InvalidSigma { index: 2, .. })
+                Some(OptimError::InvalidSigma { index: 2, .. })
             ));
         }
         assert!(matches!(
@@ -1355,14 +1280,14 @@ mod tests {
                 lower: Some(vec![0.0; 4]),
                 ..good()
             }),
-            Some(CmaesError::LengthMismatch { what: "lower", .. })
+            Some(OptimError::LengthMismatch { what: "lower", .. })
         ));
         assert!(matches!(
             err(CmaesOptions {
                 upper: Some(vec![0.0; 2]),
                 ..good()
             }),
-            Some(CmaesError::LengthMismatch { what: "upper", .. })
+            Some(OptimError::LengthMismatch { what: "upper", .. })
         ));
         for (l, u) in [
             (1.0, 1.0),
@@ -1376,7 +1301,7 @@ mod tests {
                     upper: Some(vec![1.0, u, 1.0]),
                     ..good()
                 }),
-                Some(CmaesError::InvalidBounds { index: 1, .. })
+                Some(OptimError::InvalidBounds { index: 1, .. })
             ));
         }
         assert_eq!(
@@ -1384,29 +1309,41 @@ mod tests {
                 lambda: Some(1),
                 ..good()
             }),
-            Some(CmaesError::InvalidPopulationSize(1))
+            Some(OptimError::InvalidSetting {
+                name: "lambda",
+                value: 1.0,
+                expected: "at least 2"
+            })
         );
         assert_eq!(
             err(CmaesOptions {
                 max_iterations: Some(0),
                 ..good()
             }),
-            Some(CmaesError::ZeroBudget("max_iterations"))
+            Some(OptimError::InvalidSetting {
+                name: "max_iterations",
+                value: 0.0,
+                expected: "at least 1"
+            })
         );
         assert_eq!(
             err(CmaesOptions {
                 max_evaluations: Some(0),
                 ..good()
             }),
-            Some(CmaesError::ZeroBudget("max_evaluations"))
+            Some(OptimError::InvalidSetting {
+                name: "max_evaluations",
+                value: 0.0,
+                expected: "at least 1"
+            })
         );
         assert!(matches!(
             err(CmaesOptions {
                 tol_fun: -1.0,
                 ..good()
             }),
-            Some(CmaesError::InvalidTolerance {
-                what: "tol_fun",
+            Some(OptimError::InvalidSetting {
+                name: "tol_fun",
                 ..
             })
         ));
@@ -1415,32 +1352,32 @@ mod tests {
                 tol_x: Some(f64::NAN),
                 ..good()
             }),
-            Some(CmaesError::InvalidTolerance { what: "tol_x", .. })
+            Some(OptimError::InvalidSetting { name: "tol_x", .. })
         ));
-        assert_eq!(
+        assert!(matches!(
             err(CmaesOptions {
                 target: Some(f64::NAN),
                 ..good()
             }),
-            Some(CmaesError::NanTarget)
-        );
+            Some(OptimError::InvalidSetting { name: "target", .. })
+        ));
         // minimize reports the same errors instead of panicking.
         assert_eq!(
             minimize(sphere, &CmaesOptions::new(vec![], vec![1.0])).err(),
-            Some(CmaesError::EmptyDimension)
+            Some(OptimError::EmptyDimension)
         );
     }
 
     #[test]
     fn ask_tell_misuse_is_an_error() {
         let mut es = Cmaes::new(&opts(0.0, 1.0, 0)).expect("valid options");
-        assert_eq!(es.tell(&[0.0; 11]), Err(CmaesError::NoPendingPopulation));
+        assert_eq!(es.tell(&[0.0; 11]), Err(OptimError::NoPendingPopulation));
         let a = es.ask();
         assert_eq!(a.len(), es.lambda());
         assert_eq!(es.ask(), a, "ask without tell returns the same population");
         assert!(matches!(
             es.tell(&[0.0; 3]),
-            Err(CmaesError::LengthMismatch {
+            Err(OptimError::LengthMismatch {
                 what: "fitness",
                 ..
             })

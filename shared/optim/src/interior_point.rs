@@ -54,7 +54,8 @@
 
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
-use thiserror::Error;
+
+use crate::problem::{BoundsRule, BoxProblem, OptimError, setting};
 
 /// Armijo sufficient-decrease constant.
 const ARMIJO: f64 = 1e-4;
@@ -74,33 +75,6 @@ pub enum FiniteDifference {
     Forward,
     /// `(f(x + h e_i) - f(x - h e_i)) / 2h`: `2 n` evaluations per gradient, more accurate.
     Central,
-}
-
-/// Errors in the options.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum InteriorPointError {
-    #[error("the search space must have at least one dimension")]
-    EmptyDimension,
-    #[error("{what} has length {got}, expected {expected}")]
-    LengthMismatch {
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
-    #[error("x0[{index}] = {value} is not finite")]
-    NonFiniteX0 { index: usize, value: f64 },
-    #[error("bounds of coordinate {index}: lower {lower} must be less than upper {upper}")]
-    InvalidBounds {
-        index: usize,
-        lower: f64,
-        upper: f64,
-    },
-    #[error("{name} = {value} is invalid: must be {expected}")]
-    InvalidSetting {
-        name: &'static str,
-        value: f64,
-        expected: &'static str,
-    },
 }
 
 /// Why the run stopped.
@@ -180,98 +154,36 @@ impl InteriorPointOptions {
         }
     }
 
+    /// The start point and box.
+    pub fn problem(&self) -> BoxProblem<'_> {
+        BoxProblem::new(&self.x0, &self.lower, &self.upper)
+    }
+
     /// Checks every field; the run itself never panics on options that pass.
-    pub fn validate(&self) -> Result<(), InteriorPointError> {
-        let n = self.x0.len();
-        if n == 0 {
-            return Err(InteriorPointError::EmptyDimension);
-        }
-        for (what, v) in [("lower", &self.lower), ("upper", &self.upper)] {
-            if v.len() != n {
-                return Err(InteriorPointError::LengthMismatch {
-                    what,
-                    expected: n,
-                    got: v.len(),
-                });
-            }
-        }
-        if let Some((index, &value)) = self.x0.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(InteriorPointError::NonFiniteX0 { index, value });
-        }
-        for (index, (&lower, &upper)) in self.lower.iter().zip(&self.upper).enumerate() {
-            // Also rejects NaN, `lower = +inf` and `upper = -inf`.
-            if !(lower < upper && lower < f64::INFINITY && upper > f64::NEG_INFINITY) {
-                return Err(InteriorPointError::InvalidBounds {
-                    index,
-                    lower,
-                    upper,
-                });
-            }
-        }
-        let setting = |name, value: f64, ok: bool, expected| {
-            if ok {
-                Ok(())
-            } else {
-                Err(InteriorPointError::InvalidSetting {
-                    name,
-                    value,
-                    expected,
-                })
-            }
-        };
-        let positive = |v: f64| v.is_finite() && v > 0.0;
-        setting(
-            "max_evaluations",
-            self.max_evaluations as f64,
-            self.max_evaluations >= 1,
-            "at least 1",
-        )?;
-        setting(
-            "max_iterations",
-            self.max_iterations as f64,
-            self.max_iterations >= 1,
-            "at least 1",
-        )?;
+    pub fn validate(&self) -> Result<(), OptimError> {
+        self.problem().validate(BoundsRule::Ordered)?;
+        setting::at_least_one("max_evaluations", self.max_evaluations)?;
+        setting::at_least_one("max_iterations", self.max_iterations)?;
         if let Some(step) = self.fd_step {
-            setting(
+            setting::check(
                 "fd_step",
                 step,
-                positive(step) && step < 1.0,
+                step.is_finite() && step > 0.0 && step < 1.0,
                 "finite and in (0, 1)",
             )?;
         }
-        setting("mu0", self.mu0, positive(self.mu0), "finite and positive")?;
-        setting(
-            "mu_factor",
-            self.mu_factor,
-            self.mu_factor > 0.0 && self.mu_factor < 1.0,
-            "in (0, 1)",
-        )?;
-        setting("tol", self.tol, positive(self.tol), "finite and positive")?;
-        setting(
-            "step_tol",
-            self.step_tol,
-            self.step_tol.is_finite() && self.step_tol >= 0.0,
-            "finite and non-negative",
-        )?;
-        setting(
-            "fraction_to_boundary",
-            self.fraction_to_boundary,
-            self.fraction_to_boundary > 0.0 && self.fraction_to_boundary < 1.0,
-            "in (0, 1)",
-        )?;
-        setting(
+        setting::positive("mu0", self.mu0)?;
+        setting::open_unit("mu_factor", self.mu_factor)?;
+        setting::positive("tol", self.tol)?;
+        setting::non_negative("step_tol", self.step_tol)?;
+        setting::open_unit("fraction_to_boundary", self.fraction_to_boundary)?;
+        setting::check(
             "start_margin",
             self.start_margin,
             self.start_margin > 0.0 && self.start_margin < 0.5,
             "in (0, 0.5)",
         )?;
-        setting(
-            "max_backtracks",
-            self.max_backtracks as f64,
-            self.max_backtracks >= 1,
-            "at least 1",
-        )?;
+        setting::at_least_one("max_backtracks", self.max_backtracks)?;
         Ok(())
     }
 }
@@ -307,10 +219,7 @@ pub struct InteriorPointResult {
 ///
 /// `f` is called sequentially, only at points strictly inside the box, at most
 /// `options.max_evaluations` times. Errors only on invalid options.
-pub fn minimize<F>(
-    f: F,
-    options: &InteriorPointOptions,
-) -> Result<InteriorPointResult, InteriorPointError>
+pub fn minimize<F>(f: F, options: &InteriorPointOptions) -> Result<InteriorPointResult, OptimError>
 where
     F: FnMut(&[f64]) -> f64,
 {
@@ -335,7 +244,7 @@ pub fn minimize_with_gradient<F, G>(
     f: F,
     gradient: G,
     options: &InteriorPointOptions,
-) -> Result<InteriorPointResult, InteriorPointError>
+) -> Result<InteriorPointResult, OptimError>
 where
     F: FnMut(&[f64]) -> f64,
     G: FnMut(&[f64], &mut [f64]) -> bool,
@@ -379,49 +288,25 @@ impl<F: FnMut(&[f64]) -> f64> Evaluator<F> {
     }
 }
 
-/// The box, with slacks and barrier terms that skip infinite sides.
-struct Bounds<'a> {
-    lower: &'a [f64],
-    upper: &'a [f64],
+/// `-sum ln s` over the finite sides of the box.
+fn barrier(bounds: &BoxProblem, x: &[f64]) -> f64 {
+    let mut b = 0.0;
+    for i in 0..x.len() {
+        if bounds.has_lower(i) {
+            b -= bounds.slack_lower(x, i).ln();
+        }
+        if bounds.has_upper(i) {
+            b -= bounds.slack_upper(x, i).ln();
+        }
+    }
+    b
 }
 
-impl Bounds<'_> {
-    fn slack_lower(&self, x: &[f64], i: usize) -> f64 {
-        x[i] - self.lower[i]
-    }
-    fn slack_upper(&self, x: &[f64], i: usize) -> f64 {
-        self.upper[i] - x[i]
-    }
-    fn has_lower(&self, i: usize) -> bool {
-        self.lower[i].is_finite()
-    }
-    fn has_upper(&self, i: usize) -> bool {
-        self.upper[i].is_finite()
-    }
-    fn strictly_inside(&self, x: &[f64]) -> bool {
-        x.iter()
-            .zip(self.lower.iter().zip(self.upper))
-            .all(|(v, (l, u))| l < v && v < u)
-    }
-    /// `-sum ln s` over the finite sides.
-    fn barrier(&self, x: &[f64]) -> f64 {
-        let mut b = 0.0;
-        for i in 0..x.len() {
-            if self.has_lower(i) {
-                b -= self.slack_lower(x, i).ln();
-            }
-            if self.has_upper(i) {
-                b -= self.slack_upper(x, i).ln();
-            }
-        }
-        b
-    }
-    /// Number of finite bound sides.
-    fn count(&self) -> usize {
-        (0..self.lower.len())
-            .map(|i| usize::from(self.has_lower(i)) + usize::from(self.has_upper(i)))
-            .sum()
-    }
+/// Number of finite bound sides.
+fn side_count(bounds: &BoxProblem) -> usize {
+    (0..bounds.lower.len())
+        .map(|i| usize::from(bounds.has_lower(i)) + usize::from(bounds.has_upper(i)))
+        .sum()
 }
 
 /// Start point clamped strictly inside the box.
@@ -447,7 +332,7 @@ fn interior_start(options: &InteriorPointOptions) -> Vec<f64> {
 /// inside the box.
 fn fd_gradient<F: FnMut(&[f64]) -> f64>(
     ev: &mut Evaluator<F>,
-    bounds: &Bounds,
+    bounds: &BoxProblem,
     kind: FiniteDifference,
     step: f64,
     x: &[f64],
@@ -502,9 +387,9 @@ fn fd_gradient<F: FnMut(&[f64]) -> f64>(
 }
 
 /// Ipopt's scaled KKT error of the barrier problem with parameter `mu`.
-fn kkt_error(bounds: &Bounds, x: &[f64], g: &[f64], zl: &[f64], zu: &[f64], mu: f64) -> f64 {
+fn kkt_error(bounds: &BoxProblem, x: &[f64], g: &[f64], zl: &[f64], zu: &[f64], mu: f64) -> f64 {
     let n = x.len();
-    let m = bounds.count();
+    let m = side_count(bounds);
     let z_sum: f64 = zl.iter().chain(zu).sum();
     let s_d = if m == 0 {
         1.0
@@ -621,10 +506,7 @@ where
     G: FnMut(&[f64], &mut [f64]) -> bool,
 {
     let n = options.x0.len();
-    let bounds = Bounds {
-        lower: &options.lower,
-        upper: &options.upper,
-    };
+    let bounds = options.problem();
     let x0 = interior_start(options);
     let mut ev = Evaluator {
         f,
@@ -796,7 +678,7 @@ where
         let alpha_z = fraction_to_boundary(&z_all, &dz_all, tau);
 
         // Backtracking Armijo line search on phi_mu.
-        let phi0 = st.f + mu * bounds.barrier(&st.x);
+        let phi0 = st.f + mu * barrier(&bounds, &st.x);
         let mut alpha = alpha_max;
         let mut accepted = None;
         let mut exhausted = false;
@@ -812,7 +694,7 @@ where
                         break;
                     }
                     Ok(ft) if ft.is_finite() => {
-                        let phi = ft + mu * bounds.barrier(&trial);
+                        let phi = ft + mu * barrier(&bounds, &trial);
                         if phi <= phi0 + ARMIJO * alpha * slope {
                             accepted = Some(ft);
                             break;
@@ -1135,14 +1017,14 @@ mod tests {
         assert!(good().validate().is_ok());
         assert_eq!(
             err(InteriorPointOptions::new(vec![], vec![], vec![])),
-            Some(InteriorPointError::EmptyDimension)
+            Some(OptimError::EmptyDimension)
         );
         assert_eq!(
             err(InteriorPointOptions {
                 upper: vec![1.0; 2],
                 ..good()
             }),
-            Some(InteriorPointError::LengthMismatch {
+            Some(OptimError::LengthMismatch {
                 what: "upper",
                 expected: 3,
                 got: 2
@@ -1153,7 +1035,7 @@ mod tests {
                 x0: vec![0.0, f64::INFINITY, 0.0],
                 ..good()
             }),
-            Some(InteriorPointError::NonFiniteX0 { index: 1, .. })
+            Some(OptimError::NonFiniteX0 { index: 1, .. })
         ));
         for (l, u) in [
             (1.0, 1.0),
@@ -1167,7 +1049,7 @@ mod tests {
                     upper: vec![1.0, 1.0, u],
                     ..good()
                 }),
-                Some(InteriorPointError::InvalidBounds { index: 2, .. })
+                Some(OptimError::InvalidBounds { index: 2, .. })
             ));
         }
         let cases: Vec<(InteriorPointOptions, &str)> = vec![
@@ -1244,7 +1126,7 @@ mod tests {
         ];
         for (o, field) in cases {
             match err(o) {
-                Some(e @ InteriorPointError::InvalidSetting { name, .. }) => {
+                Some(e @ OptimError::InvalidSetting { name, .. }) => {
                     assert_eq!(name, field);
                     assert!(e.to_string().starts_with(field), "{e}");
                 }
