@@ -3,7 +3,7 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use std::path::{Path, PathBuf};
-use terrain_config::{Config, KernelKind};
+use terrain_config::{Config, KernelKind, NoiseModel};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -166,7 +166,7 @@ enum Command {
         /// Camera noise: `correct` (std = sqrt(variance)) or `authors-bug` (the authors'
         /// simulator: std = variance). Default: the config's `sensor.noise_model`.
         #[arg(long, value_enum)]
-        noise: Option<NoiseArg>,
+        noise: Option<NoiseModel>,
     },
     /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
     TrainGp {
@@ -175,7 +175,7 @@ enum Command {
         resolution_m: f64,
         /// Covariance function.
         #[arg(long, value_enum, default_value = "matern32")]
-        kernel: KernelArg,
+        kernel: KernelKind,
         /// Maps as 2-D .npy arrays (all the same shape).
         #[arg(required = true)]
         maps: Vec<PathBuf>,
@@ -186,29 +186,6 @@ enum Command {
 enum ClockArg {
     Lockstep,
     Realtime,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum NoiseArg {
-    Correct,
-    AuthorsBug,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum KernelArg {
-    Matern32,
-    Matern52,
-    SquaredExponential,
-}
-
-impl From<KernelArg> for KernelKind {
-    fn from(k: KernelArg) -> Self {
-        match k {
-            KernelArg::Matern32 => KernelKind::Matern32,
-            KernelArg::Matern52 => KernelKind::Matern52,
-            KernelArg::SquaredExponential => KernelKind::SquaredExponential,
-        }
-    }
 }
 
 fn main() {
@@ -383,7 +360,7 @@ fn run(cli: Cli) -> Result<()> {
             resolution_m,
             kernel,
             maps,
-        } => train_gp(resolution_m, kernel.into(), &maps),
+        } => train_gp(resolution_m, kernel, &maps),
         Command::Stress {
             config,
             camera_hz,
@@ -498,7 +475,7 @@ fn bench(
     out: PathBuf,
     jobs: Option<usize>,
     seed_base: u64,
-    noise: Option<NoiseArg>,
+    noise: Option<NoiseModel>,
 ) -> Result<()> {
     use terrain_sim::bench::{BenchSpec, parse_methods, run_bench};
     if trials == 0 {
@@ -510,10 +487,7 @@ fn bench(
     let methods = parse_methods(methods).map_err(|e| anyhow::anyhow!("--methods: {e}"))?;
     let mut cfg = config.load()?;
     if let Some(n) = noise {
-        cfg.sensor.noise_model = match n {
-            NoiseArg::Correct => terrain_config::NoiseModel::Correct,
-            NoiseArg::AuthorsBug => terrain_config::NoiseModel::AuthorsBug,
-        };
+        cfg.sensor.noise_model = n;
     }
     cfg.validate()?;
     let jobs = jobs.unwrap_or_else(|| {

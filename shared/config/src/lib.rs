@@ -193,6 +193,7 @@ pub struct GridConfig {
 
 /// Covariance function of the GP prior.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum KernelKind {
     Matern32,
@@ -228,6 +229,7 @@ pub struct GpConfig {
 
 /// How the simulated camera draws its noise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum NoiseModel {
     /// Standard deviation = sqrt(variance): what the filter assumes.

@@ -13,11 +13,10 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
 use terrain_config::Config;
+use terrain_config::{ObjectiveForm, Precision};
 use terrain_mapping::{Par, SensorModel, prior_map};
 use terrain_planning::lattice::build_lattice;
-use terrain_planning::objective::{
-    Bounds, Evaluator, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
-};
+use terrain_planning::objective::{Bounds, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryOptions};
 
@@ -39,7 +38,8 @@ fn config(side: usize) -> Config {
 fn options(c: &Config, precision: Precision) -> ObjectiveOptions {
     let f = &c.flight;
     ObjectiveOptions {
-        kind: ObjectiveKind::Rate,
+        form: ObjectiveForm::Rate,
+        lambda_per_s: 0.0,
         threshold: Some(0.4),
         max_measurements: 10,
         camera_rate_hz: f.camera_rate_hz,

@@ -3,11 +3,10 @@
 //! planner's worker threads, default all cores; `REPEATS=N` the replans timed, default 5). Shared
 //! machines are noisy: the minimum and the median are printed.
 use terrain_config::Config;
+use terrain_config::{ObjectiveForm, Precision};
 use terrain_mapping::{Par, SensorModel, prior_map};
 use terrain_planning::lattice::build_lattice;
-use terrain_planning::objective::{
-    Bounds, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
-};
+use terrain_planning::objective::{Bounds, GainMethod, MapView, ObjectiveOptions};
 use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
 use terrain_planning::trajectory::TrajectoryOptions;
 
@@ -25,7 +24,8 @@ fn main() {
         waypoints: 5,
         lattice: build_lattice(&map.grid, &sensor, &bounds, &[1.0, 9.0, 17.0, 25.0], 16),
         objective: ObjectiveOptions {
-            kind: ObjectiveKind::Rate,
+            form: ObjectiveForm::Rate,
+            lambda_per_s: 0.0,
             threshold: Some(0.4),
             max_measurements: 10,
             camera_rate_hz: f.camera_rate_hz,

@@ -1,6 +1,7 @@
 //! The 3-D multiresolution lattice and the greedy grid search of Alg. 1.
 
-use crate::objective::{Bounds, ObjectiveKind, Precision, batch_gain};
+use crate::objective::{Bounds, batch_gain};
+use terrain_config::{ObjectiveForm, Precision};
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
 use terrain_mapping::{FusionError, Grid, Par, SensorModel};
 
@@ -55,7 +56,9 @@ pub struct GreedyInputs<'a> {
     pub cov: &'a [f64],
     /// Cells whose variance the gain counts (all cells reproduces the authors' search).
     pub counted: &'a [usize],
-    pub kind: ObjectiveKind,
+    pub form: ObjectiveForm,
+    /// lambda of [`ObjectiveForm::Exponential`].
+    pub lambda_per_s: f64,
     pub max_speed_mps: f64,
     pub camera_rate_hz: f64,
     /// Worker threads scoring a round's lattice points (0: all cores); the path does not depend
@@ -107,11 +110,9 @@ pub fn greedy_search(
         let mut best: Option<(usize, f64)> = None;
         for (i, (p, gain)) in lattice.iter().zip(gains).enumerate() {
             let travel = dist(prev, *p) / inputs.max_speed_mps;
-            let value = match inputs.kind {
-                ObjectiveKind::Rate => gain / travel.max(1.0 / inputs.camera_rate_hz),
-                ObjectiveKind::Exponential { lambda_per_s } => {
-                    gain * (-lambda_per_s * travel).exp()
-                }
+            let value = match inputs.form {
+                ObjectiveForm::Rate => gain / travel.max(1.0 / inputs.camera_rate_hz),
+                ObjectiveForm::Exponential => gain * (-inputs.lambda_per_s * travel).exp(),
             };
             // Strict comparison keeps the first of equal candidates, as the authors' loop does.
             if value.is_finite() && best.is_none_or(|(_, b)| value > b) {
@@ -194,7 +195,8 @@ mod tests {
             sensor: &s,
             cov: &cov,
             counted: &all,
-            kind: ObjectiveKind::Rate,
+            form: ObjectiveForm::Rate,
+            lambda_per_s: 0.0,
             max_speed_mps: 5.0,
             camera_rate_hz: 0.15,
             threads: 2,

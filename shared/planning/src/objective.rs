@@ -23,18 +23,10 @@
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::{Accum, MatMut, MatRef, Par, Side};
+use terrain_config::{ObjectiveForm, Precision};
 use terrain_mapping::FusionError;
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
 use terrain_mapping::{Block, Grid, SensorModel};
-
-/// How a plan's information gain and its duration combine.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ObjectiveKind {
-    /// gain / max(T, 1/f).
-    Rate,
-    /// gain * e^(-lambda T).
-    Exponential { lambda_per_s: f64 },
-}
 
 /// An axis-aligned box in (x, y, altitude), metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -63,7 +55,10 @@ impl Bounds {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ObjectiveOptions {
-    pub kind: ObjectiveKind,
+    /// How the information gain and the duration combine.
+    pub form: ObjectiveForm,
+    /// lambda of [`ObjectiveForm::Exponential`]; unused by the rate form.
+    pub lambda_per_s: f64,
     /// mu_th: count only cells whose mean is >= this. None: the whole trace.
     pub threshold: Option<f64>,
     /// Plans with more measurements are rejected (the paper's limit of 10).
@@ -74,13 +69,6 @@ pub struct ObjectiveOptions {
     pub bounds_check_dt_s: f64,
     /// Arithmetic of the fast gain (the naive reference is always f64).
     pub precision: Precision,
-}
-
-/// Arithmetic of the fast gain; see [`GainScalar`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Precision {
-    F64,
-    F32,
 }
 
 /// Why a plan was rejected.
@@ -645,11 +633,9 @@ impl<'a> Evaluator<'a> {
 
     /// Gain and duration into the objective.
     pub fn combine(&self, gain: f64, duration_s: f64) -> f64 {
-        match self.options.kind {
-            ObjectiveKind::Rate => gain / duration_s.max(1.0 / self.options.camera_rate_hz),
-            ObjectiveKind::Exponential { lambda_per_s } => {
-                gain * (-lambda_per_s * duration_s).exp()
-            }
+        match self.options.form {
+            ObjectiveForm::Rate => gain / duration_s.max(1.0 / self.options.camera_rate_hz),
+            ObjectiveForm::Exponential => gain * (-self.options.lambda_per_s * duration_s).exp(),
         }
     }
 
@@ -1223,7 +1209,8 @@ mod tests {
 
     fn options(threshold: Option<f64>) -> ObjectiveOptions {
         ObjectiveOptions {
-            kind: ObjectiveKind::Rate,
+            form: ObjectiveForm::Rate,
+            lambda_per_s: 0.0,
             threshold,
             max_measurements: 10,
             camera_rate_hz: 0.15,
@@ -1645,7 +1632,8 @@ mod tests {
         );
 
         let exp = ObjectiveOptions {
-            kind: ObjectiveKind::Exponential { lambda_per_s: 0.01 },
+            form: ObjectiveForm::Exponential,
+            lambda_per_s: 0.01,
             ..options(None)
         };
         let ev3 = Evaluator::new(

@@ -7,10 +7,10 @@
 //! `never_worse_than_lattice` is set.
 
 use crate::lattice::{GreedyInputs, greedy_search};
-use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
+use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
-use terrain_config::CmaesResult;
+use terrain_config::{BoCost, CmaesResult, Precision};
 use terrain_mapping::{FusionError, SensorModel};
 use terrain_optim::OptimError;
 use terrain_optim::bayes_opt::{self, BayesOptOptions};
@@ -50,16 +50,6 @@ impl Default for IpSettings {
     }
 }
 
-/// What BO's time-weighted expected improvement divides by.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum BoCostModel {
-    /// The candidate's predicted capture count (at least 1): an evaluation's time grows with it,
-    /// and unlike a stopwatch it repeats exactly, so missions stay deterministic.
-    Captures,
-    /// 1 per evaluation: plain expected improvement.
-    Unit,
-}
-
 /// The BO refiner's effort.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BoSettings {
@@ -68,7 +58,8 @@ pub struct BoSettings {
     pub max_evaluations: usize,
     /// Latin-hypercube points after the lattice solution.
     pub initial_points: usize,
-    pub cost: BoCostModel,
+    /// What the time-weighted expected improvement divides by.
+    pub cost: BoCost,
 }
 
 impl Default for BoSettings {
@@ -76,7 +67,7 @@ impl Default for BoSettings {
         Self {
             max_evaluations: 60,
             initial_points: 4,
-            cost: BoCostModel::Captures,
+            cost: BoCost::Captures,
         }
     }
 }
@@ -199,7 +190,8 @@ pub fn replan(
         sensor,
         cov: map.cov,
         counted,
-        kind: settings.objective.kind,
+        form: settings.objective.form,
+        lambda_per_s: settings.objective.lambda_per_s,
         max_speed_mps: settings.trajectory.max_speed_mps,
         camera_rate_hz: settings.objective.camera_rate_hz,
         threads: settings.cmaes.threads,
@@ -413,8 +405,8 @@ fn refine_bayes(
         |x| {
             let e = evaluator.evaluate(&sb.waypoints(x));
             let c = match cost {
-                BoCostModel::Captures => e.measurements.max(1) as f64,
-                BoCostModel::Unit => 1.0,
+                BoCost::Captures => e.measurements.max(1) as f64,
+                BoCost::Unit => 1.0,
             };
             (-e.value, c)
         },
@@ -498,8 +490,9 @@ pub fn hover(
 mod tests {
     use super::*;
     use crate::lattice::build_lattice;
-    use crate::objective::{Bounds, ObjectiveKind};
+    use crate::objective::Bounds;
     use terrain_config::Config;
+    use terrain_config::ObjectiveForm;
     use terrain_mapping::{GaussianMap, Par, prior_map};
 
     fn settings(lattice: Vec<[f64; 3]>) -> ReplanSettings {
@@ -507,7 +500,8 @@ mod tests {
             waypoints: 5,
             lattice,
             objective: ObjectiveOptions {
-                kind: ObjectiveKind::Rate,
+                form: ObjectiveForm::Rate,
+                lambda_per_s: 0.0,
                 threshold: Some(0.4),
                 max_measurements: 10,
                 camera_rate_hz: 0.15,
@@ -516,7 +510,7 @@ mod tests {
                     max: [15.0, 15.0, 26.0],
                 },
                 bounds_check_dt_s: 0.1,
-                precision: crate::objective::Precision::F64,
+                precision: Precision::F64,
             },
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,
@@ -535,7 +529,7 @@ mod tests {
             bo: BoSettings {
                 max_evaluations: 10,
                 initial_points: 3,
-                cost: BoCostModel::Captures,
+                cost: BoCost::Captures,
             },
             gain_method: GainMethod::Gram,
         }

@@ -5,7 +5,7 @@
 //! Vertices are control waypoints. A node's path is the minimum-derivative polynomial through the
 //! waypoints from the root to it, and its value is the informative objective of that whole
 //! polynomial with all its predicted measurements, gain * e^(-lambda T)
-//! ([`ObjectiveKind::Exponential`]). One iteration:
+//! ([`ObjectiveForm::Exponential`]). One iteration:
 //!
 //! 1. sample a point uniformly in the sampling box;
 //! 2. take the open node nearest to it and steer from there towards the sample by at most the
@@ -23,9 +23,7 @@
 //! After the iterations the plan is the root path of the best node within the budget. The caller
 //! flies it and plans again from [`RigTreePlan::end`]; nothing of the old tree is kept.
 
-use crate::objective::{
-    Bounds, Evaluation, Evaluator, GainMethod, MapView, ObjectiveKind, ObjectiveOptions,
-};
+use crate::objective::{Bounds, Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use crate::planner::hover;
 use crate::trajectory::{
     Trajectory, TrajectoryError, TrajectoryOptions, TrajectorySolver, segment_time,
@@ -33,25 +31,12 @@ use crate::trajectory::{
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
+use terrain_config::{ObjectiveForm, RigTreeExpansion};
 use terrain_mapping::{FusionError, SensorModel};
 
 /// The near-radius scale of the authors' code, metres: their `50*(log(n+1)/n+1)^1/3` parses in
 /// MATLAB as (50 / 3) (log(n + 1) / n + 1), not as the cube root RRT* would take.
 pub const PAPER_NEAR_RADIUS_SCALE_M: f64 = 50.0 / 3.0;
-
-/// Which open nodes near `x_feasible` get a child.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Expansion {
-    /// Every open node within the near radius (Hollinger and Sukhatme's algorithm, here without
-    /// their pruning); one evaluation each. While the radius (at least the scale) spans most of
-    /// the box the tree multiplies each iteration: with the paper's constants on the paper map,
-    /// 16 iterations already make 3000 nodes. Cap it with `max_evaluations`.
-    EveryNear,
-    /// Only the open node nearest to `x_feasible`: one evaluation per iteration. This is what the
-    /// authors' MATLAB benchmark ran: its loop `for i = 1:size(neighbors_idx)` over a row vector
-    /// visits the first neighbour only, and `rangesearch` sorts neighbours by distance.
-    NearestOnly,
-}
 
 /// One RIG-tree replan.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,22 +49,28 @@ pub struct RigTreeSettings {
     /// ([`PAPER_NEAR_RADIUS_SCALE_M`] in the paper).
     pub near_radius_scale_m: f64,
     /// lambda of the objective gain * e^(-lambda T) (0.01 in the paper); the evaluator must use
-    /// [`RigTreeSettings::objective_kind`].
+    /// the exponential form with `lambda_per_s` ([`RigTreeSettings::objective_matches`]).
     pub lambda_per_s: f64,
     /// Flight time left, seconds: nodes whose path lasts longer are closed.
     pub budget_s: f64,
     /// Where samples are drawn (the 3-D flight box; min may equal max on an axis).
     pub sampling_bounds: Bounds,
-    pub expansion: Expansion,
+    /// Which open nodes near `x_feasible` get a child. [`RigTreeRigTreeExpansion::EveryNear`] (Hollinger
+    /// and Sukhatme's algorithm, here without their pruning) multiplies the tree each iteration
+    /// while the radius spans most of the box: with the paper's constants on the paper map, 16
+    /// iterations already make 3000 nodes. [`RigTreeRigTreeExpansion::NearestOnly`] is what the
+    /// authors' MATLAB benchmark ran: its loop `for i = 1:size(neighbors_idx)` over a row vector
+    /// visits the first neighbour only, and `rangesearch` sorts neighbours by distance.
+    pub expansion: RigTreeExpansion,
     /// Stop growing the tree after this many evaluations (None: no limit). A safeguard for
-    /// [`Expansion::EveryNear`], whose evaluations per iteration grow with the tree.
+    /// [`RigTreeExpansion::EveryNear`], whose evaluations per iteration grow with the tree.
     pub max_evaluations: Option<usize>,
     pub seed: u64,
 }
 
 impl RigTreeSettings {
     /// The paper's constants (500 iterations, 10 m steps, the authors' radius, lambda = 0.01, the
-    /// box [-15, 15]^2 x [1, 26] m) with the authors' [`Expansion::NearestOnly`].
+    /// box [-15, 15]^2 x [1, 26] m) with the authors' [`RigTreeExpansion::NearestOnly`].
     pub fn paper(budget_s: f64, seed: u64) -> Self {
         Self {
             iterations: 500,
@@ -91,17 +82,16 @@ impl RigTreeSettings {
                 min: [-15.0, -15.0, 1.0],
                 max: [15.0, 15.0, 26.0],
             },
-            expansion: Expansion::NearestOnly,
+            expansion: RigTreeExpansion::NearestOnly,
             max_evaluations: None,
             seed,
         }
     }
 
-    /// The objective the evaluator must score with.
-    pub fn objective_kind(&self) -> ObjectiveKind {
-        ObjectiveKind::Exponential {
-            lambda_per_s: self.lambda_per_s,
-        }
+    /// Whether an evaluator scores the objective the tree needs: the exponential form with this
+    /// `lambda_per_s`.
+    pub fn objective_matches(&self, objective: &ObjectiveOptions) -> bool {
+        objective.form == ObjectiveForm::Exponential && objective.lambda_per_s == self.lambda_per_s
     }
 
     /// The near radius of a tree with `nodes` nodes (at least 1), metres.
@@ -153,11 +143,12 @@ pub enum RigTreeError {
     #[error("RIG-tree start {0:?} has a non-finite coordinate")]
     NonFiniteStart([f64; 3]),
     #[error(
-        "the evaluator scores {found:?}; RIG-tree needs \
-         ObjectiveKind::Exponential {{ lambda_per_s: {lambda_per_s} }}"
+        "the evaluator scores {found:?} with lambda_per_s = {found_lambda_per_s}; RIG-tree \
+         needs the exponential form with lambda_per_s = {lambda_per_s}"
     )]
     ObjectiveMismatch {
-        found: ObjectiveKind,
+        found: ObjectiveForm,
+        found_lambda_per_s: f64,
         lambda_per_s: f64,
     },
     #[error("trajectory: {0}")]
@@ -211,8 +202,8 @@ struct Node {
 
 /// Grows one RIG-tree rooted at `start` and returns the root path of its best node.
 ///
-/// The evaluator must score [`RigTreeSettings::objective_kind`] (else
-/// [`RigTreeError::ObjectiveMismatch`]). Build it with [`Evaluator::with_start`] at `start`: every
+/// The evaluator must score the exponential form with the settings' `lambda_per_s` (see
+/// [`RigTreeSettings::objective_matches`]; else [`RigTreeError::ObjectiveMismatch`]). Build it with [`Evaluator::with_start`] at `start`: every
 /// scored path begins there, so the shared first capture is fused once (or use
 /// [`rig_tree_replan`], which does). Its `max_measurements` bounds the tree: a child whose root
 /// path takes more captures is dropped, so with the paper's limit of 10 the tree stops at paths of
@@ -229,9 +220,10 @@ pub fn rig_tree_plan(
     if start.iter().any(|c| !c.is_finite()) {
         return Err(RigTreeError::NonFiniteStart(start));
     }
-    if evaluator.options.kind != settings.objective_kind() {
+    if !settings.objective_matches(&evaluator.options) {
         return Err(RigTreeError::ObjectiveMismatch {
-            found: evaluator.options.kind,
+            found: evaluator.options.form,
+            found_lambda_per_s: evaluator.options.lambda_per_s,
             lambda_per_s: settings.lambda_per_s,
         });
     }
@@ -269,12 +261,12 @@ pub fn rig_tree_plan(
         let radius = settings.near_radius_m(nodes.len());
         near.clear();
         match settings.expansion {
-            Expansion::EveryNear => near.extend(
+            RigTreeExpansion::EveryNear => near.extend(
                 open.iter()
                     .copied()
                     .filter(|&i| dist(nodes[i].position, x_feasible) <= radius),
             ),
-            Expansion::NearestOnly => near.extend(
+            RigTreeExpansion::NearestOnly => near.extend(
                 nearest_of(&nodes, &open, x_feasible)
                     .filter(|&i| dist(nodes[i].position, x_feasible) <= radius),
             ),
@@ -380,8 +372,8 @@ pub fn rig_tree_plan(
 }
 
 /// [`rig_tree_plan`] on a map snapshot: builds the evaluator with [`Evaluator::with_start`] at
-/// `start`, scoring `objective` with its kind replaced by [`RigTreeSettings::objective_kind`]
-/// (see [`rig_tree_plan`] on `max_measurements`).
+/// `start`, scoring `objective` with its form replaced by the exponential form with the
+/// settings' `lambda_per_s` (see [`rig_tree_plan`] on `max_measurements`).
 pub fn rig_tree_replan(
     map: MapView<'_>,
     sensor: &SensorModel,
@@ -400,7 +392,8 @@ pub fn rig_tree_replan(
         map,
         sensor,
         ObjectiveOptions {
-            kind: settings.objective_kind(),
+            form: ObjectiveForm::Exponential,
+            lambda_per_s: settings.lambda_per_s,
             ..objective.clone()
         },
         trajectory,
@@ -456,8 +449,8 @@ fn root_path(nodes: &[Node], node: usize, out: &mut Vec<[f64; 3]>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::objective::Precision;
     use terrain_config::Config;
+    use terrain_config::Precision;
     use terrain_mapping::{GaussianMap, Par, prior_map};
 
     /// The quick config's 16 x 16 prior (n = 256), its sensor and flight box.
@@ -499,7 +492,8 @@ mod tests {
     /// Large enough that the budget, not the capture count, bounds the tree.
     fn objective(s: &Setup, settings: &RigTreeSettings) -> ObjectiveOptions {
         ObjectiveOptions {
-            kind: settings.objective_kind(),
+            form: ObjectiveForm::Exponential,
+            lambda_per_s: settings.lambda_per_s,
             threshold: Some(0.4),
             max_measurements: (settings.budget_s * s.camera_rate_hz).ceil() as usize + 1,
             camera_rate_hz: s.camera_rate_hz,
@@ -527,7 +521,7 @@ mod tests {
     }
 
     /// The paper's settings scaled to the 16 m map (steps and radius about half).
-    fn settings(s: &Setup, expansion: Expansion) -> RigTreeSettings {
+    fn settings(s: &Setup, expansion: RigTreeExpansion) -> RigTreeSettings {
         RigTreeSettings {
             iterations: 40,
             steer_step_m: 5.0,
@@ -557,7 +551,7 @@ mod tests {
     #[test]
     fn plan_stays_in_bounds_and_budget() {
         let s = setup();
-        for expansion in [Expansion::NearestOnly, Expansion::EveryNear] {
+        for expansion in [RigTreeExpansion::NearestOnly, RigTreeExpansion::EveryNear] {
             let st = settings(&s, expansion);
             let ev = evaluator(&s, &st);
             let p = rig_tree_plan(&ev, &st, s.start).unwrap();
@@ -581,11 +575,11 @@ mod tests {
             assert!(p.evaluations >= 1);
             assert_eq!(p.end(), *p.waypoints.last().unwrap());
             match expansion {
-                Expansion::NearestOnly => {
+                RigTreeExpansion::NearestOnly => {
                     assert!(p.evaluations <= st.iterations);
                     assert!(p.nodes <= st.iterations + 1);
                 }
-                Expansion::EveryNear => assert!(p.evaluations > st.iterations),
+                RigTreeExpansion::EveryNear => assert!(p.evaluations > st.iterations),
             }
         }
     }
@@ -595,7 +589,7 @@ mod tests {
         let s = setup();
         let st = RigTreeSettings {
             budget_s: 6.0,
-            ..settings(&s, Expansion::EveryNear)
+            ..settings(&s, RigTreeExpansion::EveryNear)
         };
         let ev = evaluator(&s, &st);
         let p = rig_tree_plan(&ev, &st, s.start).unwrap();
@@ -607,7 +601,7 @@ mod tests {
         // Below the shortest possible edge every child closes: hover, feasible, no evaluation.
         let st = RigTreeSettings {
             budget_s: 0.005,
-            ..settings(&s, Expansion::NearestOnly)
+            ..settings(&s, RigTreeExpansion::NearestOnly)
         };
         let p = rig_tree_plan(&evaluator(&s, &st), &st, s.start).unwrap();
         assert!(p.fallback.is_some());
@@ -621,7 +615,7 @@ mod tests {
     #[test]
     fn the_capture_limit_drops_long_paths() {
         let s = setup();
-        let st = settings(&s, Expansion::EveryNear);
+        let st = settings(&s, RigTreeExpansion::EveryNear);
         let ev = Evaluator::with_start(
             MapView {
                 grid: s.map.grid,
@@ -650,7 +644,7 @@ mod tests {
         let s = setup();
         let st = RigTreeSettings {
             iterations: 150,
-            ..settings(&s, Expansion::NearestOnly)
+            ..settings(&s, RigTreeExpansion::NearestOnly)
         };
         let ev = evaluator(&s, &st);
         let p = rig_tree_plan(&ev, &st, s.start).unwrap();
@@ -683,7 +677,7 @@ mod tests {
     #[test]
     fn same_seed_same_plan() {
         let s = setup();
-        for expansion in [Expansion::NearestOnly, Expansion::EveryNear] {
+        for expansion in [RigTreeExpansion::NearestOnly, RigTreeExpansion::EveryNear] {
             let st = settings(&s, expansion);
             let ev = evaluator(&s, &st);
             let a = rig_tree_plan(&ev, &st, s.start).unwrap();
@@ -703,10 +697,10 @@ mod tests {
     #[test]
     fn replan_builds_the_same_evaluator() {
         let s = setup();
-        let st = settings(&s, Expansion::NearestOnly);
+        let st = settings(&s, RigTreeExpansion::NearestOnly);
         let ev = evaluator(&s, &st);
         let a = rig_tree_plan(&ev, &st, s.start).unwrap();
-        // Whatever kind the caller's options carry, the replan scores the exponential form.
+        // Whatever form the caller's options carry, the replan scores the exponential form.
         let b = rig_tree_replan(
             MapView {
                 grid: s.map.grid,
@@ -715,7 +709,8 @@ mod tests {
             },
             &s.sensor,
             &ObjectiveOptions {
-                kind: ObjectiveKind::Rate,
+                form: ObjectiveForm::Rate,
+                lambda_per_s: 0.0,
                 ..objective(&s, &st)
             },
             trajectory_options(),
@@ -734,7 +729,7 @@ mod tests {
         let s = setup();
         let st = RigTreeSettings {
             max_evaluations: Some(15),
-            ..settings(&s, Expansion::EveryNear)
+            ..settings(&s, RigTreeExpansion::EveryNear)
         };
         let p = rig_tree_plan(&evaluator(&s, &st), &st, s.start).unwrap();
         assert_eq!(p.evaluations, 15);
@@ -744,7 +739,7 @@ mod tests {
     #[test]
     fn bad_settings_are_errors() {
         let s = setup();
-        let good = settings(&s, Expansion::NearestOnly);
+        let good = settings(&s, RigTreeExpansion::NearestOnly);
         let ev = evaluator(&s, &good);
         let bad = [
             RigTreeSettings {

@@ -10,20 +10,18 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
-use terrain_config::{BoCost, Config, CoverageLayout, ObjectiveForm, RigTreeExpansion};
+use terrain_config::{Config, CoverageLayout};
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{FusionError, GaussianMap, Grid, Par, PriorError, SensorModel, prior_map};
 use terrain_planning::coverage::{
     CoveragePattern, cells_waypoints, coverage_trajectory, speed_for_budget,
 };
 use terrain_planning::lattice::build_lattice;
-use terrain_planning::objective::{
-    Bounds, GainMethod, MapView, ObjectiveKind, ObjectiveOptions, Precision,
-};
+use terrain_planning::objective::{Bounds, GainMethod, MapView, ObjectiveOptions};
 use terrain_planning::planner::{
-    BoCostModel, BoSettings, CmaesSettings, IpSettings, PlanError, Refiner, ReplanSettings, replan,
+    BoSettings, CmaesSettings, IpSettings, PlanError, Refiner, ReplanSettings, replan,
 };
-use terrain_planning::rigtree::{Expansion, RigTreeError, RigTreeSettings, rig_tree_replan};
+use terrain_planning::rigtree::{RigTreeError, RigTreeSettings, rig_tree_replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 
 /// Which planner flies the mission.
@@ -201,12 +199,8 @@ pub fn replan_settings(
             p.lattice_points_lowest,
         ),
         objective: ObjectiveOptions {
-            kind: match p.objective {
-                ObjectiveForm::Rate => ObjectiveKind::Rate,
-                ObjectiveForm::Exponential => ObjectiveKind::Exponential {
-                    lambda_per_s: p.exponential_lambda_per_s,
-                },
-            },
+            form: p.objective,
+            lambda_per_s: p.exponential_lambda_per_s,
             threshold: p
                 .use_threshold
                 .then_some(config.metrics.interesting_threshold),
@@ -214,10 +208,7 @@ pub fn replan_settings(
             camera_rate_hz: f.camera_rate_hz,
             bounds,
             bounds_check_dt_s: p.bounds_check_dt_s,
-            precision: match p.objective_precision {
-                terrain_config::Precision::F64 => Precision::F64,
-                terrain_config::Precision::F32 => Precision::F32,
-            },
+            precision: p.objective_precision,
         },
         trajectory: trajectory_options(config),
         lattice_uses_threshold: p.lattice_uses_threshold,
@@ -236,18 +227,12 @@ pub fn replan_settings(
         ip: IpSettings {
             max_evaluations: config.ip.max_evaluations,
             fd_step: config.ip.fd_step,
-            precision: config.ip.objective_precision.map(|p| match p {
-                terrain_config::Precision::F64 => Precision::F64,
-                terrain_config::Precision::F32 => Precision::F32,
-            }),
+            precision: config.ip.objective_precision,
         },
         bo: BoSettings {
             max_evaluations: config.bo.max_evaluations,
             initial_points: config.bo.initial_points,
-            cost: match config.bo.cost {
-                BoCost::Captures => BoCostModel::Captures,
-                BoCost::Unit => BoCostModel::Unit,
-            },
+            cost: config.bo.cost,
         },
         gain_method: if grid.cells() <= 4096 {
             GainMethod::Gram
@@ -268,10 +253,7 @@ pub fn rig_tree_settings(config: &Config, remaining_budget_s: f64, seed: u64) ->
         lambda_per_s: r.lambda_per_s,
         budget_s: remaining_budget_s,
         sampling_bounds: flight_bounds(config),
-        expansion: match r.expansion {
-            RigTreeExpansion::NearestOnly => Expansion::NearestOnly,
-            RigTreeExpansion::EveryNear => Expansion::EveryNear,
-        },
+        expansion: r.expansion,
         max_evaluations: r.max_evaluations,
         seed,
     }
