@@ -1,4 +1,5 @@
-//! Map quality against a known ground truth (REPRODUCTION-NOTES, "Metrics and aggregation").
+//! Map quality against a known ground truth; docs/REPRODUCTION.md gives the definitions and how
+//! the runs aggregate them.
 //!
 //! - RMSE over all cells.
 //! - WRMSE = sqrt(sum w_i e_i^2), w = min-max normalised ground truth scaled to sum to 1.
