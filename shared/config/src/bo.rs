@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
+use crate::check::at_least;
 
 /// What the time weighting of BO's expected improvement divides by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,13 +43,12 @@ impl Default for BoConfig {
 
 impl BoConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.max_evaluations < 2 {
-            return Err(ConfigError::invalid(
-                "bo.max_evaluations",
-                self.max_evaluations,
-                "must be >= 2 (the lattice solution and at least one more point)",
-            ));
-        }
+        at_least(
+            "bo.max_evaluations",
+            self.max_evaluations,
+            2,
+            "must be >= 2 (the lattice solution and at least one more point)",
+        )?;
         if self.initial_points >= self.max_evaluations {
             return Err(ConfigError::invalid(
                 "bo.initial_points",

@@ -11,10 +11,23 @@ pub(crate) fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
 }
 
 pub(crate) fn positive_count(key: &str, v: usize) -> Result<(), ConfigError> {
-    if v > 0 {
+    at_least(key, v, 1, "must be >= 1")
+}
+
+/// A count of at least `min`; `reason` is the whole refusal ("must be >= 2 (...)").
+pub(crate) fn at_least(key: &str, v: usize, min: usize, reason: &str) -> Result<(), ConfigError> {
+    if v >= min {
         Ok(())
     } else {
-        Err(ConfigError::invalid(key, v, "must be >= 1"))
+        Err(ConfigError::invalid(key, v, reason))
+    }
+}
+
+pub(crate) fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(key, v, "must be a finite number >= 0"))
     }
 }
 

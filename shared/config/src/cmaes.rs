@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
-use crate::check::{positive, positive_count};
+use crate::check::{at_least, positive, positive_count};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -36,13 +36,7 @@ pub enum CmaesResult {
 
 impl CmaesConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.population < 2 {
-            return Err(ConfigError::invalid(
-                "cmaes.population",
-                self.population,
-                "must be >= 2",
-            ));
-        }
+        at_least("cmaes.population", self.population, 2, "must be >= 2")?;
         positive_count("cmaes.max_iterations", self.max_iterations)?;
         positive("cmaes.step_xy_m", self.step_xy_m)?;
         positive("cmaes.step_altitude_m", self.step_altitude_m)

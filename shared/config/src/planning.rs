@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
-use crate::check::{positive, positive_count};
+use crate::check::{at_least, non_negative, positive, positive_count};
 
 /// The informative objective's form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -62,13 +62,12 @@ impl PlanningConfig {
     /// The section's own rules; [`crate::Config::validate`] checks the lattice altitudes against
     /// the flight's.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.control_points < 2 {
-            return Err(ConfigError::invalid(
-                "planning.control_points",
-                self.control_points,
-                "must be >= 2 (the UAV's position and at least one waypoint)",
-            ));
-        }
+        at_least(
+            "planning.control_points",
+            self.control_points,
+            2,
+            "must be >= 2 (the UAV's position and at least one waypoint)",
+        )?;
         positive("planning.max_speed_mps", self.max_speed_mps)?;
         positive("planning.max_accel_mps2", self.max_accel_mps2)?;
         if !(1..=6).contains(&self.minimised_derivative) {
@@ -92,13 +91,10 @@ impl PlanningConfig {
             ));
         }
         positive_count("planning.max_measurements", self.max_measurements)?;
-        if !(self.exponential_lambda_per_s.is_finite() && self.exponential_lambda_per_s >= 0.0) {
-            return Err(ConfigError::invalid(
-                "planning.exponential_lambda_per_s",
-                self.exponential_lambda_per_s,
-                "must be a finite number >= 0",
-            ));
-        }
+        non_negative(
+            "planning.exponential_lambda_per_s",
+            self.exponential_lambda_per_s,
+        )?;
         if self.lattice_altitudes_m.is_empty() {
             return Err(ConfigError::invalid(
                 "planning.lattice_altitudes_m",

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
-use crate::check::positive;
+use crate::check::{at_least, positive};
 
 /// How the simulated camera draws its noise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,13 +72,12 @@ impl EnvelopeConfig {
                 "must be a finite altitude >= 0",
             ));
         }
-        if self.downsample < 2 {
-            return Err(ConfigError::invalid(
-                &format!("{key}.downsample"),
-                self.downsample,
-                "must be >= 2 (1 is full resolution, which needs no envelope)",
-            ));
-        }
+        at_least(
+            &format!("{key}.downsample"),
+            self.downsample,
+            2,
+            "must be >= 2 (1 is full resolution, which needs no envelope)",
+        )?;
         if let Some(prev) = prev {
             if self.above_altitude_m <= prev.above_altitude_m {
                 return Err(ConfigError::invalid(

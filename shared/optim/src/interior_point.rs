@@ -551,25 +551,20 @@ where
     };
 
     let centred_duals = |x: &[f64], mu: f64| -> (Vec<f64>, Vec<f64>) {
-        let zl = (0..n)
-            .map(|i| {
-                if bounds.has_lower(i) {
-                    mu / bounds.slack_lower(x, i)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let zu = (0..n)
-            .map(|i| {
-                if bounds.has_upper(i) {
-                    mu / bounds.slack_upper(x, i)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        (zl, zu)
+        // mu / s on the finite lower (or upper) sides, 0 on the infinite ones.
+        let side = |upper: bool| -> Vec<f64> {
+            (0..n)
+                .map(|i| {
+                    let (finite, slack) = if upper {
+                        (bounds.has_upper(i), bounds.slack_upper(x, i))
+                    } else {
+                        (bounds.has_lower(i), bounds.slack_lower(x, i))
+                    };
+                    if finite { mu / slack } else { 0.0 }
+                })
+                .collect()
+        };
+        (side(false), side(true))
     };
     let (zl, zu) = centred_duals(&x0, mu);
     let mut st = State {
@@ -708,7 +703,22 @@ where
         if exhausted {
             break StopReason::MaxEvaluations;
         }
-        let Some(f_new) = accepted else {
+        // A step fails without an acceptable trial, or where the analytic gradient is
+        // unavailable at it.
+        let stepped = match accepted {
+            None => None,
+            Some(f_new) => match grad_at(&mut ev, &trial, f_new, &mut g) {
+                Ok(true) => Some(f_new),
+                Ok(false) => None,
+                Err(Exhausted) => {
+                    // Keep the accepted point as the final iterate; its gradient is the old one.
+                    st.x.copy_from_slice(&trial);
+                    st.f = f_new;
+                    break StopReason::MaxEvaluations;
+                }
+            },
+        };
+        let Some(f_new) = stepped else {
             if fresh {
                 break StopReason::LineSearchFailed;
             }
@@ -717,25 +727,6 @@ where
             first_update = true;
             continue;
         };
-        match grad_at(&mut ev, &trial, f_new, &mut g) {
-            Ok(true) => {}
-            // The analytic gradient is unavailable at the trial: treat it as a failed step.
-            Ok(false) => {
-                if fresh {
-                    break StopReason::LineSearchFailed;
-                }
-                b = identity(n);
-                fresh = true;
-                first_update = true;
-                continue;
-            }
-            Err(Exhausted) => {
-                // Keep the accepted point as the final iterate; its gradient is the old one.
-                st.x.copy_from_slice(&trial);
-                st.f = f_new;
-                break StopReason::MaxEvaluations;
-            }
-        }
 
         let step: Vec<f64> = dx.iter().map(|d| alpha * d).collect();
         let y: Vec<f64> = g.iter().zip(&st.g).map(|(a, b)| a - b).collect();

@@ -13,11 +13,10 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
 use terrain_config::Config;
-use terrain_config::{ObjectiveForm, Precision};
+use terrain_config::Precision;
 use terrain_mapping::{Par, SensorModel, prior_map};
-use terrain_planning::lattice::build_lattice;
-use terrain_planning::objective::{Bounds, Evaluator, GainMethod, MapView, ObjectiveOptions};
-use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
+use terrain_planning::objective::{Evaluator, GainMethod, MapView, ObjectiveOptions};
+use terrain_planning::planner::{Refiner, ReplanSettings, replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryOptions};
 
 fn config(side: usize) -> Config {
@@ -36,20 +35,7 @@ fn config(side: usize) -> Config {
 }
 
 fn options(c: &Config, precision: Precision) -> ObjectiveOptions {
-    let f = &c.flight;
-    ObjectiveOptions {
-        form: ObjectiveForm::Rate,
-        lambda_per_s: 0.0,
-        threshold: Some(0.4),
-        max_measurements: 10,
-        camera_rate_hz: f.camera_rate_hz,
-        bounds: Bounds {
-            min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
-            max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
-        },
-        bounds_check_dt_s: 0.1,
-        precision,
-    }
+    ObjectiveOptions::paper_rate(&c.flight, precision)
 }
 
 /// Feasible random plans from the paper's start, seeded.
@@ -152,35 +138,13 @@ fn full_replan(c: &mut Criterion) {
     let mut map = prior_map(&cfg, Par::Seq).unwrap();
     let cov = map.covariance().to_vec();
     let sensor = SensorModel::from_config(&cfg.sensor);
-    let f = &cfg.flight;
-    let bounds = Bounds {
-        min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
-        max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
-    };
     let mut g = c.benchmark_group("replan");
     g.sample_size(10);
     for (label, precision) in [
         ("paper_cmaes_f32", Precision::F32),
         ("paper_cmaes_f64", Precision::F64),
     ] {
-        let settings = ReplanSettings {
-            waypoints: 5,
-            lattice: build_lattice(&map.grid, &sensor, &bounds, &[1.0, 9.0, 17.0, 25.0], 16),
-            objective: options(&cfg, precision),
-            trajectory: TrajectoryOptions::PAPER,
-            lattice_uses_threshold: false,
-            never_worse_than_lattice: false,
-            cmaes: CmaesSettings {
-                population: 25,
-                max_iterations: 45,
-                step_m: [3.0, 3.0, 4.0],
-                threads: 0,
-                result: Default::default(),
-            },
-            ip: Default::default(),
-            bo: Default::default(),
-            gain_method: GainMethod::Gram,
-        };
+        let settings = ReplanSettings::paper_cmaes(&map.grid, &sensor, &cfg.flight, precision, 0);
         let view = MapView {
             grid: map.grid,
             mean: &map.mean,

@@ -3,53 +3,22 @@
 //! planner's worker threads, default all cores; `REPEATS=N` the replans timed, default 5). Shared
 //! machines are noisy: the minimum and the median are printed.
 use terrain_config::Config;
-use terrain_config::{ObjectiveForm, Precision};
+use terrain_config::Precision;
 use terrain_mapping::{Par, SensorModel, prior_map};
-use terrain_planning::lattice::build_lattice;
-use terrain_planning::objective::{Bounds, GainMethod, MapView, ObjectiveOptions};
-use terrain_planning::planner::{CmaesSettings, Refiner, ReplanSettings, replan};
-use terrain_planning::trajectory::TrajectoryOptions;
+use terrain_planning::objective::MapView;
+use terrain_planning::planner::{Refiner, ReplanSettings, replan};
 
 fn main() {
     let cfg = Config::paper_sim();
     let mut map = prior_map(&cfg, Par::Seq).unwrap();
     let cov = map.covariance().to_vec();
     let sensor = SensorModel::from_config(&cfg.sensor);
-    let f = &cfg.flight;
-    let bounds = Bounds {
-        min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
-        max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
-    };
-    let settings = ReplanSettings {
-        waypoints: 5,
-        lattice: build_lattice(&map.grid, &sensor, &bounds, &[1.0, 9.0, 17.0, 25.0], 16),
-        objective: ObjectiveOptions {
-            form: ObjectiveForm::Rate,
-            lambda_per_s: 0.0,
-            threshold: Some(0.4),
-            max_measurements: 10,
-            camera_rate_hz: f.camera_rate_hz,
-            bounds,
-            bounds_check_dt_s: 0.1,
-            precision: Precision::F32,
-        },
-        trajectory: TrajectoryOptions::PAPER,
-        lattice_uses_threshold: false,
-        never_worse_than_lattice: false,
-        cmaes: CmaesSettings {
-            population: 25,
-            max_iterations: 45,
-            step_m: [3.0, 3.0, 4.0],
-            threads: std::env::var("THREADS")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0),
-            result: Default::default(),
-        },
-        ip: Default::default(),
-        bo: Default::default(),
-        gain_method: GainMethod::Gram,
-    };
+    let threads = std::env::var("THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let settings =
+        ReplanSettings::paper_cmaes(&map.grid, &sensor, &cfg.flight, Precision::F32, threads);
     let view = MapView {
         grid: map.grid,
         mean: &map.mean,

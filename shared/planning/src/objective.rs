@@ -23,7 +23,7 @@
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::{Accum, MatMut, MatRef, Par, Side};
-use terrain_config::{ObjectiveForm, Precision};
+use terrain_config::{FlightConfig, ObjectiveForm, Precision};
 use terrain_mapping::FusionError;
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
 use terrain_mapping::{Block, Grid, SensorModel};
@@ -44,6 +44,14 @@ pub struct Bounds {
 }
 
 impl Bounds {
+    /// The flight box of a config.
+    pub fn of_flight(f: &FlightConfig) -> Self {
+        Self {
+            min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
+            max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
+        }
+    }
+
     pub fn contains(&self, p: [f64; 3]) -> bool {
         (0..3).all(|k| p[k] >= self.min[k] && p[k] <= self.max[k])
     }
@@ -77,6 +85,23 @@ pub struct ObjectiveOptions {
     pub bounds_check_dt_s: f64,
     /// Arithmetic of the fast gain (the naive reference is always f64).
     pub precision: Precision,
+}
+
+impl ObjectiveOptions {
+    /// The paper's rate objective in a config's flight box: interesting cells from mu_th = 0.4,
+    /// at most 10 measurements, the bounds checked every 0.1 s.
+    pub fn paper_rate(flight: &FlightConfig, precision: Precision) -> Self {
+        Self {
+            form: ObjectiveForm::Rate,
+            lambda_per_s: 0.0,
+            threshold: Some(0.4),
+            max_measurements: 10,
+            camera_rate_hz: flight.camera_rate_hz,
+            bounds: Bounds::of_flight(flight),
+            bounds_check_dt_s: 0.1,
+            precision,
+        }
+    }
 }
 
 /// Why a plan was rejected.
@@ -791,18 +816,22 @@ mod tests {
     fn rate_objective_and_rejections() {
         let (grid, sensor, mean, cov) = setup(None);
         let mut opts = options(None);
-        let ev = Evaluator::new(
-            MapView {
+        let evaluator = |opts: ObjectiveOptions| {
+            let map = MapView {
                 grid,
                 mean: &mean,
                 cov: &cov,
-            },
-            &sensor,
-            opts.clone(),
-            TrajectoryOptions::PAPER,
-            GainMethod::Gram,
-            1,
-        );
+            };
+            Evaluator::new(
+                map,
+                &sensor,
+                opts,
+                TrajectoryOptions::PAPER,
+                GainMethod::Gram,
+                1,
+            )
+        };
+        let ev = evaluator(opts.clone());
         let e = ev.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0], [-6.0, -6.0, 20.0]]);
         assert!(e.feasible(), "{e:?}");
         let sites = e.measurements;
@@ -811,18 +840,7 @@ mod tests {
 
         // Too long: a tour of the corners takes far more than 10 measurements at 0.15 Hz.
         opts.max_measurements = 2;
-        let ev2 = Evaluator::new(
-            MapView {
-                grid,
-                mean: &mean,
-                cov: &cov,
-            },
-            &sensor,
-            opts.clone(),
-            TrajectoryOptions::PAPER,
-            GainMethod::Gram,
-            1,
-        );
+        let ev2 = evaluator(opts.clone());
         let long = ev2.evaluate(&[
             [7.5, 7.5, 8.66],
             [-14.0, -14.0, 5.0],
@@ -847,18 +865,7 @@ mod tests {
             lambda_per_s: 0.01,
             ..options(None)
         };
-        let ev3 = Evaluator::new(
-            MapView {
-                grid,
-                mean: &mean,
-                cov: &cov,
-            },
-            &sensor,
-            exp,
-            TrajectoryOptions::PAPER,
-            GainMethod::Gram,
-            1,
-        );
+        let ev3 = evaluator(exp);
         let e3 = ev3.evaluate(&[[7.5, 7.5, 8.66], [0.0, 0.0, 12.0]]);
         assert!((e3.value - e3.gain * (-0.01 * e3.duration_s).exp()).abs() < 1e-12);
     }

@@ -6,12 +6,12 @@
 //! flown unless it cannot be, or scores lower than the lattice solution and
 //! `never_worse_than_lattice` is set.
 
-use crate::lattice::{GreedyInputs, greedy_search};
+use crate::lattice::{GreedyInputs, build_lattice, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
-use terrain_config::{BoCost, CmaesResult, Precision};
-use terrain_mapping::{FusionError, SensorModel};
+use terrain_config::{BoCost, CmaesResult, FlightConfig, Precision};
+use terrain_mapping::{FusionError, Grid, SensorModel};
 use terrain_optim::OptimError;
 use terrain_optim::bayes_opt::{self, BayesOptOptions};
 use terrain_optim::cmaes::{CmaesOptions, minimize_with_cost};
@@ -99,6 +99,40 @@ pub struct ReplanSettings {
     pub ip: IpSettings,
     pub bo: BoSettings,
     pub gain_method: GainMethod,
+}
+
+impl ReplanSettings {
+    /// The paper's CMA-ES replan on a config's map and flight (the benchmarks' set-up): five
+    /// control points, the lattice at 1, 9, 17 and 25 m with 16 points at the lowest,
+    /// [`ObjectiveOptions::paper_rate`], and lambda = 25 for 45 generations with steps of 3 m
+    /// (4 m in altitude) on `threads` (0: all cores).
+    pub fn paper_cmaes(
+        grid: &Grid,
+        sensor: &SensorModel,
+        flight: &FlightConfig,
+        precision: Precision,
+        threads: usize,
+    ) -> Self {
+        let objective = ObjectiveOptions::paper_rate(flight, precision);
+        Self {
+            waypoints: 5,
+            lattice: build_lattice(grid, sensor, &objective.bounds, &[1.0, 9.0, 17.0, 25.0], 16),
+            objective,
+            trajectory: TrajectoryOptions::PAPER,
+            lattice_uses_threshold: false,
+            never_worse_than_lattice: false,
+            cmaes: CmaesSettings {
+                population: 25,
+                max_iterations: 45,
+                step_m: [3.0, 3.0, 4.0],
+                threads,
+                result: Default::default(),
+            },
+            ip: Default::default(),
+            bo: Default::default(),
+            gain_method: GainMethod::Gram,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -204,28 +238,12 @@ pub fn replan(
     let lattice_s = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
+    let sb = SearchBox::new(settings, &lattice_path, start);
     let refined = match refiner {
         Refiner::None => None,
-        Refiner::Cmaes => Some(refine_cmaes(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-            seed,
-        )?),
-        Refiner::InteriorPoint => Some(refine_interior_point(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-        )?),
-        Refiner::Bayes => Some(refine_bayes(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-            seed,
-        )?),
+        Refiner::Cmaes => Some(refine_cmaes(&evaluator, settings, &sb, seed)?),
+        Refiner::InteriorPoint => Some(refine_interior_point(&evaluator, settings, &sb)?),
+        Refiner::Bayes => Some(refine_bayes(&evaluator, settings, &sb, seed)?),
     };
     let (mut waypoints, mut evaluation, mut fallback, evaluations) = match refined {
         None => (lattice_path.clone(), lattice_eval.clone(), None, 0),
@@ -295,15 +313,16 @@ impl SearchBox {
     }
 }
 
+/// What a refiner returns: the waypoints, their evaluation and the evaluations it spent.
+type Refined = (Vec<[f64; 3]>, Evaluation, usize);
+
 fn refine_cmaes(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
+    sb: &SearchBox,
     seed: u64,
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let free = initial.len() - 1;
-    let sb = SearchBox::new(settings, initial, start);
+) -> Result<Refined, PlanError> {
+    let free = sb.x0.len() / 3;
     let sigma0: Vec<f64> = (0..free).flat_map(|_| settings.cmaes.step_m).collect();
     let options = CmaesOptions {
         lambda: Some(settings.cmaes.population),
@@ -366,10 +385,8 @@ fn refine_cmaes(
 fn refine_interior_point(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let sb = SearchBox::new(settings, initial, start);
+    sb: &SearchBox,
+) -> Result<Refined, PlanError> {
     let options = InteriorPointOptions {
         max_evaluations: settings.ip.max_evaluations,
         fd_step: settings.ip.fd_step,
@@ -389,11 +406,9 @@ fn refine_interior_point(
 fn refine_bayes(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
+    sb: &SearchBox,
     seed: u64,
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let sb = SearchBox::new(settings, initial, start);
+) -> Result<Refined, PlanError> {
     let options = BayesOptOptions {
         max_evaluations: settings.bo.max_evaluations,
         initial_points: settings.bo.initial_points,
