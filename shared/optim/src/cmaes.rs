@@ -926,15 +926,31 @@ mod tests {
     // Budgets: with the default lambda = 11 in 12-D, Hansen's tutorial and
     // our runs need about 2e3 evaluations on the sphere and 8e3 on the
     // ellipsoid and on Rosenbrock to reach 1e-10.
+    /// Runs `f` from three seeds with `budget` evaluations each and checks that every run got
+    /// below `tol`.
+    fn converges(
+        f: fn(&[f64]) -> f64,
+        budget: usize,
+        x0: f64,
+        sigma0: f64,
+        tol: f64,
+    ) -> Vec<CmaesResult> {
+        (0..3)
+            .map(|seed| {
+                let o = CmaesOptions {
+                    max_evaluations: Some(budget),
+                    ..opts(x0, sigma0, seed)
+                };
+                let r = minimize(f, &o).expect("valid options");
+                assert!(r.best_f < tol, "seed {seed}: {r:?}");
+                r
+            })
+            .collect()
+    }
+
     #[test]
     fn sphere_converges() {
-        for seed in 0..3 {
-            let o = CmaesOptions {
-                max_evaluations: Some(5_000),
-                ..opts(3.0, 2.0, seed)
-            };
-            let r = minimize(sphere, &o).expect("valid options");
-            assert!(r.best_f < 1e-8, "seed {seed}: {r:?}");
+        for r in converges(sphere, 5_000, 3.0, 2.0, 1e-8) {
             assert_ne!(r.stop_reason, Some(StopReason::MaxEvaluations), "{r:?}");
             assert!(r.best_x.iter().all(|v| v.abs() < 1e-4), "{r:?}");
         }
@@ -942,26 +958,14 @@ mod tests {
 
     #[test]
     fn ellipsoid_converges() {
-        for seed in 0..3 {
-            let o = CmaesOptions {
-                max_evaluations: Some(30_000),
-                ..opts(3.0, 2.0, seed)
-            };
-            let r = minimize(ellipsoid, &o).expect("valid options");
-            assert!(r.best_f < 1e-8, "seed {seed}: {r:?}");
+        for r in converges(ellipsoid, 30_000, 3.0, 2.0, 1e-8) {
             assert_ne!(r.stop_reason, Some(StopReason::MaxEvaluations), "{r:?}");
         }
     }
 
     #[test]
     fn rosenbrock_converges() {
-        for seed in 0..3 {
-            let o = CmaesOptions {
-                max_evaluations: Some(100_000),
-                ..opts(0.0, 0.5, seed)
-            };
-            let r = minimize(rosenbrock, &o).expect("valid options");
-            assert!(r.best_f < 1e-6, "seed {seed}: {r:?}");
+        for r in converges(rosenbrock, 100_000, 0.0, 0.5, 1e-6) {
             assert!(r.best_x.iter().all(|v| (v - 1.0).abs() < 1e-2), "{r:?}");
         }
     }

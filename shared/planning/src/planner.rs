@@ -10,7 +10,7 @@ use crate::lattice::{GreedyInputs, build_lattice, greedy_search};
 use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
-use terrain_config::{BoCost, CmaesResult, FlightConfig, Precision};
+use terrain_config::{BoConfig, BoCost, CmaesResult, FlightConfig, IpConfig, Precision};
 use terrain_mapping::{FusionError, Grid, SensorModel};
 use terrain_optim::OptimError;
 use terrain_optim::bayes_opt::{self, BayesOptOptions};
@@ -27,49 +27,6 @@ pub enum Refiner {
     InteriorPoint,
     /// The Bayesian-optimisation baseline ([`crate::bayes_opt`]).
     Bayes,
-}
-
-/// The interior-point refiner's effort and finite differences.
-#[derive(Debug, Clone, PartialEq)]
-pub struct IpSettings {
-    /// Objective evaluations per replan, probes included (a hard limit).
-    pub max_evaluations: usize,
-    /// Relative forward-difference step; `None`: sqrt(machine epsilon), as `fmincon`.
-    pub fd_step: Option<f64>,
-    /// Precision of the evaluations; `None`: the objective's own. Steps near sqrt(eps) need f64.
-    pub precision: Option<Precision>,
-}
-
-impl Default for IpSettings {
-    fn default() -> Self {
-        Self {
-            max_evaluations: 1125,
-            fd_step: None,
-            precision: Some(Precision::F64),
-        }
-    }
-}
-
-/// The BO refiner's effort.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BoSettings {
-    /// Objective evaluations (lattice solution and initial design included); the surrogate's
-    /// optimum is evaluated once more.
-    pub max_evaluations: usize,
-    /// Latin-hypercube points after the lattice solution.
-    pub initial_points: usize,
-    /// What the time-weighted expected improvement divides by.
-    pub cost: BoCost,
-}
-
-impl Default for BoSettings {
-    fn default() -> Self {
-        Self {
-            max_evaluations: 60,
-            initial_points: 4,
-            cost: BoCost::Captures,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -96,8 +53,9 @@ pub struct ReplanSettings {
     /// flew the optimiser's result whatever its score).
     pub never_worse_than_lattice: bool,
     pub cmaes: CmaesSettings,
-    pub ip: IpSettings,
-    pub bo: BoSettings,
+    /// The interior-point refiner (`objective_precision` overrides the objective's).
+    pub ip: IpConfig,
+    pub bo: BoConfig,
     pub gain_method: GainMethod,
 }
 
@@ -183,7 +141,7 @@ pub fn replan(
     let t0 = Instant::now();
     let mut objective = settings.objective.clone();
     if refiner == Refiner::InteriorPoint
-        && let Some(p) = settings.ip.precision
+        && let Some(p) = settings.ip.objective_precision
     {
         objective.precision = p;
     }
@@ -537,11 +495,11 @@ mod tests {
                 threads: 2,
                 result: Default::default(),
             },
-            ip: IpSettings {
+            ip: IpConfig {
                 max_evaluations: 60,
-                ..IpSettings::default()
+                ..IpConfig::default()
             },
-            bo: BoSettings {
+            bo: BoConfig {
                 max_evaluations: 10,
                 initial_points: 3,
                 cost: BoCost::Captures,

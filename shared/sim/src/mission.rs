@@ -18,9 +18,7 @@ use terrain_planning::coverage::{
 };
 use terrain_planning::lattice::build_lattice;
 use terrain_planning::objective::{Bounds, GainMethod, MapView, ObjectiveOptions};
-use terrain_planning::planner::{
-    BoSettings, CmaesSettings, IpSettings, PlanError, Refiner, ReplanSettings, replan,
-};
+use terrain_planning::planner::{CmaesSettings, PlanError, Refiner, ReplanSettings, replan};
 use terrain_planning::rigtree::{RigTreeError, RigTreeSettings, rig_tree_replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 
@@ -224,16 +222,8 @@ pub fn replan_settings(
             threads: config.cmaes.threads,
             result: config.cmaes.result,
         },
-        ip: IpSettings {
-            max_evaluations: config.ip.max_evaluations,
-            fd_step: config.ip.fd_step,
-            precision: config.ip.objective_precision,
-        },
-        bo: BoSettings {
-            max_evaluations: config.bo.max_evaluations,
-            initial_points: config.bo.initial_points,
-            cost: config.bo.cost,
-        },
+        ip: config.ip.clone(),
+        bo: config.bo.clone(),
         gain_method: if grid.cells() <= 4096 {
             GainMethod::Gram
         } else {
