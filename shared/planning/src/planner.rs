@@ -23,9 +23,9 @@ pub enum Refiner {
     /// Lattice search only.
     None,
     Cmaes,
-    /// The interior-point baseline ([`crate::interior_point`], the paper's `fmincon`).
+    /// The interior-point baseline ([`terrain_optim::interior_point`], the paper's `fmincon`).
     InteriorPoint,
-    /// The Bayesian-optimisation baseline ([`crate::bayes_opt`]).
+    /// The Bayesian-optimisation baseline ([`terrain_optim::bayes_opt`]).
     Bayes,
 }
 

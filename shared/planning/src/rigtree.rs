@@ -11,8 +11,8 @@
 //! 2. take the open node nearest to it and steer from there towards the sample by at most the
 //!    step, giving `x_feasible`;
 //! 3. for the open nodes within the near radius of `x_feasible` (all of them, or only the nearest,
-//!    see [`Expansion`]) steer from each towards `x_feasible` by at most the step and add a child
-//!    there, scored through its whole root path;
+//!    see [`RigTreeExpansion`]) steer from each towards `x_feasible` by at most the step and add a
+//!    child there, scored through its whole root path;
 //! 4. a child whose path is infeasible (leaves the flight bounds, takes too many measurements, no
 //!    polynomial) is dropped; a child whose path lasts longer than the budget is kept but closed:
 //!    it is never extended nor chosen.
@@ -55,10 +55,10 @@ pub struct RigTreeSettings {
     pub budget_s: f64,
     /// Where samples are drawn (the 3-D flight box; min may equal max on an axis).
     pub sampling_bounds: Bounds,
-    /// Which open nodes near `x_feasible` get a child. [`RigTreeRigTreeExpansion::EveryNear`] (Hollinger
+    /// Which open nodes near `x_feasible` get a child. [`RigTreeExpansion::EveryNear`] (Hollinger
     /// and Sukhatme's algorithm, here without their pruning) multiplies the tree each iteration
     /// while the radius spans most of the box: with the paper's constants on the paper map, 16
-    /// iterations already make 3000 nodes. [`RigTreeRigTreeExpansion::NearestOnly`] is what the
+    /// iterations already make 3000 nodes. [`RigTreeExpansion::NearestOnly`] is what the
     /// authors' MATLAB benchmark ran: its loop `for i = 1:size(neighbors_idx)` over a row vector
     /// visits the first neighbour only, and `rangesearch` sorts neighbours by distance.
     pub expansion: RigTreeExpansion,

@@ -176,7 +176,7 @@ pub(super) fn factor_innovation<T: GainScalar>(
         .ok()
 }
 
-/// One evaluation's buffers for [`batch_gain_gram`], grown to the largest evaluation they have
+/// One evaluation's buffers for the gathered gain, grown to the largest evaluation they have
 /// seen and reused: an evaluation neither allocates nor zeroes its m x m matrices (page faults
 /// and memset were a tenth of an evaluation before).
 pub struct Scratch<T> {
