@@ -6,15 +6,16 @@
 //! flown unless it cannot be, or scores lower than the lattice solution and
 //! `never_worse_than_lattice` is set.
 
-use crate::bayes_opt::{self, BayesOptError, BayesOptOptions};
-use crate::cmaes::{CmaesError, CmaesOptions, minimize_with_cost};
-use crate::interior_point::{self, InteriorPointError, InteriorPointOptions};
-use crate::lattice::{GreedyInputs, greedy_search};
-use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions, Precision};
+use crate::lattice::{GreedyInputs, build_lattice, greedy_search};
+use crate::objective::{Evaluation, Evaluator, GainMethod, MapView, ObjectiveOptions};
 use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryOptions};
 use std::time::Instant;
-use terrain_config::CmaesResult;
-use terrain_mapping::{FusionError, SensorModel};
+use terrain_config::{BoConfig, BoCost, CmaesResult, FlightConfig, IpConfig, Precision};
+use terrain_mapping::{FusionError, Grid, SensorModel};
+use terrain_optim::OptimError;
+use terrain_optim::bayes_opt::{self, BayesOptOptions};
+use terrain_optim::cmaes::{CmaesOptions, minimize_with_cost};
+use terrain_optim::interior_point::{self, InteriorPointOptions};
 
 /// The optimiser that refines the lattice solution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,62 +23,10 @@ pub enum Refiner {
     /// Lattice search only.
     None,
     Cmaes,
-    /// The interior-point baseline ([`crate::interior_point`], the paper's `fmincon`).
+    /// The interior-point baseline ([`terrain_optim::interior_point`], the paper's `fmincon`).
     InteriorPoint,
-    /// The Bayesian-optimisation baseline ([`crate::bayes_opt`]).
+    /// The Bayesian-optimisation baseline ([`terrain_optim::bayes_opt`]).
     Bayes,
-}
-
-/// The interior-point refiner's effort and finite differences.
-#[derive(Debug, Clone, PartialEq)]
-pub struct IpSettings {
-    /// Objective evaluations per replan, probes included (a hard limit).
-    pub max_evaluations: usize,
-    /// Relative forward-difference step; `None`: sqrt(machine epsilon), as `fmincon`.
-    pub fd_step: Option<f64>,
-    /// Precision of the evaluations; `None`: the objective's own. Steps near sqrt(eps) need f64.
-    pub precision: Option<Precision>,
-}
-
-impl Default for IpSettings {
-    fn default() -> Self {
-        Self {
-            max_evaluations: 1125,
-            fd_step: None,
-            precision: Some(Precision::F64),
-        }
-    }
-}
-
-/// What BO's time-weighted expected improvement divides by.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum BoCostModel {
-    /// The candidate's predicted capture count (at least 1): an evaluation's time grows with it,
-    /// and unlike a stopwatch it repeats exactly, so missions stay deterministic.
-    Captures,
-    /// 1 per evaluation: plain expected improvement.
-    Unit,
-}
-
-/// The BO refiner's effort.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BoSettings {
-    /// Objective evaluations (lattice solution and initial design included); the surrogate's
-    /// optimum is evaluated once more.
-    pub max_evaluations: usize,
-    /// Latin-hypercube points after the lattice solution.
-    pub initial_points: usize,
-    pub cost: BoCostModel,
-}
-
-impl Default for BoSettings {
-    fn default() -> Self {
-        Self {
-            max_evaluations: 60,
-            initial_points: 4,
-            cost: BoCostModel::Captures,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -104,9 +53,44 @@ pub struct ReplanSettings {
     /// flew the optimiser's result whatever its score).
     pub never_worse_than_lattice: bool,
     pub cmaes: CmaesSettings,
-    pub ip: IpSettings,
-    pub bo: BoSettings,
+    /// The interior-point refiner (`objective_precision` overrides the objective's).
+    pub ip: IpConfig,
+    pub bo: BoConfig,
     pub gain_method: GainMethod,
+}
+
+impl ReplanSettings {
+    /// The paper's CMA-ES replan on a config's map and flight (the benchmarks' set-up): five
+    /// control points, the lattice at 1, 9, 17 and 25 m with 16 points at the lowest,
+    /// [`ObjectiveOptions::paper_rate`], and lambda = 25 for 45 generations with steps of 3 m
+    /// (4 m in altitude) on `threads` (0: all cores).
+    pub fn paper_cmaes(
+        grid: &Grid,
+        sensor: &SensorModel,
+        flight: &FlightConfig,
+        precision: Precision,
+        threads: usize,
+    ) -> Self {
+        let objective = ObjectiveOptions::paper_rate(flight, precision);
+        Self {
+            waypoints: 5,
+            lattice: build_lattice(grid, sensor, &objective.bounds, &[1.0, 9.0, 17.0, 25.0], 16),
+            objective,
+            trajectory: TrajectoryOptions::PAPER,
+            lattice_uses_threshold: false,
+            never_worse_than_lattice: false,
+            cmaes: CmaesSettings {
+                population: 25,
+                max_iterations: 45,
+                step_m: [3.0, 3.0, 4.0],
+                threads,
+                result: Default::default(),
+            },
+            ip: Default::default(),
+            bo: Default::default(),
+            gain_method: GainMethod::Gram,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -115,12 +99,16 @@ pub enum PlanError {
     Fusion(#[from] FusionError),
     #[error("trajectory: {0}")]
     Trajectory(#[from] TrajectoryError),
-    #[error("CMA-ES: {0}")]
-    Cmaes(#[from] CmaesError),
-    #[error("interior point: {0}")]
-    InteriorPoint(#[from] InteriorPointError),
-    #[error("Bayesian optimisation: {0}")]
-    Bayes(#[from] BayesOptError),
+    /// `optimiser` is "CMA-ES", "interior point" or "Bayesian optimisation".
+    #[error("{optimiser}: {source}")]
+    Optimiser {
+        optimiser: &'static str,
+        source: OptimError,
+    },
+}
+
+fn optimiser_error(optimiser: &'static str) -> impl Fn(OptimError) -> PlanError {
+    move |source| PlanError::Optimiser { optimiser, source }
 }
 
 /// A chosen plan and how it was found.
@@ -153,7 +141,7 @@ pub fn replan(
     let t0 = Instant::now();
     let mut objective = settings.objective.clone();
     if refiner == Refiner::InteriorPoint
-        && let Some(p) = settings.ip.precision
+        && let Some(p) = settings.ip.objective_precision
     {
         objective.precision = p;
     }
@@ -194,7 +182,8 @@ pub fn replan(
         sensor,
         cov: map.cov,
         counted,
-        kind: settings.objective.kind,
+        form: settings.objective.form,
+        lambda_per_s: settings.objective.lambda_per_s,
         max_speed_mps: settings.trajectory.max_speed_mps,
         camera_rate_hz: settings.objective.camera_rate_hz,
         threads: settings.cmaes.threads,
@@ -207,28 +196,12 @@ pub fn replan(
     let lattice_s = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
+    let sb = SearchBox::new(settings, &lattice_path, start);
     let refined = match refiner {
         Refiner::None => None,
-        Refiner::Cmaes => Some(refine_cmaes(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-            seed,
-        )?),
-        Refiner::InteriorPoint => Some(refine_interior_point(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-        )?),
-        Refiner::Bayes => Some(refine_bayes(
-            &evaluator,
-            settings,
-            &lattice_path,
-            start,
-            seed,
-        )?),
+        Refiner::Cmaes => Some(refine_cmaes(&evaluator, settings, &sb, seed)?),
+        Refiner::InteriorPoint => Some(refine_interior_point(&evaluator, settings, &sb)?),
+        Refiner::Bayes => Some(refine_bayes(&evaluator, settings, &sb, seed)?),
     };
     let (mut waypoints, mut evaluation, mut fallback, evaluations) = match refined {
         None => (lattice_path.clone(), lattice_eval.clone(), None, 0),
@@ -298,15 +271,16 @@ impl SearchBox {
     }
 }
 
+/// What a refiner returns: the waypoints, their evaluation and the evaluations it spent.
+type Refined = (Vec<[f64; 3]>, Evaluation, usize);
+
 fn refine_cmaes(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
+    sb: &SearchBox,
     seed: u64,
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let free = initial.len() - 1;
-    let sb = SearchBox::new(settings, initial, start);
+) -> Result<Refined, PlanError> {
+    let free = sb.x0.len() / 3;
     let sigma0: Vec<f64> = (0..free).flat_map(|_| settings.cmaes.step_m).collect();
     let options = CmaesOptions {
         lambda: Some(settings.cmaes.population),
@@ -338,7 +312,8 @@ fn refine_cmaes(
         |x| -evaluator.evaluate(&sb.waypoints(x)).value,
         cost,
         &options,
-    )?;
+    )
+    .map_err(optimiser_error("CMA-ES"))?;
     match settings.cmaes.result {
         CmaesResult::BestEvaluated => {
             let waypoints = sb.waypoints(&result.best_x);
@@ -368,17 +343,16 @@ fn refine_cmaes(
 fn refine_interior_point(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let sb = SearchBox::new(settings, initial, start);
+    sb: &SearchBox,
+) -> Result<Refined, PlanError> {
     let options = InteriorPointOptions {
         max_evaluations: settings.ip.max_evaluations,
         fd_step: settings.ip.fd_step,
         ..InteriorPointOptions::new(sb.x0.clone(), sb.lower.clone(), sb.upper.clone())
     };
     let result =
-        interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)?;
+        interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)
+            .map_err(optimiser_error("interior point"))?;
     let waypoints = sb.waypoints(&result.best_x);
     let evaluation = evaluator.evaluate(&waypoints);
     Ok((waypoints, evaluation, result.evaluations))
@@ -390,11 +364,9 @@ fn refine_interior_point(
 fn refine_bayes(
     evaluator: &Evaluator<'_>,
     settings: &ReplanSettings,
-    initial: &[[f64; 3]],
-    start: [f64; 3],
+    sb: &SearchBox,
     seed: u64,
-) -> Result<(Vec<[f64; 3]>, Evaluation, usize), PlanError> {
-    let sb = SearchBox::new(settings, initial, start);
+) -> Result<Refined, PlanError> {
     let options = BayesOptOptions {
         max_evaluations: settings.bo.max_evaluations,
         initial_points: settings.bo.initial_points,
@@ -406,13 +378,14 @@ fn refine_bayes(
         |x| {
             let e = evaluator.evaluate(&sb.waypoints(x));
             let c = match cost {
-                BoCostModel::Captures => e.measurements.max(1) as f64,
-                BoCostModel::Unit => 1.0,
+                BoCost::Captures => e.measurements.max(1) as f64,
+                BoCost::Unit => 1.0,
             };
             (-e.value, c)
         },
         &options,
-    )?;
+    )
+    .map_err(optimiser_error("Bayesian optimisation"))?;
     let best = sb.waypoints(&result.best_x);
     let best_eval = evaluator.evaluate(&best);
     let mut evaluations = result.evaluations;
@@ -490,8 +463,9 @@ pub fn hover(
 mod tests {
     use super::*;
     use crate::lattice::build_lattice;
-    use crate::objective::{Bounds, ObjectiveKind};
+    use crate::objective::Bounds;
     use terrain_config::Config;
+    use terrain_config::ObjectiveForm;
     use terrain_mapping::{GaussianMap, Par, prior_map};
 
     fn settings(lattice: Vec<[f64; 3]>) -> ReplanSettings {
@@ -499,7 +473,8 @@ mod tests {
             waypoints: 5,
             lattice,
             objective: ObjectiveOptions {
-                kind: ObjectiveKind::Rate,
+                form: ObjectiveForm::Rate,
+                lambda_per_s: 0.0,
                 threshold: Some(0.4),
                 max_measurements: 10,
                 camera_rate_hz: 0.15,
@@ -508,7 +483,7 @@ mod tests {
                     max: [15.0, 15.0, 26.0],
                 },
                 bounds_check_dt_s: 0.1,
-                precision: crate::objective::Precision::F64,
+                precision: Precision::F64,
             },
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,
@@ -520,14 +495,14 @@ mod tests {
                 threads: 2,
                 result: Default::default(),
             },
-            ip: IpSettings {
+            ip: IpConfig {
                 max_evaluations: 60,
-                ..IpSettings::default()
+                ..IpConfig::default()
             },
-            bo: BoSettings {
+            bo: BoConfig {
                 max_evaluations: 10,
                 initial_points: 3,
-                cost: BoCostModel::Captures,
+                cost: BoCost::Captures,
             },
             gain_method: GainMethod::Gram,
         }
