@@ -285,10 +285,10 @@ fn run(cli: Cli) -> Result<()> {
             out,
         } => {
             let cfg = config.load()?;
-            let pose_list = terrain_sim::io::read_poses(&poses)?;
+            let pose_list = terrain_record::poses::read_poses(&poses)?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/survey-{seed}")));
             let report =
-                terrain_sim::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
+                terrain_ipp::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
                     tracing::info!("{line}")
                 })?;
             let m = report.final_metrics;
@@ -308,7 +308,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             out,
         } => {
-            let planner: terrain_sim::mission::PlannerChoice = planner
+            let planner: terrain_mission::PlannerChoice = planner
                 .parse()
                 .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
             let mut cfg = config.load()?;
@@ -333,7 +333,7 @@ fn run(cli: Cli) -> Result<()> {
             cfg.validate()?;
             let out =
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/sim-{}-{seed}", planner.name())));
-            let report = terrain_sim::mission::run(&cfg, planner, seed, &out, &mut |line| {
+            let report = terrain_ipp::sim::run(&cfg, planner, seed, &out, &mut |line| {
                 tracing::info!("{line}")
             })?;
             print_sim_report(&report);
@@ -348,7 +348,7 @@ fn run(cli: Cli) -> Result<()> {
             budget_s,
             out,
         } => {
-            let planner: terrain_sim::mission::PlannerChoice = planner
+            let planner: terrain_mission::PlannerChoice = planner
                 .parse()
                 .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
             if !(speed.is_finite() && speed > 0.0) {
@@ -433,7 +433,7 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn print_sim_report(r: &terrain_sim::mission::SimReport) {
+fn print_sim_report(r: &terrain_ipp::sim::SimReport) {
     let o = &r.outcome;
     println!(
         "sim {}: seed {}, {} plans, {} captures, {:.1} s flown, {} objective evaluations",
@@ -500,7 +500,7 @@ fn bench(
     seed_base: u64,
     noise: Option<NoiseArg>,
 ) -> Result<()> {
-    use terrain_sim::bench::{BenchSpec, parse_methods, run_bench};
+    use terrain_ipp::bench::{BenchSpec, parse_methods, run_bench};
     if trials == 0 {
         bail!("--trials = 0: must be at least 1");
     }

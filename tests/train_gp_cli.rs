@@ -17,7 +17,7 @@ fn recovers_known_hyperparameters_from_npy_maps() {
     let mut paths = Vec::new();
     for (i, m) in maps.iter().enumerate() {
         let p = dir.join(format!("map{i}.npy"));
-        terrain_sim::io::write_npy(&p, 20, 20, m).unwrap();
+        terrain_record::formats::write_npy(&p, 20, 20, m).unwrap();
         paths.push(p);
     }
     let out = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
@@ -44,7 +44,7 @@ fn recovers_known_hyperparameters_from_npy_maps() {
 
     // Maps of different shapes are refused, naming the file.
     let odd = dir.join("odd.npy");
-    terrain_sim::io::write_npy(&odd, 10, 40, &maps[0]).unwrap();
+    terrain_record::formats::write_npy(&odd, 10, 40, &maps[0]).unwrap();
     let bad = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
         .args(["train-gp", "--resolution-m", "0.75"])
         .arg(&paths[0])

@@ -528,24 +528,14 @@ fn fly_lockstep(
         let index = plan.index;
         let time = exec.flight.time;
         let duration = trajectory.duration();
-        let mut budget_spent = false;
-        for (t, p) in trajectory.sample(period)? {
-            let t_abs = time + t;
-            if t_abs > budget {
-                budget_spent = true;
-                break;
-            }
+        let sites = terrain_mission::captures(&trajectory, time, period, budget)?;
+        for &(t_abs, p) in &sites.sites {
             let frame = exec.flight.frame;
             exec.capture(frame, index, t_abs, p)?;
             exec.flight.frame += 1;
         }
-        let end = (time + duration).min(budget);
-        if end >= time + duration {
-            budget_spent |= time + duration >= budget;
-        } else {
-            budget_spent = true;
-        }
-        let flown_s = end - time;
+        let end = terrain_mission::plan_end(time, duration, budget, sites.cut);
+        let (flown_s, budget_spent) = (end.flown_s, end.budget_spent);
         let frame = exec.flight.frame;
         exec.status(status::PLAN_FLOWN, index, frame, time, flown_s)?;
         exec.flight.position = trajectory.position(flown_s);

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use terrain_config::{Config, CrashPolicy};
+use terrain_mission::PlannerChoice;
 use terrain_msgs::bus::{Bus, cleanup_domain, close_domain};
-use terrain_sim::mission::PlannerChoice;
 
 /// What to launch.
 #[derive(Debug, Clone)]

@@ -17,6 +17,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
+use terrain_mission::{PlannerChoice, plan_step, replan_settings};
 use terrain_msgs::bus::{
     Bus, MAX_PLAN_VALUES, Pub, Sub, Svc, slice_publisher, stream_publisher, subscriber,
 };
@@ -25,7 +26,6 @@ use terrain_msgs::{
     encode_plan, monotonic_ns, role, status,
 };
 use terrain_planning::objective::MapView;
-use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -289,7 +289,7 @@ fn make_plan(
         snapshot_version,
         ..PlanHeader::default()
     };
-    // The same call as `terrain_sim::mission::fly`: in lockstep the plans are identical.
+    // The same call as `terrain_ipp::sim::fly`: in lockstep the plans are identical.
     let step = plan_step(
         config,
         planner,

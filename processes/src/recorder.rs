@@ -21,6 +21,7 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
+use terrain_mission::PlannerChoice;
 use terrain_msgs::bus::{Bus, Pub, Svc, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
     CONTRACT_VERSION, MEASUREMENT_F64S, PlanHeader, PlanParts, SnapshotHeader, StatusEvent,
@@ -28,11 +29,8 @@ use terrain_msgs::{
     measurement_from_f64s, role, status,
 };
 use terrain_planning::trajectory::Trajectory;
+use terrain_record::{FrameSnapshot, MissionRecord, PlanRecord, RunDir, write_outcome};
 use terrain_sim::ground_truth::GroundTruth;
-use terrain_sim::mission::{
-    FrameSnapshot, MissionOutcome, PlanRecord, PlannerChoice, TRAJECTORY_HZ, write_outcome,
-};
-use terrain_sim::rundir::{RunDir, RunLog};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -429,7 +427,6 @@ fn finish(
     let snapshot = r.final_map.take().expect("finish with the final map");
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
-    let plan_of_frames: Vec<u64> = r.frames.values().map(|f| f.plan).collect();
     let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
     let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
     map.mean = mean.to_vec();
@@ -451,35 +448,29 @@ fn finish(
         }
     };
     let opts_coeffs = config.planning.polynomial_coeffs;
-    let mut log = RunLog::new();
-    let mut frames = Vec::with_capacity(r.frames.len());
-    let mut fusion_s = Vec::with_capacity(r.frames.len());
-    for (frame, f) in &r.frames {
-        log.frame(
-            *frame,
-            f.t_s,
-            (f.pose[0], f.pose[1], f.pose[2]),
-            &f.measurements,
-            f.metrics,
-        );
-        fusion_s.push(f.update_s);
-    }
-    for f in std::mem::take(&mut r.frames).into_values() {
-        frames.push(FrameSnapshot {
+    let mut record = MissionRecord::new(
+        args.planner,
+        args.common.seed,
+        truth,
+        prior_metrics,
+        prior_build_s,
+    );
+    let frame_plans: Vec<(u64, f64)> = r.frames.values().map(|f| (f.plan, f.t_s)).collect();
+    for (frame, f) in std::mem::take(&mut r.frames) {
+        let snapshot = FrameSnapshot {
             t_s: f.t_s,
             mean: f.mean,
             variances: f.variances,
-        });
+        };
+        record.frame(
+            frame,
+            f.pose,
+            &f.measurements,
+            f.metrics,
+            snapshot,
+            f.update_s,
+        );
     }
-    let frame_plans: Vec<(u64, f64)> = log
-        .metrics
-        .iter()
-        .zip(&plan_of_frames)
-        .map(|((t, _), p)| (*p, *t))
-        .collect();
-    let mut plans = Vec::new();
-    let mut path = Vec::new();
-    let mut next_tick: u64 = 0;
     let mut planning_s = Vec::new();
     for (index, (h, parts)) in &r.plans {
         let Some(f) = r.flown.get(index) else {
@@ -495,18 +486,13 @@ fn finish(
             tracing::warn!("recorder: plan {index} uses {} coefficients", h.coeffs);
         }
         let end = f.t_start_s + f.flown_s;
-        while (next_tick as f64) / TRAJECTORY_HZ <= end + 1e-9 {
-            let t_abs = next_tick as f64 / TRAJECTORY_HZ;
-            path.push((t_abs, trajectory.position(t_abs - f.t_start_s)));
-            next_tick += 1;
-        }
         let times: Vec<f64> = frame_plans
             .iter()
             .filter(|(p, _)| p == index)
             .map(|(_, t)| *t)
             .collect();
         planning_s.push(h.planning_s);
-        plans.push(PlanRecord {
+        let plan = PlanRecord {
             index: *index as usize,
             t_start_s: f.t_start_s,
             waypoints: parts.waypoints.clone(),
@@ -523,22 +509,10 @@ fn finish(
             lattice_s: h.lattice_s,
             optimise_s: h.optimise_s,
             fallback: h.note_text(),
-        });
+        };
+        record.plan(plan, end);
     }
-    let mut outcome = MissionOutcome {
-        planner: args.planner,
-        seed: args.common.seed,
-        truth,
-        map,
-        prior_metrics,
-        log,
-        trajectory: path,
-        plans,
-        frames,
-        prior_build_s,
-        fusion_s,
-        mission_time_s,
-    };
+    let mut outcome = record.finish(map, mission_time_s);
     let extra = serde_json::json!({
         "clock": args.common.clock.name(),
         "speed": args.common.speed,

@@ -677,7 +677,7 @@ fn write_csv(path: &Path, results: &[PointResult], args: &StressArgs) -> anyhow:
 }
 
 fn write_png(dir: &Path, r: &PointResult) -> anyhow::Result<()> {
-    use terrain_sim::figures::{Legend, LinePlotSpec, Series, line_plot_png};
+    use terrain_record::figures::{Legend, LinePlotSpec, Series, line_plot_png};
     let series: Vec<Series> = r
         .hops
         .iter()

@@ -50,7 +50,7 @@ fn run(args: &Args) -> anyhow::Result<Outcome> {
         }
         while let Some(r) = requests.receive()? {
             let r = *r.payload();
-            let traj = terrain_sim::mission::coverage_plan(&config)?;
+            let traj = terrain_mission::coverage_plan(&config)?;
             let parts = PlanParts {
                 waypoints: vec![traj.position(0.0), traj.position(traj.duration())],
                 lattice_waypoints: Vec::new(),

@@ -1,8 +1,8 @@
-//! File formats of the run directory and of user inputs: `.npy` arrays, grayscale PNG fields and
-//! the poses CSV. Every error names the file and what was wrong with it.
+//! Loading ground-truth fields: `.npy` arrays and grayscale PNG images. Every error names the
+//! file and what was wrong with it.
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Read, Write};
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
@@ -47,26 +47,6 @@ pub struct Array2 {
     pub rows: usize,
     pub cols: usize,
     pub data: Vec<f64>,
-}
-
-/// Writes a row-major rows x cols f64 array as a C-order `.npy` file.
-pub fn write_npy(path: &Path, rows: usize, cols: usize, data: &[f64]) -> Result<(), IoError> {
-    assert_eq!(
-        data.len(),
-        rows * cols,
-        "array length does not match its shape"
-    );
-    let file = File::create(path).map_err(|e| io_err(path, e))?;
-    use npyz::WriterBuilder;
-    let mut w = npyz::WriteOptions::<f64>::new()
-        .default_dtype()
-        .shape(&[rows as u64, cols as u64])
-        .writer(BufWriter::new(file))
-        .begin_nd()
-        .map_err(|e| io_err(path, e))?;
-    w.extend(data.iter().copied())
-        .map_err(|e| io_err(path, e))?;
-    w.finish().map_err(|e| io_err(path, e))
 }
 
 /// Reads a 2-D `.npy` array of f64 or f32 (C or Fortran order) into row-major f64.
@@ -204,158 +184,15 @@ pub fn check_field(path: &Path, a: &Array2, rows: usize, cols: usize) -> Result<
     Ok(())
 }
 
-/// One capture of a user's flight plan.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pose {
-    /// Line of the file it came from (1-based), for error messages.
-    pub line: usize,
-    /// Capture time; None when the file has no `t_s` column.
-    pub t_s: Option<f64>,
-    pub x_m: f64,
-    pub y_m: f64,
-    pub altitude_m: f64,
-}
-
-/// Reads a poses CSV: a header naming the columns `x`, `y`, `altitude` (any order) and optionally
-/// `t_s`, then one capture per line. Blank lines and lines starting with `#` are skipped.
-pub fn read_poses(path: &Path) -> Result<Vec<Pose>, IoError> {
-    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-    parse_poses(&text, path)
-}
-
-pub fn parse_poses(text: &str, path: &Path) -> Result<Vec<Pose>, IoError> {
-    // Spreadsheets save CSV with a byte-order mark; it is not part of the first column's name.
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let Some((header_index, header)) = lines.next() else {
-        return Err(format_err(
-            path,
-            "empty file: expected a header `x,y,altitude`",
-        ));
-    };
-    let header_line = header_index + 1;
-    let names: Vec<&str> = header.split(',').map(str::trim).collect();
-    let find = |name: &str| names.iter().position(|n| *n == name);
-    for (i, n) in names.iter().enumerate() {
-        if !["x", "y", "altitude", "t_s"].contains(n) {
-            return Err(format_err(
-                path,
-                format!(
-                    "line {header_line}: unknown column `{n}` (expected x, y, altitude and optionally t_s)"
-                ),
-            ));
-        }
-        if names[..i].contains(n) {
-            return Err(format_err(
-                path,
-                format!("line {header_line}: column `{n}` appears twice in header `{header}`"),
-            ));
-        }
-    }
-    let col = |name: &str| {
-        find(name).ok_or_else(|| {
-            format_err(
-                path,
-                format!("line {header_line}: missing column `{name}` in header `{header}`"),
-            )
-        })
-    };
-    let (ix, iy, ia) = (col("x")?, col("y")?, col("altitude")?);
-    let it = find("t_s");
-    let mut poses = Vec::new();
-    for (lineno, line) in lines {
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        if fields.len() != names.len() {
-            return Err(format_err(
-                path,
-                format!(
-                    "line {}: expected {} fields, found {}",
-                    lineno + 1,
-                    names.len(),
-                    fields.len()
-                ),
-            ));
-        }
-        let num = |i: usize| -> Result<f64, IoError> {
-            let s = fields[i];
-            let v: f64 = s.parse().map_err(|_| {
-                format_err(
-                    path,
-                    format!(
-                        "line {}: column `{}` = `{s}` is not a number",
-                        lineno + 1,
-                        names[i]
-                    ),
-                )
-            })?;
-            if !v.is_finite() {
-                return Err(format_err(
-                    path,
-                    format!(
-                        "line {}: column `{}` = {v} is not finite",
-                        lineno + 1,
-                        names[i]
-                    ),
-                ));
-            }
-            Ok(v)
-        };
-        let pose = Pose {
-            line: lineno + 1,
-            t_s: it.map(num).transpose()?,
-            x_m: num(ix)?,
-            y_m: num(iy)?,
-            altitude_m: num(ia)?,
-        };
-        if let (Some(t), Some(prev)) = (pose.t_s, poses.last().and_then(|p: &Pose| p.t_s))
-            && t < prev
-        {
-            return Err(format_err(
-                path,
-                format!(
-                    "line {}: t_s = {t} goes back in time (previous {prev})",
-                    lineno + 1
-                ),
-            ));
-        }
-        poses.push(pose);
-    }
-    if poses.is_empty() {
-        return Err(format_err(path, "no poses after the header"));
-    }
-    Ok(poses)
-}
-
-/// Writes text to a file, naming the file on failure.
-pub fn write_text(path: &Path, text: &str) -> Result<(), IoError> {
-    let mut f = BufWriter::new(File::create(path).map_err(|e| io_err(path, e))?);
-    f.write_all(text.as_bytes()).map_err(|e| io_err(path, e))?;
-    f.flush().map_err(|e| io_err(path, e))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::BufWriter;
 
     fn tmp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("terrain-io-{}-{name}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
         d
-    }
-
-    #[test]
-    fn npy_round_trip() {
-        let d = tmp("npy");
-        let p = d.join("a.npy");
-        let data: Vec<f64> = (0..12).map(|i| i as f64 * 0.5).collect();
-        write_npy(&p, 3, 4, &data).unwrap();
-        let a = read_npy(&p).unwrap();
-        assert_eq!((a.rows, a.cols), (3, 4));
-        assert_eq!(a.data, data);
-        std::fs::remove_dir_all(d).unwrap();
     }
 
     #[test]
@@ -388,31 +225,5 @@ mod tests {
         // Map row 1 (north) is the image's top row.
         assert_eq!(a.data, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
         std::fs::remove_dir_all(d).unwrap();
-    }
-
-    #[test]
-    fn poses_parse_and_errors_name_the_line() {
-        let p = Path::new("p.csv");
-        let ok = parse_poses("x,y,altitude\n1,2,3\n\n# c\n4,5,6\n", p).unwrap();
-        assert_eq!(ok.len(), 2);
-        assert_eq!(ok[1].altitude_m, 6.0);
-        let e = parse_poses("x,altitude\n1,2\n", p).unwrap_err().to_string();
-        assert!(e.contains("missing column `y`"), "{e}");
-        let e = parse_poses("x,y,altitude\n1,NaN,3\n", p)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("line 2") && e.contains("`y` = NaN"), "{e}");
-        let e = parse_poses("x,y,altitude\n1,2\n", p)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("line 2: expected 3 fields"), "{e}");
-        let e = parse_poses("x,y,z\n", p).unwrap_err().to_string();
-        assert!(e.contains("unknown column `z`"), "{e}");
-        let t = parse_poses("t_s,x,y,altitude\n0,1,2,3\n5,1,2,3\n", p).unwrap();
-        assert_eq!(t[1].t_s, Some(5.0));
-        let e = parse_poses("t_s,x,y,altitude\n5,1,2,3\n1,1,2,3\n", p)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("back in time"), "{e}");
     }
 }

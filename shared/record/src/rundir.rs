@@ -3,11 +3,12 @@
 //! Files are written into a hidden sibling folder and renamed into place at the end, so a run
 //! that fails half-way never leaves a half-written directory behind.
 
-use crate::io::{self, IoError};
+use crate::formats as io;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use terrain_mapping::Measurement;
 use terrain_mapping::metrics::MapMetrics;
+use terrain_sim::io::IoError;
 
 pub const MEASUREMENTS_HEADER: &str =
     "frame,t_s,x_m,y_m,altitude_m,row,col,block_rows,block_cols,value,variance";

@@ -6,7 +6,7 @@ use crate::figures::{
     Colormap, FigureError, Flight3dSpec, Hatch, Legend, LinePlotSpec, MapSpec, Panel, Series,
     flight_3d_png, line_plot_png, map_png, panels_png,
 };
-use crate::mission::MissionOutcome;
+use crate::outcome::MissionOutcome;
 use crate::rundir::{RunDir, RunLog};
 use terrain_config::Config;
 use terrain_mapping::metrics::MapMetrics;
@@ -87,7 +87,7 @@ pub fn map_figures(
 pub fn mission_figures(
     run: &RunDir,
     config: &Config,
-    outcome: &crate::mission::MissionOutcome,
+    outcome: &MissionOutcome,
 ) -> Result<(), FigureError> {
     let t_end = mission_end(outcome);
     path_3d(run, config, outcome, t_end)?;
@@ -457,138 +457,6 @@ fn map_evolution(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mission::{PlannerChoice, fly};
-    use std::path::{Path, PathBuf};
-
-    /// A scratch folder under the system temp dir, removed when dropped.
-    struct Scratch(PathBuf);
-
-    impl Scratch {
-        fn new(name: &str) -> Self {
-            let dir =
-                std::env::temp_dir().join(format!("terrain-report-{}-{name}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&dir);
-            std::fs::create_dir_all(&dir).unwrap();
-            Self(dir)
-        }
-    }
-
-    impl Drop for Scratch {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-
-    fn quick() -> Config {
-        Config::from_toml_str(include_str!("../../../configs/quick.toml"), "quick").unwrap()
-    }
-
-    /// Decodes an 8-bit RGB PNG: (width, height, number of distinct colours).
-    fn decode(path: &Path) -> (u32, u32, usize) {
-        let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
-        let mut reader = png::Decoder::new(file).read_info().unwrap();
-        let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
-        let info = reader.next_frame(&mut rgb).unwrap();
-        assert_eq!(info.color_type, png::ColorType::Rgb);
-        assert_eq!(info.bit_depth, png::BitDepth::Eight);
-        rgb.truncate(info.buffer_size());
-        let colours: std::collections::HashSet<&[u8]> = rgb.chunks_exact(3).collect();
-        (info.width, info.height, colours.len())
-    }
-
-    /// Checks a figure's size and that it is far from a single colour.
-    fn check(run: &RunDir, name: &str, size: (u32, u32)) {
-        let (w, h, colours) = decode(&run.file(name));
-        assert_eq!((w, h), size, "{name}");
-        assert!(colours > 20, "{name} has only {colours} colours");
-    }
-
-    /// Copies the figures to `$MISSION_FIGURES_DIR/<tag>-<name>` for eyeballing, if it is set.
-    fn keep(run: &RunDir, tag: &str) {
-        let Some(dir) = std::env::var_os("MISSION_FIGURES_DIR").map(PathBuf::from) else {
-            return;
-        };
-        std::fs::create_dir_all(&dir).unwrap();
-        for name in FIGURES {
-            let from = run.file(name);
-            if from.exists() {
-                std::fs::copy(&from, dir.join(format!("{tag}-{name}"))).unwrap();
-            }
-        }
-    }
-
-    const FIGURES: [&str; 4] = [
-        "path_3d.png",
-        "altitude.png",
-        "metrics.png",
-        "map_evolution.png",
-    ];
-
-    #[test]
-    fn a_lattice_mission_gives_four_valid_figures() {
-        let config = quick();
-        let outcome = fly(&config, PlannerChoice::Lattice, 3, &mut |_| {}).unwrap();
-        assert!(
-            outcome.frames.len() >= 3,
-            "the quick mission should capture a few frames"
-        );
-        let scratch = Scratch::new("full");
-        let run = RunDir::create(&scratch.0.join("run")).unwrap();
-        mission_figures(&run, &config, &outcome).unwrap();
-        keep(&run, "lattice");
-        check(&run, "path_3d.png", (1000, 800));
-        check(&run, "altitude.png", (900, 500));
-        check(&run, "metrics.png", (1440, 880));
-        check(&run, "map_evolution.png", (4 * 560, 2 * 480));
-        run.discard();
-    }
-
-    /// Flies a quick mission, keeps only its first `k` captures (and the path up to the last of
-    /// them, none at all for `k` = 0), writes the figures and checks them.
-    fn short_mission(k: usize) {
-        let config = quick();
-        let mut o = fly(&config, PlannerChoice::Lattice, 5, &mut |_| {}).unwrap();
-        o.frames.truncate(k);
-        o.log.captures.truncate(k);
-        o.log.metrics.truncate(k);
-        let t = o.log.captures.last().map_or(0.0, |c| c.0);
-        o.trajectory.retain(|s| k > 0 && s.0 <= t);
-        o.mission_time_s = t;
-        let scratch = Scratch::new(&format!("short{k}"));
-        let run = RunDir::create(&scratch.0.join("run")).unwrap();
-        mission_figures(&run, &config, &o).unwrap();
-        keep(&run, &format!("short{k}"));
-        check(&run, "path_3d.png", (1000, 800));
-        check(&run, "metrics.png", (1440, 880));
-        // Two frames: first (= middle) and end; one frame: first and end; none: the end alone;
-        // plus the ground truth.
-        let columns = if k == 0 { 2 } else { 3 };
-        check(&run, "map_evolution.png", (columns * 560, 2 * 480));
-        if k == 0 {
-            assert!(
-                !run.file("altitude.png").exists(),
-                "no path and no captures: no altitude figure"
-            );
-        } else {
-            check(&run, "altitude.png", (900, 500));
-        }
-        run.discard();
-    }
-
-    #[test]
-    fn a_two_capture_mission_gives_figures() {
-        short_mission(2);
-    }
-
-    #[test]
-    fn a_one_capture_mission_gives_figures() {
-        short_mission(1);
-    }
-
-    #[test]
-    fn a_mission_without_captures_or_path_gives_figures() {
-        short_mission(0);
-    }
 
     #[test]
     fn steps_hold_each_value_until_the_next_sample() {
@@ -596,28 +464,5 @@ mod tests {
         assert_eq!(s, vec![(0.0, 3.0), (2.0, 3.0), (2.0, 1.0), (5.0, 1.0)]);
         assert_eq!(steps(&[(5.0, 1.0)], 5.0), vec![(5.0, 1.0)]);
         assert!(steps(&[], 1.0).is_empty());
-    }
-
-    /// Flies the paper's set-up (40 x 40 map, 200 s) and writes its mission figures to
-    /// `$MISSION_FIGURES_DIR` (default: a folder in the temp dir) for eyeballing:
-    /// `cargo test -p terrain-sim --lib report -- --ignored`.
-    #[test]
-    #[ignore = "flies the paper-sized mission and writes sample figures for manual inspection"]
-    fn render_paper_samples() {
-        let dir = std::env::var_os("MISSION_FIGURES_DIR")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("terrain-mission-figures"));
-        let config =
-            Config::from_toml_str(include_str!("../../../configs/paper-sim.toml"), "paper-sim")
-                .unwrap();
-        let outcome = fly(&config, PlannerChoice::Lattice, 1, &mut |_| {}).unwrap();
-        let scratch = Scratch::new("paper");
-        let run = RunDir::create(&scratch.0.join("run")).unwrap();
-        mission_figures(&run, &config, &outcome).unwrap();
-        std::fs::create_dir_all(&dir).unwrap();
-        for name in FIGURES {
-            std::fs::copy(run.file(name), dir.join(format!("paper-{name}"))).unwrap();
-        }
-        run.discard();
     }
 }

@@ -3,15 +3,12 @@
 //! (time-averaged and final metrics, mean and 95% confidence interval over trials) and Fig. 5
 //! (metric curves against mission time, mean and 95% band).
 //!
-//! Each (trial, method) is one [`crate::mission::run`] into `DIR/runs/<method>-<seed>`; a run
+//! Each (trial, method) is one [`crate::sim::run`] into `DIR/runs/<method>-<seed>`; a run
 //! whose `summary.json` exists is not flown again, so an interrupted benchmark resumes where it
 //! stopped. The aggregation reads everything back from the run directories, so a resumed
 //! benchmark aggregates exactly as an uninterrupted one.
 
-use crate::figures::{FigureError, Legend, LinePlotSpec, Panel, Series, panels_png};
-use crate::io::{self, IoError};
-use crate::mission::{MissionError, PlannerChoice, time_average, time_averaged_curve};
-use crate::rundir::METRICS_HEADER;
+use crate::sim::MissionError;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -19,6 +16,11 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::metrics::MapMetrics;
+use terrain_mission::{PlannerChoice, time_average, time_averaged_curve};
+use terrain_record::figures::{FigureError, Legend, LinePlotSpec, Panel, Series, panels_png};
+use terrain_record::formats as io;
+use terrain_record::rundir::METRICS_HEADER;
+use terrain_sim::io::IoError;
 
 /// The paper's Table I (time averages over 30 trials, the authors' simulator): Tr(P), RMSE,
 /// WRMSE, MLL, WMLL.
@@ -360,7 +362,7 @@ pub fn run_bench(
                     };
                     let seed = spec.seed(trial);
                     let t_run = Instant::now();
-                    let result = crate::mission::run(
+                    let result = crate::sim::run(
                         &config,
                         method,
                         seed,

@@ -6,8 +6,8 @@ use proptest::prelude::*;
 use proptest::test_runner::FileFailurePersistence;
 use std::path::{Path, PathBuf};
 use terrain_config::Config;
-use terrain_sim::io::{parse_poses, read_poses};
-use terrain_sim::survey::check_poses;
+use terrain_ipp::survey::check_poses;
+use terrain_record::poses::{parse_poses, read_poses};
 
 const P: &str = "poses.csv";
 

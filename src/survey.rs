@@ -1,14 +1,16 @@
 //! `terrain-ipp survey`: fuse a user's own flight plan (a list of capture poses) over a simulated
 //! ground truth and write the run directory.
 
-use crate::camera::Camera;
-use crate::ground_truth::GroundTruth;
-use crate::io::{IoError, Pose};
-use crate::rundir::{RunDir, RunDirError, RunLog, metrics_json};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, metrics, prior_map};
+use terrain_record::figures::FigureError;
+use terrain_record::poses::Pose;
+use terrain_record::rundir::{RunDir, RunDirError, RunLog, metrics_json};
+use terrain_sim::camera::Camera;
+use terrain_sim::ground_truth::GroundTruth;
+use terrain_sim::io::IoError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SurveyError {
@@ -26,7 +28,7 @@ pub enum SurveyError {
     #[error(transparent)]
     RunDir(#[from] RunDirError),
     #[error("figure: {0}")]
-    Figure(#[from] crate::figures::FigureError),
+    Figure(#[from] FigureError),
     #[error("GP prior: {0}")]
     Prior(#[from] PriorError),
     #[error("capture {frame}: {source}")]
@@ -148,7 +150,7 @@ fn survey_into(
     run.write_npy("map_cov.npy", n, n, map.covariance())?;
     run.write_text("measurements.csv", &log.measurements_csv)?;
     run.write_text("metrics.csv", &log.metrics_csv)?;
-    crate::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
+    terrain_record::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
 
     let total: f64 = fusion_s.iter().sum();
     let summary = serde_json::json!({

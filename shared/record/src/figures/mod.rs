@@ -31,7 +31,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use terrain_mapping::Grid;
 
 /// The embedded font (DejaVu Sans, Bitstream Vera licence, see `assets/DejaVuSans-LICENSE.txt`).
-const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 /// The family name the font is registered under; plotters' default family.
 const FONT: &str = "sans-serif";
 /// Largest image accepted, in pixels (about 8k x 8k), so a typo cannot allocate gigabytes.

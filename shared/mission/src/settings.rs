@@ -1,0 +1,134 @@
+//! The planners' settings from a config: one translation for `sim`, the planner process and the
+//! executor.
+
+use terrain_config::{BoCost, Config, ObjectiveForm, RigTreeExpansion};
+use terrain_mapping::SensorModel;
+use terrain_planning::lattice::build_lattice;
+use terrain_planning::objective::{Bounds, GainMethod, ObjectiveKind, ObjectiveOptions, Precision};
+use terrain_planning::planner::{
+    BoCostModel, BoSettings, CmaesSettings, IpSettings, ReplanSettings,
+};
+use terrain_planning::rigtree::{Expansion, RigTreeSettings};
+use terrain_planning::trajectory::TrajectoryOptions;
+
+/// The planner's settings from a config.
+pub fn replan_settings(
+    config: &Config,
+    grid: &terrain_mapping::Grid,
+    sensor: &SensorModel,
+) -> ReplanSettings {
+    let p = &config.planning;
+    let f = &config.flight;
+    let bounds = flight_bounds(config);
+    ReplanSettings {
+        waypoints: p.control_points,
+        lattice: build_lattice(
+            grid,
+            sensor,
+            &bounds,
+            &p.lattice_altitudes_m,
+            p.lattice_points_lowest,
+        ),
+        objective: ObjectiveOptions {
+            kind: match p.objective {
+                ObjectiveForm::Rate => ObjectiveKind::Rate,
+                ObjectiveForm::Exponential => ObjectiveKind::Exponential {
+                    lambda_per_s: p.exponential_lambda_per_s,
+                },
+            },
+            threshold: p
+                .use_threshold
+                .then_some(config.metrics.interesting_threshold),
+            max_measurements: p.max_measurements,
+            camera_rate_hz: f.camera_rate_hz,
+            bounds,
+            bounds_check_dt_s: p.bounds_check_dt_s,
+            precision: match p.objective_precision {
+                terrain_config::Precision::F64 => Precision::F64,
+                terrain_config::Precision::F32 => Precision::F32,
+            },
+        },
+        trajectory: trajectory_options(config),
+        lattice_uses_threshold: p.lattice_uses_threshold,
+        never_worse_than_lattice: p.never_worse_than_lattice,
+        cmaes: CmaesSettings {
+            population: config.cmaes.population,
+            max_iterations: config.cmaes.max_iterations,
+            step_m: [
+                config.cmaes.step_xy_m,
+                config.cmaes.step_xy_m,
+                config.cmaes.step_altitude_m,
+            ],
+            threads: config.cmaes.threads,
+            result: config.cmaes.result,
+        },
+        ip: IpSettings {
+            max_evaluations: config.ip.max_evaluations,
+            fd_step: config.ip.fd_step,
+            precision: config.ip.objective_precision.map(|p| match p {
+                terrain_config::Precision::F64 => Precision::F64,
+                terrain_config::Precision::F32 => Precision::F32,
+            }),
+        },
+        bo: BoSettings {
+            max_evaluations: config.bo.max_evaluations,
+            initial_points: config.bo.initial_points,
+            cost: match config.bo.cost {
+                BoCost::Captures => BoCostModel::Captures,
+                BoCost::Unit => BoCostModel::Unit,
+            },
+        },
+        gain_method: if grid.cells() <= 4096 {
+            GainMethod::Gram
+        } else {
+            GainMethod::Direct
+        },
+    }
+}
+
+/// One RIG-tree's settings from a config: its tree closes nodes beyond `remaining_budget_s` and
+/// samples in the flight bounds.
+pub fn rig_tree_settings(config: &Config, remaining_budget_s: f64, seed: u64) -> RigTreeSettings {
+    let r = &config.rig_tree;
+    RigTreeSettings {
+        iterations: r.iterations,
+        steer_step_m: r.steer_step_m,
+        near_radius_scale_m: r.near_radius_scale_m,
+        lambda_per_s: r.lambda_per_s,
+        budget_s: remaining_budget_s,
+        sampling_bounds: flight_bounds(config),
+        expansion: match r.expansion {
+            RigTreeExpansion::NearestOnly => Expansion::NearestOnly,
+            RigTreeExpansion::EveryNear => Expansion::EveryNear,
+        },
+        max_evaluations: r.max_evaluations,
+        seed,
+    }
+}
+
+pub fn flight_bounds(config: &Config) -> Bounds {
+    let f = &config.flight;
+    Bounds {
+        min: [f.x_min_m, f.y_min_m, f.altitude_min_m],
+        max: [f.x_max_m, f.y_max_m, f.altitude_max_m],
+    }
+}
+
+pub fn trajectory_options(config: &Config) -> TrajectoryOptions {
+    let p = &config.planning;
+    TrajectoryOptions {
+        coeffs: p.polynomial_coeffs,
+        derivative: p.minimised_derivative,
+        max_speed_mps: p.max_speed_mps,
+        max_accel_mps2: p.max_accel_mps2,
+    }
+}
+
+/// A replan's seed: the mission seed and the plan index mixed (splitmix64), so plans differ but
+/// the mission is reproducible.
+pub fn plan_seed(seed: u64, plan: usize) -> u64 {
+    let mut z = seed ^ (plan as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}

@@ -1,0 +1,66 @@
+//! Writing the run directory's files: `.npy` arrays and text. Every error names the file.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+use terrain_sim::io::IoError;
+
+pub(crate) fn io_err(path: &Path, e: impl std::fmt::Display) -> IoError {
+    IoError::Io {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+/// Writes a row-major rows x cols f64 array as a C-order `.npy` file.
+pub fn write_npy(path: &Path, rows: usize, cols: usize, data: &[f64]) -> Result<(), IoError> {
+    assert_eq!(
+        data.len(),
+        rows * cols,
+        "array length does not match its shape"
+    );
+    let file = File::create(path).map_err(|e| io_err(path, e))?;
+    use npyz::WriterBuilder;
+    let mut w = npyz::WriteOptions::<f64>::new()
+        .default_dtype()
+        .shape(&[rows as u64, cols as u64])
+        .writer(BufWriter::new(file))
+        .begin_nd()
+        .map_err(|e| io_err(path, e))?;
+    w.extend(data.iter().copied())
+        .map_err(|e| io_err(path, e))?;
+    w.finish().map_err(|e| io_err(path, e))
+}
+
+/// Writes text to a file, naming the file on failure.
+pub fn write_text(path: &Path, text: &str) -> Result<(), IoError> {
+    let mut f = BufWriter::new(File::create(path).map_err(|e| io_err(path, e))?);
+    f.write_all(text.as_bytes()).map_err(|e| io_err(path, e))?;
+    f.flush().map_err(|e| io_err(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use std::path::PathBuf;
+    use terrain_sim::io::read_npy;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("terrain-io-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn npy_round_trip() {
+        let d = tmp("npy");
+        let p = d.join("a.npy");
+        let data: Vec<f64> = (0..12).map(|i| i as f64 * 0.5).collect();
+        write_npy(&p, 3, 4, &data).unwrap();
+        let a = read_npy(&p).unwrap();
+        assert_eq!((a.rows, a.cols), (3, 4));
+        assert_eq!(a.data, data);
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}

@@ -1,0 +1,172 @@
+//! What a mission produced, and the one builder that both the in-process mission and the
+//! recorder process fill.
+
+use crate::rundir::RunLog;
+use terrain_mapping::metrics::MapMetrics;
+use terrain_mapping::{GaussianMap, Measurement};
+use terrain_mission::{PathSampler, PlanStep, PlannerChoice};
+use terrain_planning::trajectory::Trajectory;
+use terrain_sim::ground_truth::GroundTruth;
+
+/// One executed plan.
+#[derive(Debug, Clone)]
+pub struct PlanRecord {
+    pub index: usize,
+    /// Mission time at which the plan starts.
+    pub t_start_s: f64,
+    pub waypoints: Vec<[f64; 3]>,
+    pub lattice_waypoints: Vec<[f64; 3]>,
+    pub trajectory: Trajectory,
+    /// Mission times of the captures taken along it.
+    pub measurement_times_s: Vec<f64>,
+    /// How long it was flown (shorter than its duration when the budget cut it).
+    pub flown_s: f64,
+    pub objective: f64,
+    pub lattice_objective: f64,
+    pub gain: f64,
+    pub evaluations: usize,
+    pub lattice_evaluations: usize,
+    pub precompute_s: f64,
+    pub lattice_s: f64,
+    pub optimise_s: f64,
+    pub fallback: Option<String>,
+}
+
+impl PlanRecord {
+    /// The record of plan `index`, made by `step`, started at `t_start_s` and flown `flown_s`.
+    pub fn from_step(
+        index: usize,
+        t_start_s: f64,
+        step: PlanStep,
+        measurement_times_s: Vec<f64>,
+        flown_s: f64,
+    ) -> Self {
+        Self {
+            index,
+            t_start_s,
+            waypoints: step.waypoints,
+            lattice_waypoints: step.lattice_waypoints,
+            measurement_times_s,
+            flown_s,
+            objective: step.objective,
+            lattice_objective: step.lattice_objective,
+            gain: step.gain,
+            evaluations: step.evaluations,
+            lattice_evaluations: step.lattice_evaluations,
+            precompute_s: step.precompute_s,
+            lattice_s: step.lattice_s,
+            optimise_s: step.optimise_s,
+            fallback: step.fallback,
+            trajectory: step.trajectory,
+        }
+    }
+}
+
+/// The map after one fused frame, for figures of the map's evolution.
+#[derive(Debug, Clone)]
+pub struct FrameSnapshot {
+    pub t_s: f64,
+    pub mean: Vec<f64>,
+    pub variances: Vec<f64>,
+}
+
+/// Everything a mission produced.
+pub struct MissionOutcome {
+    pub planner: PlannerChoice,
+    pub seed: u64,
+    pub truth: GroundTruth,
+    pub map: GaussianMap,
+    pub prior_metrics: MapMetrics,
+    pub log: RunLog,
+    /// The flown path at 10 Hz: (t, position).
+    pub trajectory: Vec<(f64, [f64; 3])>,
+    pub plans: Vec<PlanRecord>,
+    pub frames: Vec<FrameSnapshot>,
+    pub prior_build_s: f64,
+    pub fusion_s: Vec<f64>,
+    pub mission_time_s: f64,
+}
+
+/// Collects a mission frame by frame and plan by plan into a [`MissionOutcome`].
+pub struct MissionRecord {
+    planner: PlannerChoice,
+    seed: u64,
+    truth: GroundTruth,
+    prior_metrics: MapMetrics,
+    prior_build_s: f64,
+    log: RunLog,
+    path: PathSampler,
+    plans: Vec<PlanRecord>,
+    frames: Vec<FrameSnapshot>,
+    fusion_s: Vec<f64>,
+}
+
+impl MissionRecord {
+    pub fn new(
+        planner: PlannerChoice,
+        seed: u64,
+        truth: GroundTruth,
+        prior_metrics: MapMetrics,
+        prior_build_s: f64,
+    ) -> Self {
+        Self {
+            planner,
+            seed,
+            truth,
+            prior_metrics,
+            prior_build_s,
+            log: RunLog::new(),
+            path: PathSampler::new(),
+            plans: Vec::new(),
+            frames: Vec::new(),
+            fusion_s: Vec::new(),
+        }
+    }
+
+    /// Records one fused frame: its measurements and metrics, the map after it and how long the
+    /// fusion took.
+    pub fn frame(
+        &mut self,
+        frame: u64,
+        pose: [f64; 3],
+        batch: &[Measurement],
+        metrics: MapMetrics,
+        snapshot: FrameSnapshot,
+        fusion_s: f64,
+    ) {
+        let t_s = snapshot.t_s;
+        self.log
+            .frame(frame, t_s, (pose[0], pose[1], pose[2]), batch, metrics);
+        self.fusion_s.push(fusion_s);
+        self.frames.push(snapshot);
+    }
+
+    /// Records a flown plan; the flown path is sampled along it up to mission time `end_s`.
+    pub fn plan(&mut self, record: PlanRecord, end_s: f64) {
+        self.path
+            .extend(&record.trajectory, record.t_start_s, end_s);
+        self.plans.push(record);
+    }
+
+    pub fn plans(&self) -> &[PlanRecord] {
+        &self.plans
+    }
+
+    /// The mission's outcome, with the final map.
+    pub fn finish(self, map: GaussianMap, mission_time_s: f64) -> MissionOutcome {
+        MissionOutcome {
+            planner: self.planner,
+            seed: self.seed,
+            truth: self.truth,
+            map,
+            prior_metrics: self.prior_metrics,
+            log: self.log,
+            trajectory: self.path.path,
+            plans: self.plans,
+            frames: self.frames,
+            prior_build_s: self.prior_build_s,
+            fusion_s: self.fusion_s,
+            mission_time_s,
+        }
+    }
+}
