@@ -60,6 +60,25 @@ def main():
         r, c, br, bc = (int(m[k]) for k in ("row", "col", "block_rows", "block_cols"))
         if not (0 <= r and r + br <= rows and 0 <= c and c + bc <= cols):
             fail(f"measurements.csv block out of range: {m}")
+    plans_path = run / "plans.csv"
+    if plans_path.exists():
+        with open(plans_path) as f:
+            plans = list(csv.DictReader(f))
+        if len(plans) != summary["plans"]:
+            fail(f"plans.csv has {len(plans)} rows, summary.json says {summary['plans']}")
+        with open(run / "plan_points.csv") as f:
+            points = list(csv.DictReader(f))
+        known = {p["plan"] for p in plans}
+        captures = {}
+        for q in points:
+            if q["plan"] not in known:
+                fail(f"plan_points.csv names plan {q['plan']}, not in plans.csv")
+            if q["list"] == "measurement_times_s":
+                captures[q["plan"]] = captures.get(q["plan"], 0) + 1
+        for p in plans:
+            if captures.get(p["plan"], 0) != int(p["measurements"]):
+                fail(f"plan {p['plan']}: plans.csv says {p['measurements']} measurements, "
+                     f"plan_points.csv lists {captures.get(p['plan'], 0)}")
     print(f"check_rundir: {run} OK ({len(metrics)} frames, {len(meas)} measurements, Tr(P) = {trace:.4f})")
 
 

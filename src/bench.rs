@@ -19,7 +19,7 @@ use terrain_mapping::metrics::MapMetrics;
 use terrain_mission::{PlannerChoice, time_average, time_averaged_curve};
 use terrain_record::figures::{FigureError, Legend, LinePlotSpec, Panel, Series, panels_png};
 use terrain_record::formats as io;
-use terrain_record::rundir::METRICS_HEADER;
+use terrain_record::summary::{MissionSummary, SimExtra};
 use terrain_sim::io::IoError;
 
 /// The paper's Table I (time averages over 30 trials, the authors' simulator): Tr(P), RMSE,
@@ -505,76 +505,28 @@ fn run_file_error(path: &Path, reason: impl Into<String>) -> BenchError {
 /// Reads a metrics.csv (`t_s,trace,trace_interesting,rmse,wrmse,mll,wmll`).
 pub fn read_metrics_csv(path: &Path) -> Result<Vec<(f64, MapMetrics)>, BenchError> {
     let text = std::fs::read_to_string(path).map_err(|e| run_file_error(path, e.to_string()))?;
-    let mut lines = text.lines();
-    if lines.next() != Some(METRICS_HEADER) {
-        return Err(run_file_error(
-            path,
-            format!("expected the header `{METRICS_HEADER}`"),
-        ));
-    }
-    let mut curve = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let v: Vec<f64> = line
-            .split(',')
-            .map(|x| x.parse::<f64>())
-            .collect::<Result<_, _>>()
-            .map_err(|e| run_file_error(path, format!("line {}: {e}", i + 2)))?;
-        if v.len() != 7 {
-            return Err(run_file_error(
-                path,
-                format!("line {}: {} fields, expected 7", i + 2, v.len()),
-            ));
-        }
-        curve.push((
-            v[0],
-            MapMetrics {
-                trace: v[1],
-                trace_interesting: v[2],
-                rmse: v[3],
-                wrmse: v[4],
-                mll: v[5],
-                wmll: v[6],
-            },
-        ));
-    }
-    Ok(curve)
+    terrain_record::rundir::read_metrics_csv(&text).map_err(|e| run_file_error(path, e.to_string()))
 }
 
 fn read_run(spec: &BenchSpec, trial: usize, method: PlannerChoice) -> Result<TrialRun, BenchError> {
     let dir = spec.run_dir(method, trial);
     let path = dir.join("summary.json");
     let text = std::fs::read_to_string(&path).map_err(|e| run_file_error(&path, e.to_string()))?;
-    let s: serde_json::Value =
+    let s: MissionSummary<SimExtra> =
         serde_json::from_str(&text).map_err(|e| run_file_error(&path, e.to_string()))?;
-    let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
-    let final_json = &s["final"];
-    let final_metrics = MapMetrics {
-        trace: num(&final_json["trace"]),
-        trace_interesting: num(&final_json["trace_interesting"]),
-        rmse: num(&final_json["rmse"]),
-        wrmse: num(&final_json["wrmse"]),
-        mll: num(&final_json["mll"]),
-        wmll: num(&final_json["wmll"]),
-    };
-    let replans = s["timings"]["replans"]
-        .as_array()
-        .cloned()
-        .unwrap_or_default();
+    let replans = &s.timings.replans;
     let curve = read_metrics_csv(&dir.join("metrics.csv"))?;
     Ok(TrialRun {
         trial,
         seed: spec.seed(trial),
         method,
-        final_metrics,
+        final_metrics: s.final_metrics.into(),
         averaged: time_averaged_curve(&curve, spec.config.flight.budget_s),
         curve,
         plans: replans.len(),
-        evaluations: replans
-            .iter()
-            .map(|r| r["evaluations"].as_u64().unwrap_or(0) as usize)
-            .sum(),
-        optimise_s: replans.iter().map(|r| num(&r["optimise_s"])).sum(),
-        wall_s: num(&s["mission_wall_s"]),
+        evaluations: replans.iter().map(|r| r.evaluations).sum(),
+        optimise_s: replans.iter().map(|r| r.optimise_s).sum(),
+        wall_s: s.extra.mission_wall_s,
     })
 }
 

@@ -10,6 +10,7 @@ use terrain_mapping::{FusionError, Par, PriorError, SensorModel, prior_map};
 use terrain_mission::{PlannerChoice, StepError, captures, plan_end, plan_step, replan_settings};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
+use terrain_record::summary::SimExtra;
 use terrain_record::{
     FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RecordError, RunDir, RunDirError,
     write_outcome,
@@ -167,7 +168,9 @@ pub fn run(
     let t0 = Instant::now();
     let result = fly(config, planner, seed, progress).and_then(|mut outcome| {
         // Wall time of the simulated flight (planning, fusion, metrics), not of the writing.
-        let extra = serde_json::json!({ "mission_wall_s": t0.elapsed().as_secs_f64() });
+        let extra = SimExtra {
+            mission_wall_s: t0.elapsed().as_secs_f64(),
+        };
         let (final_metrics, averaged) = write_outcome(&run, config, &mut outcome, "sim", extra)?;
         Ok((outcome, final_metrics, averaged))
     });

@@ -7,7 +7,10 @@ use terrain_config::Config;
 use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, metrics, prior_map};
 use terrain_record::figures::FigureError;
 use terrain_record::poses::Pose;
-use terrain_record::rundir::{RunDir, RunDirError, RunLog, metrics_json};
+use terrain_record::rundir::{RunDir, RunDirError, RunLog};
+use terrain_record::summary::{
+    GridSummary, MetricsSummary, SurveySummary, SurveyTimings, to_json_text,
+};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 use terrain_sim::io::IoError;
@@ -33,6 +36,8 @@ pub enum SurveyError {
     Prior(#[from] PriorError),
     #[error("capture {frame}: {source}")]
     Fusion { frame: usize, source: FusionError },
+    #[error("summary.json: {0}")]
+    Summary(String),
 }
 
 /// What a finished survey reports.
@@ -153,26 +158,30 @@ fn survey_into(
     terrain_record::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
 
     let total: f64 = fusion_s.iter().sum();
-    let summary = serde_json::json!({
-        "command": "survey",
-        "seed": seed,
-        "ground_truth": truth.description,
-        "cluster_radius_cells": truth.cluster_radius_cells,
-        "grid": { "rows": grid.rows, "cols": grid.cols, "resolution_m": grid.resolution_m,
-                  "origin_x_m": grid.origin_x_m, "origin_y_m": grid.origin_y_m },
-        "frames": poses.len(),
-        "measurements": measurements,
-        "prior": metrics_json(&prior_metrics),
-        "final": metrics_json(&final_metrics),
-        "timings": {
-            "prior_build_s": prior_build_s,
-            "fusion_update_s": fusion_s,
-            "fusion_total_s": total,
-            "fusion_mean_s": if fusion_s.is_empty() { 0.0 } else { total / fusion_s.len() as f64 },
-            "fusion_max_s": fusion_s.iter().cloned().fold(0.0, f64::max),
+    let summary = SurveySummary {
+        command: "survey".to_string(),
+        seed,
+        ground_truth: truth.description.clone(),
+        cluster_radius_cells: truth.cluster_radius_cells,
+        grid: GridSummary::from(&grid),
+        frames: poses.len(),
+        measurements,
+        prior: MetricsSummary::from(&prior_metrics),
+        final_metrics: MetricsSummary::from(&final_metrics),
+        timings: SurveyTimings {
+            prior_build_s,
+            fusion_update_s: fusion_s.clone(),
+            fusion_total_s: total,
+            fusion_mean_s: if fusion_s.is_empty() {
+                0.0
+            } else {
+                total / fusion_s.len() as f64
+            },
+            fusion_max_s: fusion_s.iter().cloned().fold(0.0, f64::max),
         },
-    });
-    run.write_text("summary.json", &format!("{summary:#}\n"))?;
+    };
+    let text = to_json_text(&summary).map_err(|e| SurveyError::Summary(e.to_string()))?;
+    run.write_text("summary.json", &text)?;
     Ok(SurveyReport {
         out: PathBuf::new(),
         frames: poses.len(),

@@ -17,11 +17,10 @@ fn sim(args: &[&str], out: &std::path::Path) -> std::process::Output {
 }
 
 fn csv(path: &Path) -> Vec<Vec<String>> {
-    std::fs::read_to_string(path)
+    csv::Reader::from_path(path)
         .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(str::to_string).collect())
+        .records()
+        .map(|r| r.unwrap().iter().map(str::to_string).collect())
         .collect()
 }
 
@@ -39,6 +38,7 @@ fn every_planner_stays_in_bounds_and_budget() {
         for f in [
             "trajectory.csv",
             "plans.csv",
+            "plan_points.csv",
             "metrics.csv",
             "measurements.csv",
             "map_mean.npy",
@@ -98,6 +98,23 @@ fn every_planner_stays_in_bounds_and_budget() {
         );
         let plans = csv(&out.join("plans.csv"));
         assert_eq!(plans.len() as u64, summary["plans"].as_u64().unwrap());
+        // plan_points.csv: the lists in long form, one row per element of each plan.
+        let points = csv(&out.join("plan_points.csv"));
+        for p in &plans {
+            let count = |list: &str| {
+                points
+                    .iter()
+                    .filter(|q| q[0] == p[0] && q[1] == list)
+                    .count()
+            };
+            assert!(count("waypoints") >= 2, "{planner}: plan {p:?}");
+            assert!(count("segment_durations_s") >= 1, "{planner}: plan {p:?}");
+            assert_eq!(
+                count("measurement_times_s"),
+                p[7].parse::<usize>().unwrap(),
+                "{planner}: plan {p:?}"
+            );
+        }
         let evaluations: Vec<usize> = plans.iter().map(|p| p[8].parse().unwrap()).collect();
         match planner {
             // quick.toml's CMA-ES: population 8, 8 iterations, and the final mean (the

@@ -8,6 +8,7 @@ pub mod outcome;
 pub mod poses;
 pub mod report;
 pub mod rundir;
+pub mod summary;
 pub mod write;
 
 pub use outcome::{FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord};

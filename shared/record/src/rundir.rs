@@ -4,7 +4,6 @@
 //! that fails half-way never leaves a half-written directory behind.
 
 use crate::formats as io;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use terrain_mapping::Measurement;
 use terrain_mapping::metrics::MapMetrics;
@@ -137,35 +136,105 @@ impl RunLog {
         m: MapMetrics,
     ) {
         let (x, y, h) = pose;
-        for meas in batch {
-            let b = meas.block;
-            // `{}` prints the shortest string that parses back to the same f64: lossless.
-            let _ = writeln!(
-                self.measurements_csv,
-                "{frame},{t_s},{x},{y},{h},{},{},{},{},{},{}",
-                b.row, b.col, b.rows, b.cols, meas.value, meas.variance
-            );
-        }
-        let _ = writeln!(
-            self.metrics_csv,
-            "{t_s},{},{},{},{},{},{}",
-            m.trace, m.trace_interesting, m.rmse, m.wrmse, m.mll, m.wmll
+        // `{}` prints the shortest string that parses back to the same f64: lossless.
+        let prefix = [
+            frame.to_string(),
+            t_s.to_string(),
+            x.to_string(),
+            y.to_string(),
+            h.to_string(),
+        ];
+        append_rows(
+            &mut self.measurements_csv,
+            batch.iter().map(|meas| {
+                let b = meas.block;
+                let mut row = prefix.to_vec();
+                row.extend([
+                    b.row.to_string(),
+                    b.col.to_string(),
+                    b.rows.to_string(),
+                    b.cols.to_string(),
+                    meas.value.to_string(),
+                    meas.variance.to_string(),
+                ]);
+                row
+            }),
+        );
+        append_rows(
+            &mut self.metrics_csv,
+            [vec![
+                t_s.to_string(),
+                m.trace.to_string(),
+                m.trace_interesting.to_string(),
+                m.rmse.to_string(),
+                m.wrmse.to_string(),
+                m.mll.to_string(),
+                m.wmll.to_string(),
+            ]],
         );
         self.captures.push((t_s, x, y, h));
         self.metrics.push((t_s, m));
     }
 }
 
-/// Metrics as a JSON object.
-pub fn metrics_json(m: &MapMetrics) -> serde_json::Value {
-    serde_json::json!({
-        "trace": m.trace,
-        "trace_interesting": m.trace_interesting,
-        "rmse": m.rmse,
-        "wrmse": m.wrmse,
-        "mll": m.mll,
-        "wmll": m.wmll,
-    })
+/// Appends CSV rows (no header) to `text`.
+fn append_rows(text: &mut String, rows: impl IntoIterator<Item = Vec<String>>) {
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(Vec::new());
+    for row in rows {
+        // Writing to memory cannot fail.
+        let _ = w.write_record(&row);
+    }
+    if let Ok(bytes) = w.into_inner() {
+        text.push_str(&String::from_utf8_lossy(&bytes));
+    }
+}
+
+/// One row of `metrics.csv`.
+#[derive(Debug, Clone, Copy, serde::Deserialize)]
+struct MetricsRow {
+    t_s: f64,
+    trace: f64,
+    trace_interesting: f64,
+    rmse: f64,
+    wrmse: f64,
+    mll: f64,
+    wmll: f64,
+}
+
+/// Why a run's `metrics.csv` could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsCsvError {
+    #[error("expected the header `{METRICS_HEADER}`")]
+    Header,
+    #[error("{0}")]
+    Csv(#[from] csv::Error),
+}
+
+/// Reads a `metrics.csv` back: (time, metrics after that frame).
+pub fn read_metrics_csv(text: &str) -> Result<Vec<(f64, MapMetrics)>, MetricsCsvError> {
+    let mut reader = csv::Reader::from_reader(text.as_bytes());
+    let header: Vec<String> = reader.headers()?.iter().map(str::to_string).collect();
+    if header.join(",") != METRICS_HEADER {
+        return Err(MetricsCsvError::Header);
+    }
+    let mut curve = Vec::new();
+    for row in reader.deserialize::<MetricsRow>() {
+        let r = row?;
+        curve.push((
+            r.t_s,
+            MapMetrics {
+                trace: r.trace,
+                trace_interesting: r.trace_interesting,
+                rmse: r.rmse,
+                wrmse: r.wrmse,
+                mll: r.mll,
+                wmll: r.wmll,
+            },
+        ));
+    }
+    Ok(curve)
 }
 
 #[cfg(test)]

@@ -2,8 +2,11 @@
 
 use crate::figures::FigureError;
 use crate::outcome::{MissionOutcome, PlanRecord};
-use crate::rundir::{RunDir, RunDirError, RunLog, metrics_json};
-use std::fmt::Write as _;
+use crate::rundir::{RunDir, RunDirError, RunLog};
+use crate::summary::{
+    GridSummary, MetricsSummary, MissionSummary, MissionTimings, ReplanSummary, to_json_text,
+};
+use serde::Serialize;
 use terrain_config::Config;
 use terrain_mapping::metrics::MapMetrics;
 use terrain_mission::time_averaged_curve;
@@ -18,6 +21,10 @@ pub enum RecordError {
     RunDir(#[from] RunDirError),
     #[error("figure: {0}")]
     Figure(#[from] FigureError),
+    #[error("CSV: {0}")]
+    Csv(#[from] csv::Error),
+    #[error("summary.json: {0}")]
+    Json(#[from] serde_json::Error),
 }
 
 /// Time averages of every metric of a run on 0:0.1:budget.
@@ -25,70 +32,141 @@ pub fn time_averaged_metrics(log: &RunLog, budget_s: f64) -> MapMetrics {
     time_averaged_curve(&log.metrics, budget_s)
 }
 
-fn fmt_points(points: &[[f64; 3]]) -> String {
-    points
-        .iter()
-        .map(|p| format!("{} {} {}", p[0], p[1], p[2]))
-        .collect::<Vec<_>>()
-        .join(";")
+/// `plans.csv`: one row per plan, scalars only; the lists of each plan are in `plan_points.csv`.
+pub const PLANS_HEADER: [&str; 14] = [
+    "plan",
+    "t_start_s",
+    "duration_s",
+    "flown_s",
+    "objective",
+    "lattice_objective",
+    "gain",
+    "measurements",
+    "evaluations",
+    "lattice_evaluations",
+    "precompute_s",
+    "lattice_s",
+    "optimise_s",
+    "fallback",
+];
+
+/// `plan_points.csv`: the plans' lists in long form, one row per element.
+pub const PLAN_POINTS_HEADER: [&str; 7] = [
+    "plan",
+    "list",
+    "index",
+    "x_m",
+    "y_m",
+    "altitude_m",
+    "value_s",
+];
+
+fn csv_text(
+    header: &[&str],
+    rows: impl IntoIterator<Item = Vec<String>>,
+) -> Result<String, csv::Error> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(header)?;
+    for row in rows {
+        w.write_record(&row)?;
+    }
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    Ok(String::from_utf8_lossy(&bytes).into_owned())
 }
 
-fn fmt_list(v: &[f64]) -> String {
-    v.iter()
-        .map(|x| x.to_string())
-        .collect::<Vec<_>>()
-        .join(";")
+pub fn plans_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
+    csv_text(
+        &PLANS_HEADER,
+        plans.iter().map(|p| {
+            vec![
+                p.index.to_string(),
+                p.t_start_s.to_string(),
+                p.trajectory.duration().to_string(),
+                p.flown_s.to_string(),
+                p.objective.to_string(),
+                p.lattice_objective.to_string(),
+                p.gain.to_string(),
+                p.measurement_times_s.len().to_string(),
+                p.evaluations.to_string(),
+                p.lattice_evaluations.to_string(),
+                p.precompute_s.to_string(),
+                p.lattice_s.to_string(),
+                p.optimise_s.to_string(),
+                p.fallback.clone().unwrap_or_default(),
+            ]
+        }),
+    )
 }
 
-/// `plans.csv`: one row per plan; list fields are `;`-separated, points as `x y z`.
-pub const PLANS_HEADER: &str = "plan,t_start_s,duration_s,flown_s,objective,lattice_objective,gain,measurements,evaluations,lattice_evaluations,precompute_s,lattice_s,optimise_s,fallback,waypoints,lattice_waypoints,segment_durations_s,measurement_times_s";
-
-pub fn plans_csv(plans: &[PlanRecord]) -> String {
-    let mut s = format!("{PLANS_HEADER}\n");
+/// The lists of every plan, long form: `waypoints` and `lattice_waypoints` fill the three
+/// coordinates, `segment_durations_s` and `measurement_times_s` fill `value_s`; the other cells
+/// are empty.
+pub fn plan_points_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
+    let mut rows = Vec::new();
     for p in plans {
-        let _ = writeln!(
-            s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-            p.index,
-            p.t_start_s,
-            p.trajectory.duration(),
-            p.flown_s,
-            p.objective,
-            p.lattice_objective,
-            p.gain,
-            p.measurement_times_s.len(),
-            p.evaluations,
-            p.lattice_evaluations,
-            p.precompute_s,
-            p.lattice_s,
-            p.optimise_s,
-            p.fallback.as_deref().unwrap_or("").replace(',', ";"),
-            fmt_points(&p.waypoints),
-            fmt_points(&p.lattice_waypoints),
-            fmt_list(p.trajectory.segment_durations()),
-            fmt_list(&p.measurement_times_s),
-        );
+        let plan = p.index.to_string();
+        for (list, points) in [
+            ("waypoints", &p.waypoints),
+            ("lattice_waypoints", &p.lattice_waypoints),
+        ] {
+            for (i, q) in points.iter().enumerate() {
+                rows.push(vec![
+                    plan.clone(),
+                    list.to_string(),
+                    i.to_string(),
+                    q[0].to_string(),
+                    q[1].to_string(),
+                    q[2].to_string(),
+                    String::new(),
+                ]);
+            }
+        }
+        for (list, values) in [
+            ("segment_durations_s", p.trajectory.segment_durations()),
+            ("measurement_times_s", &p.measurement_times_s[..]),
+        ] {
+            for (i, v) in values.iter().enumerate() {
+                rows.push(vec![
+                    plan.clone(),
+                    list.to_string(),
+                    i.to_string(),
+                    String::new(),
+                    String::new(),
+                    String::new(),
+                    v.to_string(),
+                ]);
+            }
+        }
     }
-    s
+    csv_text(&PLAN_POINTS_HEADER, rows)
 }
 
-pub fn trajectory_csv(path: &[(f64, [f64; 3])]) -> String {
-    let mut s = String::from("t_s,x_m,y_m,altitude_m\n");
-    for (t, p) in path {
-        let _ = writeln!(s, "{t},{},{},{}", p[0], p[1], p[2]);
-    }
-    s
+/// `trajectory.csv`: the flown path, `{}` formatting (the shortest text that reads back as the
+/// same f64).
+pub fn trajectory_csv(path: &[(f64, [f64; 3])]) -> Result<String, csv::Error> {
+    csv_text(
+        &["t_s", "x_m", "y_m", "altitude_m"],
+        path.iter().map(|(t, p)| {
+            vec![
+                t.to_string(),
+                p[0].to_string(),
+                p[1].to_string(),
+                p[2].to_string(),
+            ]
+        }),
+    )
 }
 
 /// Writes a mission's run directory (everything but `processes.json`); `command` names what
-/// produced it in `summary.json`, whose top level also takes the keys of `extra` (an object).
+/// produced it in `summary.json`, whose top level also takes the keys of `extra` (a struct or a
+/// JSON object).
 /// Returns the final and time-averaged metrics.
-pub fn write_outcome(
+pub fn write_outcome<E: Serialize>(
     run: &RunDir,
     config: &Config,
     o: &mut MissionOutcome,
     command: &str,
-    extra: serde_json::Value,
+    extra: E,
 ) -> Result<(MapMetrics, MapMetrics), RecordError> {
     let grid = o.map.grid;
     let n = grid.cells();
@@ -98,8 +176,9 @@ pub fn write_outcome(
     run.write_npy("map_cov.npy", n, n, o.map.covariance())?;
     run.write_text("measurements.csv", &o.log.measurements_csv)?;
     run.write_text("metrics.csv", &o.log.metrics_csv)?;
-    run.write_text("trajectory.csv", &trajectory_csv(&o.trajectory))?;
-    run.write_text("plans.csv", &plans_csv(&o.plans))?;
+    run.write_text("trajectory.csv", &trajectory_csv(&o.trajectory)?)?;
+    run.write_text("plans.csv", &plans_csv(&o.plans)?)?;
+    run.write_text("plan_points.csv", &plan_points_csv(&o.plans)?)?;
     crate::report::map_figures(run, config, &grid, &o.truth.values, &o.map, &o.log)?;
     crate::report::mission_figures(run, config, o)?;
 
@@ -110,60 +189,50 @@ pub fn write_outcome(
         .map(|(_, m)| *m)
         .unwrap_or(o.prior_metrics);
     let averaged = time_averaged_metrics(&o.log, config.flight.budget_s);
-    let fusion_total: f64 = o.fusion_s.iter().sum();
-    let replans: Vec<serde_json::Value> = o
+    let replans = o
         .plans
         .iter()
-        .map(|p| {
-            serde_json::json!({
-                "plan": p.index,
-                "t_start_s": p.t_start_s,
-                "evaluations": p.evaluations,
-                "lattice_evaluations": p.lattice_evaluations,
-                "precompute_s": p.precompute_s,
-                "lattice_s": p.lattice_s,
-                "optimise_s": p.optimise_s,
-                "objective": finite_or_null(p.objective),
-                "lattice_objective": finite_or_null(p.lattice_objective),
-                "fallback": p.fallback,
-            })
+        .map(|p| ReplanSummary {
+            plan: p.index,
+            t_start_s: p.t_start_s,
+            evaluations: p.evaluations,
+            lattice_evaluations: p.lattice_evaluations,
+            precompute_s: p.precompute_s,
+            lattice_s: p.lattice_s,
+            optimise_s: p.optimise_s,
+            objective: finite(p.objective),
+            lattice_objective: finite(p.lattice_objective),
+            fallback: p.fallback.clone(),
         })
         .collect();
-    let mut summary = serde_json::json!({
-        "command": command,
-        "planner": o.planner.name(),
-        "seed": o.seed,
-        "ground_truth": o.truth.description,
-        "cluster_radius_cells": o.truth.cluster_radius_cells,
-        "grid": { "rows": grid.rows, "cols": grid.cols, "resolution_m": grid.resolution_m,
-                  "origin_x_m": grid.origin_x_m, "origin_y_m": grid.origin_y_m },
-        "budget_s": config.flight.budget_s,
-        "mission_time_s": o.mission_time_s,
-        "frames": o.log.metrics.len(),
-        "measurements": o.log.measurements_csv.lines().count() - 1,
-        "plans": o.plans.len(),
-        "prior": metrics_json(&o.prior_metrics),
-        "final": metrics_json(&final_metrics),
-        "time_averaged": metrics_json(&averaged),
-        "timings": {
-            "prior_build_s": o.prior_build_s,
-            "fusion_update_s": o.fusion_s,
-            "fusion_total_s": fusion_total,
-            "replans": replans,
-            "evaluations_total": o.plans.iter().map(|p| p.evaluations).sum::<usize>(),
+    let summary = MissionSummary {
+        command: command.to_string(),
+        planner: o.planner.name().to_string(),
+        seed: o.seed,
+        ground_truth: o.truth.description.clone(),
+        cluster_radius_cells: o.truth.cluster_radius_cells,
+        grid: GridSummary::from(&grid),
+        budget_s: config.flight.budget_s,
+        mission_time_s: o.mission_time_s,
+        frames: o.log.metrics.len(),
+        measurements: o.log.measurements_csv.lines().count() - 1,
+        plans: o.plans.len(),
+        prior: MetricsSummary::from(&o.prior_metrics),
+        final_metrics: MetricsSummary::from(&final_metrics),
+        time_averaged: MetricsSummary::from(&averaged),
+        timings: MissionTimings {
+            prior_build_s: o.prior_build_s,
+            fusion_update_s: o.fusion_s.clone(),
+            fusion_total_s: o.fusion_s.iter().sum(),
+            replans,
+            evaluations_total: o.plans.iter().map(|p| p.evaluations).sum::<usize>(),
         },
-    });
-    if let (Some(dst), serde_json::Value::Object(src)) = (summary.as_object_mut(), extra) {
-        dst.extend(src);
-    }
-    run.write_text("summary.json", &format!("{summary:#}\n"))?;
+        extra,
+    };
+    run.write_text("summary.json", &to_json_text(&summary)?)?;
     Ok((final_metrics, averaged))
 }
 
-fn finite_or_null(v: f64) -> serde_json::Value {
-    if v.is_finite() {
-        serde_json::json!(v)
-    } else {
-        serde_json::Value::Null
-    }
+fn finite(v: f64) -> Option<f64> {
+    v.is_finite().then_some(v)
 }

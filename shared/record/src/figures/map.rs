@@ -1,0 +1,369 @@
+//! Heat maps of one map layer and the colour bar.
+
+use super::*;
+
+/// Draws one map figure (title, heat map, overlays, colour bar) filling `area`; returns where the
+/// heat map went, in image pixels.
+pub(crate) fn draw_map<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    grid: &Grid,
+    values: &[f64],
+    spec: &MapSpec,
+) -> Result<PlotRect, FigureError> {
+    let mask = layer_mask(grid, values, spec.hatch.as_ref())?;
+    let (lo, hi) = value_range(values, spec.range)?;
+    let (x_min, x_max, y_min, y_max) = grid.extent();
+    let fonts = Fonts::for_area(area.dim_in_pixel(), (800.0, 700.0));
+    let tick_style = text_style(fonts.tick);
+    let label_style = text_style(fonts.label);
+
+    area.fill(&WHITE)?;
+    let body = if spec.title.is_empty() {
+        area.clone()
+    } else {
+        area.titled(&spec.title, text_style(fonts.title))?
+    };
+    let (body_w, body_h) = body.dim_in_pixel();
+    let (body_w, body_h) = (body_w as i32, body_h as i32);
+
+    let bar = ColourBar::measure(
+        &body,
+        &fonts,
+        18.0,
+        spec.colormap,
+        (lo, hi),
+        &spec.colorbar_label,
+    );
+    let bar_column = bar.column;
+    let (map_area, bar_area) = body.split_horizontally(body_w - bar_column);
+
+    // Map plot: keep one metre equally long on both axes, push the map next to the colour bar.
+    let margin = fonts.px(12.0);
+    let x_axis_h = (fonts.tick * 1.2 + fonts.label * 1.4).round() as i32 + fonts.px(14.0);
+    let widest_y = [y_min, y_max, 0.5 * (y_min + y_max)]
+        .iter()
+        .map(|&v| text_width(&body, &format!("{}0", compact(v)), &tick_style))
+        .max()
+        .unwrap_or(0);
+    let y_axis_w = widest_y + (fonts.label * 1.4).round() as i32 + fonts.px(14.0);
+    let (map_w, _) = map_area.dim_in_pixel();
+    let avail_w = map_w as i32 - y_axis_w - 2 * margin;
+    let avail_h = body_h - x_axis_h - 2 * margin;
+    if avail_w < 8 || avail_h < 8 {
+        let (width, height) = area.dim_in_pixel();
+        return Err(FigureError::InvalidSize { width, height });
+    }
+    let (extent_w, extent_h) = (x_max - x_min, y_max - y_min);
+    let px_per_m = (f64::from(avail_w) / extent_w).min(f64::from(avail_h) / extent_h);
+    let plot_w = ((extent_w * px_per_m).floor() as i32).clamp(1, avail_w);
+    let plot_h = ((extent_h * px_per_m).floor() as i32).clamp(1, avail_h);
+    let spare_w = avail_w - plot_w;
+    let spare_h = avail_h - plot_h;
+
+    let mut chart = ChartBuilder::on(&map_area)
+        .margin_left(margin + spare_w)
+        .margin_right(margin)
+        .margin_top(margin + spare_h / 2)
+        .margin_bottom(margin + spare_h - spare_h / 2)
+        .x_label_area_size(x_axis_h)
+        .y_label_area_size(y_axis_w)
+        .build_cartesian_2d(x_min..x_max, y_min..y_max)?;
+    let axis_label = |v: &f64| compact(snap_zero(*v, extent_w.max(extent_h)));
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_label_formatter(&axis_label)
+        .y_label_formatter(&axis_label)
+        .x_desc(spec.x_label.as_str())
+        .y_desc(spec.y_label.as_str())
+        .label_style(tick_style.clone())
+        .axis_desc_style(label_style.clone())
+        .x_labels(7)
+        .y_labels(7)
+        .draw()?;
+
+    // Heat map, one pixel at a time: pixel row 0 is the top of the plot, i.e. the highest y.
+    let plot = chart.plotting_area().strip_coord_spec();
+    let (px_range, py_range) = plot.get_pixel_range();
+    let (pw, ph) = (px_range.len().max(1), py_range.len().max(1));
+    let hatch_period = fonts.px(11.0).max(5) as usize;
+    let hatch_width = fonts.px(1.5).max(1) as usize;
+    for py in 0..ph {
+        let y = y_max - (py as f64 + 0.5) / ph as f64 * extent_h;
+        let row = cell_index(y - y_min, grid.resolution_m, grid.rows);
+        for px in 0..pw {
+            let x = x_min + (px as f64 + 0.5) / pw as f64 * extent_w;
+            let col = cell_index(x - x_min, grid.resolution_m, grid.cols);
+            let index = row * grid.cols + col;
+            let v = values[index];
+            let mut colour = if v.is_finite() {
+                spec.colormap.colour((v - lo) / (hi - lo))
+            } else {
+                MISSING
+            };
+            if mask.as_ref().is_some_and(|m| m[index]) {
+                colour = blend(colour, WHITE, 0.4);
+                if (px + py) % hatch_period < hatch_width {
+                    colour = blend(colour, HATCH_LINE, 0.6);
+                }
+            }
+            plot.draw_pixel((px as i32, py as i32), &colour)?;
+        }
+    }
+    plot.draw(&Rectangle::new(
+        [(0, 0), (pw as i32 - 1, ph as i32 - 1)],
+        BLACK.stroke_width(1),
+    ))?;
+
+    // Overlays in world coordinates, clipped to the map.
+    let bounds = (x_min, x_max, y_min, y_max);
+    for piece in clip_polyline(&spec.path, bounds) {
+        chart.draw_series(std::iter::once(PathElement::new(
+            piece.clone(),
+            WHITE.stroke_width(fonts.px(5.0) as u32),
+        )))?;
+        chart.draw_series(std::iter::once(PathElement::new(
+            piece,
+            PATH_COLOUR.stroke_width(fonts.px(2.0) as u32),
+        )))?;
+    }
+    let radius = fonts.px(4.5);
+    let inside = spec.points.iter().copied().filter(|&(x, y)| {
+        x.is_finite()
+            && y.is_finite()
+            && (x_min..=x_max).contains(&x)
+            && (y_min..=y_max).contains(&y)
+    });
+    for p in inside {
+        chart.draw_series(std::iter::once(Circle::new(
+            p,
+            radius,
+            POINT_COLOUR.filled(),
+        )))?;
+        chart.draw_series(std::iter::once(Circle::new(
+            p,
+            radius,
+            WHITE.stroke_width(1),
+        )))?;
+    }
+
+    // Colour bar, aligned with the plot rows.
+    let (_, bar_y0) = bar_area.get_base_pixel();
+    let top = py_range.start - bar_y0;
+    bar.draw(&bar_area, (top, ph as i32), &fonts)?;
+
+    Ok(PlotRect {
+        x: px_range,
+        y: py_range,
+    })
+}
+
+/// Index of the cell containing offset `d` metres from the grid edge, clamped to `0..n`.
+pub(crate) fn cell_index(d: f64, resolution: f64, n: usize) -> usize {
+    let i = (d / resolution).floor();
+    if i <= 0.0 { 0 } else { (i as usize).min(n - 1) }
+}
+
+/// Horizontal layout of the colour bar column, in pixels from its left edge.
+pub(crate) struct ColourBarGeometry {
+    pub(crate) gap: i32,
+    pub(crate) width: i32,
+    pub(crate) tick_len: i32,
+    pub(crate) text_gap: i32,
+}
+
+/// The colour bar of a map or flight figure, measured once to reserve its column and then drawn.
+pub(crate) struct ColourBar<'a> {
+    geometry: ColourBarGeometry,
+    colormap: Colormap,
+    range: (f64, f64),
+    ticks: Vec<(f64, String)>,
+    label: &'a str,
+    /// Width of the whole column (gap, bar, ticks, tick labels, label, margin) in pixels.
+    pub(crate) column: i32,
+}
+
+impl<'a> ColourBar<'a> {
+    /// Lays out the bar for a figure `body`, `gap` base pixels from the plot.
+    pub(crate) fn measure<DB: DrawingBackend>(
+        body: &DrawingArea<DB, Shift>,
+        fonts: &Fonts,
+        gap: f64,
+        colormap: Colormap,
+        (lo, hi): (f64, f64),
+        label: &'a str,
+    ) -> Self {
+        let tick_style = text_style(fonts.tick);
+        let (values, step) = nice_ticks(lo, hi, 6);
+        let ticks: Vec<(f64, String)> = values.iter().map(|&v| (v, format_tick(v, step))).collect();
+        let widest_tick = ticks
+            .iter()
+            .map(|(_, t)| text_width(body, t, &tick_style))
+            .max()
+            .unwrap_or(0);
+        let geometry = ColourBarGeometry {
+            gap: fonts.px(gap),
+            width: fonts.px(24.0),
+            tick_len: fonts.px(6.0),
+            text_gap: fonts.px(5.0),
+        };
+        let label_w = if label.is_empty() {
+            0
+        } else {
+            (fonts.label * 1.6).round() as i32
+        };
+        let g = &geometry;
+        let column =
+            g.gap + g.width + g.tick_len + g.text_gap + widest_tick + label_w + fonts.px(10.0);
+        let (body_w, _) = body.dim_in_pixel();
+        Self {
+            column: column.min(body_w as i32 / 2),
+            geometry,
+            colormap,
+            range: (lo, hi),
+            ticks,
+            label,
+        }
+    }
+
+    /// Draws the bar in `area` (its column): a vertical gradient over `(top, height)` pixels,
+    /// ticks with labels on its right and the rotated label beyond them.
+    pub(crate) fn draw<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, Shift>,
+        (top, height): (i32, i32),
+        fonts: &Fonts,
+    ) -> Result<(), FigureError> {
+        let (lo, hi) = self.range;
+        let bar = &self.geometry;
+        let x0 = bar.gap;
+        let x1 = bar.gap + bar.width;
+        let height = height.max(1);
+        for i in 0..height {
+            let t = 1.0 - (f64::from(i) + 0.5) / f64::from(height);
+            let colour = self.colormap.colour(t);
+            for x in x0..x1 {
+                area.draw_pixel((x, top + i), &colour)?;
+            }
+        }
+        area.draw(&Rectangle::new(
+            [(x0 - 1, top - 1), (x1, top + height)],
+            BLACK.stroke_width(1),
+        ))?;
+        let tick_style = text_style(fonts.tick).pos(Pos::new(HPos::Left, VPos::Center));
+        let mut right = x1 + bar.tick_len + bar.text_gap;
+        let mut text_right = right;
+        for (v, text) in &self.ticks {
+            let y = top + ((hi - v) / (hi - lo) * f64::from(height - 1)).round() as i32;
+            area.draw(&PathElement::new(
+                vec![(x1, y), (x1 + bar.tick_len, y)],
+                BLACK.stroke_width(1),
+            ))?;
+            area.draw_text(text, &tick_style, (right, y))?;
+            text_right = text_right.max(right + text_width(area, text, &tick_style));
+        }
+        right = text_right;
+        if !self.label.is_empty() {
+            let style = text_style(fonts.label)
+                .pos(Pos::new(HPos::Center, VPos::Center))
+                .transform(FontTransform::Rotate270);
+            let x = right + (fonts.label * 0.9).round() as i32;
+            area.draw_text(self.label, &style, (x, top + height / 2))?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks a map layer against its grid and returns the hatch mask (cells below the threshold).
+pub(crate) fn layer_mask(
+    grid: &Grid,
+    values: &[f64],
+    hatch: Option<&Hatch>,
+) -> Result<Option<Vec<bool>>, FigureError> {
+    let cells = check_grid(grid)?;
+    if values.len() != cells {
+        return Err(FigureError::LengthMismatch {
+            what: "map values vs grid cells",
+            expected: cells,
+            actual: values.len(),
+        });
+    }
+    let mask = match hatch {
+        None => None,
+        Some(hatch) => {
+            let source = hatch.values.as_deref().unwrap_or(values);
+            if source.len() != cells {
+                return Err(FigureError::LengthMismatch {
+                    what: "hatch values vs grid cells",
+                    expected: cells,
+                    actual: source.len(),
+                });
+            }
+            Some(
+                source
+                    .iter()
+                    .map(|v| *v < hatch.threshold)
+                    .collect::<Vec<_>>(),
+            )
+        }
+    };
+    Ok(mask)
+}
+
+/// Round-numbered ticks covering `lo..=hi`, about `target` of them, and their spacing.
+pub(crate) fn nice_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, f64) {
+    let span = hi - lo;
+    if !(span.is_finite() && span > 0.0) || target == 0 {
+        return (vec![lo], 1.0);
+    }
+    let raw = span / target as f64;
+    let magnitude = 10f64.powf(raw.log10().floor());
+    let step = magnitude
+        * match raw / magnitude {
+            f if f < 1.5 => 1.0,
+            f if f < 3.0 => 2.0,
+            f if f < 7.0 => 5.0,
+            _ => 10.0,
+        };
+    let first = (lo / step).ceil();
+    let ticks = (0..=4 * target)
+        .map(|i| (first + i as f64) * step)
+        .take_while(|&v| v <= hi + step * 1e-9)
+        .map(|v| if v.abs() < step * 1e-9 { 0.0 } else { v })
+        .collect();
+    (ticks, step)
+}
+
+/// A tick label for `v` on an axis with tick spacing `step`: fixed decimals when they fit,
+/// scientific notation for very small or very large numbers.
+pub(crate) fn format_tick(v: f64, step: f64) -> String {
+    let decimals = (-step.log10().floor()).max(0.0) as usize;
+    if decimals > 4 || v.abs() >= 1e5 {
+        return compact(v);
+    }
+    format!("{v:.decimals$}")
+}
+
+/// `v`, or 0 if it is a rounding error away from 0 on an axis `span` long (tick positions
+/// computed as start + i * step land on -2.2e-16 instead of 0).
+pub(crate) fn snap_zero(v: f64, span: f64) -> f64 {
+    if v.abs() <= 1e-9 * span.abs() { 0.0 } else { v }
+}
+
+/// `v` with four significant digits, plain in 1e-3..1e5 and scientific outside.
+pub(crate) fn compact(v: f64) -> String {
+    if v == 0.0 {
+        return "0".to_owned();
+    }
+    if !v.is_finite() {
+        return format!("{v}");
+    }
+    let digits = v.abs().log10().floor() as i32;
+    let scale = 10f64.powi(3 - digits);
+    let r = (v * scale).round() / scale;
+    if (1e-3..1e5).contains(&r.abs()) {
+        format!("{r}")
+    } else {
+        format!("{r:e}")
+    }
+}

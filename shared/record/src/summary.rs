@@ -1,0 +1,205 @@
+//! `summary.json`, typed: every key is a field of a serde struct, so writing and reading agree
+//! at compile time. Non-finite numbers are written as `null` and read back as NaN.
+
+use serde::{Deserialize, Deserializer, Serialize};
+use terrain_mapping::Grid;
+use terrain_mapping::metrics::MapMetrics;
+
+fn nan_for_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// The six map metrics.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct MetricsSummary {
+    #[serde(deserialize_with = "nan_for_null")]
+    pub trace: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub trace_interesting: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub rmse: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub wrmse: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub mll: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub wmll: f64,
+}
+
+impl From<&MapMetrics> for MetricsSummary {
+    fn from(m: &MapMetrics) -> Self {
+        Self {
+            trace: m.trace,
+            trace_interesting: m.trace_interesting,
+            rmse: m.rmse,
+            wrmse: m.wrmse,
+            mll: m.mll,
+            wmll: m.wmll,
+        }
+    }
+}
+
+impl From<MetricsSummary> for MapMetrics {
+    fn from(m: MetricsSummary) -> Self {
+        Self {
+            trace: m.trace,
+            trace_interesting: m.trace_interesting,
+            rmse: m.rmse,
+            wrmse: m.wrmse,
+            mll: m.mll,
+            wmll: m.wmll,
+        }
+    }
+}
+
+/// The map grid.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct GridSummary {
+    pub rows: usize,
+    pub cols: usize,
+    pub resolution_m: f64,
+    pub origin_x_m: f64,
+    pub origin_y_m: f64,
+}
+
+impl From<&Grid> for GridSummary {
+    fn from(g: &Grid) -> Self {
+        Self {
+            rows: g.rows,
+            cols: g.cols,
+            resolution_m: g.resolution_m,
+            origin_x_m: g.origin_x_m,
+            origin_y_m: g.origin_y_m,
+        }
+    }
+}
+
+/// One replan's timings and objective.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ReplanSummary {
+    pub plan: usize,
+    pub t_start_s: f64,
+    pub evaluations: usize,
+    pub lattice_evaluations: usize,
+    pub precompute_s: f64,
+    pub lattice_s: f64,
+    pub optimise_s: f64,
+    pub objective: Option<f64>,
+    pub lattice_objective: Option<f64>,
+    pub fallback: Option<String>,
+}
+
+/// A mission's timings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MissionTimings {
+    pub prior_build_s: f64,
+    pub fusion_update_s: Vec<f64>,
+    pub fusion_total_s: f64,
+    pub replans: Vec<ReplanSummary>,
+    pub evaluations_total: usize,
+}
+
+/// `summary.json` of a mission (`sim` or `mission`); `extra` adds its keys at the top level
+/// (`mission_wall_s` for `sim`, the pipeline's counters for `mission`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MissionSummary<E> {
+    pub command: String,
+    pub planner: String,
+    pub seed: u64,
+    pub ground_truth: String,
+    pub cluster_radius_cells: Option<usize>,
+    pub grid: GridSummary,
+    pub budget_s: f64,
+    pub mission_time_s: f64,
+    pub frames: usize,
+    pub measurements: usize,
+    pub plans: usize,
+    pub prior: MetricsSummary,
+    #[serde(rename = "final")]
+    pub final_metrics: MetricsSummary,
+    pub time_averaged: MetricsSummary,
+    pub timings: MissionTimings,
+    #[serde(flatten)]
+    pub extra: E,
+}
+
+/// The top-level key `sim` adds.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct SimExtra {
+    /// Wall time of the simulated flight (planning, fusion, metrics), not of the writing.
+    #[serde(deserialize_with = "nan_for_null")]
+    pub mission_wall_s: f64,
+}
+
+/// A survey's timings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SurveyTimings {
+    pub prior_build_s: f64,
+    pub fusion_update_s: Vec<f64>,
+    pub fusion_total_s: f64,
+    pub fusion_mean_s: f64,
+    pub fusion_max_s: f64,
+}
+
+/// `summary.json` of a survey.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SurveySummary {
+    pub command: String,
+    pub seed: u64,
+    pub ground_truth: String,
+    pub cluster_radius_cells: Option<usize>,
+    pub grid: GridSummary,
+    pub frames: usize,
+    pub measurements: usize,
+    pub prior: MetricsSummary,
+    #[serde(rename = "final")]
+    pub final_metrics: MetricsSummary,
+    pub timings: SurveyTimings,
+}
+
+/// The text of a summary: pretty JSON with sorted keys and a final newline.
+pub fn to_json_text<T: Serialize>(summary: &T) -> Result<String, serde_json::Error> {
+    // Through a Value so that the keys come out sorted, whatever the field order.
+    let value = serde_json::to_value(summary)?;
+    Ok(format!("{value:#}\n"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_metrics_are_null_and_read_back_as_nan() {
+        let m = MetricsSummary {
+            trace: 1.5,
+            trace_interesting: f64::NAN,
+            rmse: 0.1,
+            wrmse: f64::INFINITY,
+            mll: -1.0,
+            wmll: -2.0,
+        };
+        let text = to_json_text(&m).unwrap();
+        assert!(text.contains("\"trace_interesting\": null"), "{text}");
+        let back: MetricsSummary = serde_json::from_str(&text).unwrap();
+        assert!(back.trace_interesting.is_nan() && back.wrmse.is_nan());
+        assert_eq!(back.trace, 1.5);
+    }
+
+    #[test]
+    fn a_missing_key_is_an_error_not_a_nan() {
+        let e = serde_json::from_str::<MetricsSummary>(
+            r#"{"trace": 1, "trace_interesting": 1, "rmse": 1, "wrmse": 1, "mll": 1}"#,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("wmll"), "{e}");
+    }
+
+    #[test]
+    fn sim_extra_is_a_top_level_key() {
+        let text = to_json_text(&SimExtra {
+            mission_wall_s: 2.5,
+        })
+        .unwrap();
+        assert_eq!(text, "{\n  \"mission_wall_s\": 2.5\n}\n");
+    }
+}
