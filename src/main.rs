@@ -442,7 +442,7 @@ fn print_sim_report(r: &terrain_ipp::sim::SimReport) {
         o.plans.len(),
         o.log.metrics.len(),
         o.mission_time_s,
-        o.plans.iter().map(|p| p.evaluations).sum::<usize>()
+        o.plans.iter().map(|p| p.step.evaluations).sum::<usize>()
     );
     println!(
         "{:<14} {:>10} {:>8} {:>8} {:>8} {:>8}",

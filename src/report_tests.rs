@@ -1,52 +1,22 @@
 //! The mission figures of `terrain_record::report` on real missions flown by [`crate::sim::fly`].
 
 use crate::sim::fly;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use terrain_config::Config;
 use terrain_mission::PlannerChoice;
 use terrain_record::RunDir;
 use terrain_record::report::mission_figures;
-
-/// A scratch folder under the system temp dir, removed when dropped.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("terrain-report-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use terrain_record::testing::{TempDir, decode};
 
 fn quick() -> Config {
     Config::from_toml_str(include_str!("../configs/quick.toml"), "quick").unwrap()
 }
 
-/// Decodes an 8-bit RGB PNG: (width, height, number of distinct colours).
-fn decode(path: &Path) -> (u32, u32, usize) {
-    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
-    let mut reader = png::Decoder::new(file).read_info().unwrap();
-    let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
-    let info = reader.next_frame(&mut rgb).unwrap();
-    assert_eq!(info.color_type, png::ColorType::Rgb);
-    assert_eq!(info.bit_depth, png::BitDepth::Eight);
-    rgb.truncate(info.buffer_size());
-    let colours: std::collections::HashSet<&[u8]> = rgb.chunks_exact(3).collect();
-    (info.width, info.height, colours.len())
-}
-
 /// Checks a figure's size and that it is far from a single colour.
 fn check(run: &RunDir, name: &str, size: (u32, u32)) {
-    let (w, h, colours) = decode(&run.file(name));
-    assert_eq!((w, h), size, "{name}");
+    let image = decode(&run.file(name));
+    let colours = image.distinct_colours();
+    assert_eq!((image.width, image.height), size, "{name}");
     assert!(colours > 20, "{name} has only {colours} colours");
 }
 
@@ -79,7 +49,7 @@ fn a_lattice_mission_gives_four_valid_figures() {
         outcome.frames.len() >= 3,
         "the quick mission should capture a few frames"
     );
-    let scratch = Scratch::new("full");
+    let scratch = TempDir::new("full");
     let run = RunDir::create(&scratch.0.join("run")).unwrap();
     mission_figures(&run, &config, &outcome).unwrap();
     keep(&run, "lattice");
@@ -101,7 +71,7 @@ fn short_mission(k: usize) {
     let t = o.log.captures.last().map_or(0.0, |c| c.0);
     o.trajectory.retain(|s| k > 0 && s.0 <= t);
     o.mission_time_s = t;
-    let scratch = Scratch::new(&format!("short{k}"));
+    let scratch = TempDir::new(&format!("short{k}"));
     let run = RunDir::create(&scratch.0.join("run")).unwrap();
     mission_figures(&run, &config, &o).unwrap();
     keep(&run, &format!("short{k}"));
@@ -149,7 +119,7 @@ fn render_paper_samples() {
     let config =
         Config::from_toml_str(include_str!("../configs/paper-sim.toml"), "paper-sim").unwrap();
     let outcome = fly(&config, PlannerChoice::Lattice, 1, &mut |_| {}).unwrap();
-    let scratch = Scratch::new("paper");
+    let scratch = TempDir::new("paper");
     let run = RunDir::create(&scratch.0.join("run")).unwrap();
     mission_figures(&run, &config, &outcome).unwrap();
     std::fs::create_dir_all(&dir).unwrap();

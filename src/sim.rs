@@ -6,34 +6,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
-use terrain_mapping::{FusionError, Par, PriorError, SensorModel, prior_map};
+use terrain_mapping::{Par, SensorModel, prior_map};
 use terrain_mission::{PlannerChoice, StepError, captures, plan_end, plan_step, replan_settings};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
 use terrain_record::summary::SimExtra;
 use terrain_record::{
-    FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RecordError, RunDir, RunDirError,
-    write_outcome,
+    FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RunDir, write_outcome,
 };
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
-use terrain_sim::io::IoError;
 
-#[derive(Debug, thiserror::Error)]
-pub enum MissionError {
-    #[error(transparent)]
-    Io(#[from] IoError),
-    #[error(transparent)]
-    RunDir(#[from] RunDirError),
-    #[error(transparent)]
-    Record(#[from] RecordError),
-    #[error("GP prior: {0}")]
-    Prior(#[from] PriorError),
-    #[error(transparent)]
-    Step(#[from] StepError),
-    #[error("capture at t = {t_s} s: {source}")]
-    Fusion { t_s: f64, source: FusionError },
-}
+/// The mission's error is the front end's.
+pub type MissionError = crate::RunError;
 
 /// Flies a mission in simulation; `progress` receives human-readable lines.
 pub fn fly(
@@ -125,19 +110,26 @@ pub fn fly(
             ));
         }
         let end = plan_end(time, duration, budget, sites.cut);
-        let plan = PlanRecord::from_step(index, time, step, times, end.flown_s);
+        let plan = PlanRecord {
+            index,
+            t_start_s: time,
+            step,
+            measurement_times_s: times,
+            flown_s: end.flown_s,
+        };
         progress(&format!(
             "plan {index}: {} waypoints, {:.1} s ({:.1} s flown), {} evaluations in {replan_s:.2} s{}",
-            plan.waypoints.len(),
+            plan.step.waypoints.len(),
             duration,
             end.flown_s,
-            plan.evaluations,
-            plan.fallback
+            plan.step.evaluations,
+            plan.step
+                .fallback
                 .as_deref()
                 .map(|f| format!(" ({f})"))
                 .unwrap_or_default()
         ));
-        position = plan.trajectory.position(end.flown_s);
+        position = plan.step.trajectory.position(end.flown_s);
         record.plan(plan, end.end_s);
         time += duration;
         // Coverage flies its one pattern; the planners replan until the budget is spent.

@@ -4,41 +4,17 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
-use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, metrics, prior_map};
-use terrain_record::figures::FigureError;
+use terrain_mapping::{GaussianMap, Par, SensorModel, metrics, prior_map};
 use terrain_record::poses::Pose;
-use terrain_record::rundir::{RunDir, RunDirError, RunLog};
+use terrain_record::rundir::{RunDir, RunLog};
 use terrain_record::summary::{
     GridSummary, MetricsSummary, SurveySummary, SurveyTimings, to_json_text,
 };
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
-use terrain_sim::io::IoError;
 
-#[derive(Debug, thiserror::Error)]
-pub enum SurveyError {
-    #[error("{path} line {line}: {field} = {value} is outside the flight bounds [{lo}, {hi}]")]
-    PoseOutOfBounds {
-        path: PathBuf,
-        line: usize,
-        field: &'static str,
-        value: f64,
-        lo: f64,
-        hi: f64,
-    },
-    #[error(transparent)]
-    Io(#[from] IoError),
-    #[error(transparent)]
-    RunDir(#[from] RunDirError),
-    #[error("figure: {0}")]
-    Figure(#[from] FigureError),
-    #[error("GP prior: {0}")]
-    Prior(#[from] PriorError),
-    #[error("capture {frame}: {source}")]
-    Fusion { frame: usize, source: FusionError },
-    #[error("summary.json: {0}")]
-    Summary(String),
-}
+/// The survey's error is the front end's.
+pub type SurveyError = crate::RunError;
 
 /// What a finished survey reports.
 #[derive(Debug, Clone)]
@@ -131,7 +107,7 @@ fn survey_into(
         let batch = camera.capture(&grid, &truth.values, p.x_m, p.y_m, p.altitude_m);
         let t = Instant::now();
         map.fuse(&batch)
-            .map_err(|source| SurveyError::Fusion { frame: k, source })?;
+            .map_err(|source| SurveyError::SurveyFusion { frame: k, source })?;
         fusion_s.push(t.elapsed().as_secs_f64());
         measurements += batch.len();
         let m = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
@@ -180,7 +156,7 @@ fn survey_into(
             fusion_max_s: fusion_s.iter().cloned().fold(0.0, f64::max),
         },
     };
-    let text = to_json_text(&summary).map_err(|e| SurveyError::Summary(e.to_string()))?;
+    let text = to_json_text(&summary)?;
     run.write_text("summary.json", &text)?;
     Ok(SurveyReport {
         out: PathBuf::new(),

@@ -2,22 +2,16 @@
 
 mod common;
 
+use common::stderr;
+
 use std::path::PathBuf;
-use std::process::Output;
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("terrain-bench-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch("terrain-bench", name)
 }
 
 fn bench(args: &[&str], out: &std::path::Path) -> std::process::Output {
     common::run_quick("bench", args, out)
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 const METHODS: [&str; 6] = ["lattice", "cmaes", "ip", "bo", "rig-tree", "coverage"];

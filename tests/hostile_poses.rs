@@ -2,6 +2,8 @@
 //! offending column or value named, and nothing panics. `PROPTEST_CASES` overrides the default
 //! 500 cases of the property; its failures persist to `tests/hostile_poses.proptest-regressions`.
 
+mod common;
+
 use proptest::prelude::*;
 use proptest::test_runner::FileFailurePersistence;
 use std::path::{Path, PathBuf};
@@ -165,9 +167,7 @@ fn bom_crlf_and_any_column_order_are_accepted() {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hostile-poses-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch("hostile-poses", name)
 }
 
 #[test]

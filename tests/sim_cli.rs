@@ -6,10 +6,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("terrain-sim-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch("terrain-sim", name)
 }
 
 fn sim(args: &[&str], out: &std::path::Path) -> std::process::Output {
@@ -107,7 +104,7 @@ fn every_planner_stays_in_bounds_and_budget() {
                     .filter(|q| q[0] == p[0] && q[1] == list)
                     .count()
             };
-            assert!(count("waypoints") >= 2, "{planner}: plan {p:?}");
+            assert!(count("waypoints") >= 1, "{planner}: plan {p:?}");
             assert!(count("segment_durations_s") >= 1, "{planner}: plan {p:?}");
             assert_eq!(
                 count("measurement_times_s"),

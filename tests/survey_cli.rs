@@ -1,5 +1,8 @@
 //! End-to-end tests of the `terrain-ipp` binary: survey, check-config and their input errors.
 
+mod common;
+
+use common::{root, stderr};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -7,19 +10,26 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
 }
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("terrain-e2e-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch("terrain-e2e", name)
 }
 
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
+/// Runs `terrain-ipp survey` with an optional `--config`, the poses file and `extra` arguments
+/// into `out`.
+fn survey(config: Option<&Path>, poses: &Path, extra: &[&str], out: &Path) -> Output {
+    let mut command = bin();
+    command.arg("survey");
+    if let Some(c) = config {
+        command.arg("--config").arg(c);
+    }
+    command
+        .arg("--poses")
+        .arg(poses)
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
 }
 
 fn read_npy(path: &Path) -> (Vec<u64>, Vec<f64>) {
@@ -33,15 +43,12 @@ fn read_npy(path: &Path) -> (Vec<u64>, Vec<f64>) {
 fn survey_writes_a_complete_run_directory() {
     let d = scratch("survey");
     let out = d.join("run");
-    let o = bin()
-        .args(["survey", "--config"])
-        .arg(root().join("configs/paper-sim.toml"))
-        .arg("--poses")
-        .arg(root().join("configs/poses/grid-3x3.csv"))
-        .args(["--seed", "3", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = survey(
+        Some(&root().join("configs/paper-sim.toml")),
+        &root().join("configs/poses/grid-3x3.csv"),
+        &["--seed", "3"],
+        &out,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
 
     for f in [
@@ -121,14 +128,12 @@ fn same_seed_same_run() {
     let d = scratch("determinism");
     let run = |name: &str| {
         let out = d.join(name);
-        let o = bin()
-            .arg("survey")
-            .arg("--poses")
-            .arg(root().join("configs/poses/grid-3x3.csv"))
-            .args(["--seed", "5", "--out"])
-            .arg(&out)
-            .output()
-            .unwrap();
+        let o = survey(
+            None,
+            &root().join("configs/poses/grid-3x3.csv"),
+            &["--seed", "5"],
+            &out,
+        );
         assert!(o.status.success(), "{}", stderr(&o));
         out
     };
@@ -173,16 +178,7 @@ fn expect_rejected(config_edit: Option<(&str, &str)>, poses: Option<&str>, needl
     )
     .unwrap();
     let out = d.join("run");
-    let o = bin()
-        .arg("survey")
-        .arg("--config")
-        .arg(d.join("c.toml"))
-        .arg("--poses")
-        .arg(d.join("p.csv"))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = survey(Some(&d.join("c.toml")), &d.join("p.csv"), &[], &out);
     assert!(!o.status.success());
     let err = stderr(&o);
     let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
@@ -299,16 +295,12 @@ fn run_directory_loads_in_numpy() {
     let d = scratch("numpy");
     let out = d.join("run");
     std::fs::write(d.join("p.csv"), "x,y,altitude\n0,0,4\n-4,3,8\n5,-5,2\n").unwrap();
-    let o = bin()
-        .arg("survey")
-        .arg("--config")
-        .arg(root().join("configs/quick.toml"))
-        .arg("--poses")
-        .arg(d.join("p.csv"))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = survey(
+        Some(&root().join("configs/quick.toml")),
+        &d.join("p.csv"),
+        &[],
+        &out,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     // scripts/test.sh installs numpy; without it this fails rather than passing vacuously.
     let py = Command::new("python3")

@@ -21,7 +21,7 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
-use terrain_mission::PlannerChoice;
+use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::bus::{Bus, Pub, Svc, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
     CONTRACT_VERSION, MEASUREMENT_F64S, PlanHeader, PlanParts, SnapshotHeader, StatusEvent,
@@ -495,20 +495,23 @@ fn finish(
         let plan = PlanRecord {
             index: *index as usize,
             t_start_s: f.t_start_s,
-            waypoints: parts.waypoints.clone(),
-            lattice_waypoints: parts.lattice_waypoints.clone(),
-            trajectory,
+            step: PlanStep {
+                waypoints: parts.waypoints.clone(),
+                lattice_waypoints: parts.lattice_waypoints.clone(),
+                trajectory,
+                objective: h.objective,
+                lattice_objective: h.lattice_objective,
+                gain: h.gain,
+                evaluations: h.evaluations as usize,
+                lattice_evaluations: h.lattice_evaluations as usize,
+                precompute_s: h.precompute_s,
+                lattice_s: h.lattice_s,
+                optimise_s: h.optimise_s,
+                fallback: h.note_text(),
+                last: h.last != 0,
+            },
             measurement_times_s: times,
             flown_s: f.flown_s,
-            objective: h.objective,
-            lattice_objective: h.lattice_objective,
-            gain: h.gain,
-            evaluations: h.evaluations as usize,
-            lattice_evaluations: h.lattice_evaluations as usize,
-            precompute_s: h.precompute_s,
-            lattice_s: h.lattice_s,
-            optimise_s: h.optimise_s,
-            fallback: h.note_text(),
         };
         record.plan(plan, end);
     }

@@ -43,24 +43,16 @@ pub fn write_text(path: &Path, text: &str) -> Result<(), IoError> {
 mod tests {
     use super::*;
 
-    use std::path::PathBuf;
     use terrain_sim::io::read_npy;
-
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("terrain-io-{}-{name}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    }
 
     #[test]
     fn npy_round_trip() {
-        let d = tmp("npy");
-        let p = d.join("a.npy");
+        let d = crate::testing::TempDir::new("npy");
+        let p = d.file("a.npy");
         let data: Vec<f64> = (0..12).map(|i| i as f64 * 0.5).collect();
         write_npy(&p, 3, 4, &data).unwrap();
         let a = read_npy(&p).unwrap();
         assert_eq!((a.rows, a.cols), (3, 4));
         assert_eq!(a.data, data);
-        std::fs::remove_dir_all(d).unwrap();
     }
 }

@@ -9,6 +9,8 @@ pub mod poses;
 pub mod report;
 pub mod rundir;
 pub mod summary;
+#[doc(hidden)]
+pub mod testing;
 pub mod write;
 
 pub use outcome::{FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord};

@@ -5,7 +5,6 @@ use crate::rundir::RunLog;
 use terrain_mapping::metrics::MapMetrics;
 use terrain_mapping::{GaussianMap, Measurement};
 use terrain_mission::{PathSampler, PlanStep, PlannerChoice};
-use terrain_planning::trajectory::Trajectory;
 use terrain_sim::ground_truth::GroundTruth;
 
 /// One executed plan.
@@ -14,52 +13,12 @@ pub struct PlanRecord {
     pub index: usize,
     /// Mission time at which the plan starts.
     pub t_start_s: f64,
-    pub waypoints: Vec<[f64; 3]>,
-    pub lattice_waypoints: Vec<[f64; 3]>,
-    pub trajectory: Trajectory,
+    /// The plan and how it was found.
+    pub step: PlanStep,
     /// Mission times of the captures taken along it.
     pub measurement_times_s: Vec<f64>,
     /// How long it was flown (shorter than its duration when the budget cut it).
     pub flown_s: f64,
-    pub objective: f64,
-    pub lattice_objective: f64,
-    pub gain: f64,
-    pub evaluations: usize,
-    pub lattice_evaluations: usize,
-    pub precompute_s: f64,
-    pub lattice_s: f64,
-    pub optimise_s: f64,
-    pub fallback: Option<String>,
-}
-
-impl PlanRecord {
-    /// The record of plan `index`, made by `step`, started at `t_start_s` and flown `flown_s`.
-    pub fn from_step(
-        index: usize,
-        t_start_s: f64,
-        step: PlanStep,
-        measurement_times_s: Vec<f64>,
-        flown_s: f64,
-    ) -> Self {
-        Self {
-            index,
-            t_start_s,
-            waypoints: step.waypoints,
-            lattice_waypoints: step.lattice_waypoints,
-            measurement_times_s,
-            flown_s,
-            objective: step.objective,
-            lattice_objective: step.lattice_objective,
-            gain: step.gain,
-            evaluations: step.evaluations,
-            lattice_evaluations: step.lattice_evaluations,
-            precompute_s: step.precompute_s,
-            lattice_s: step.lattice_s,
-            optimise_s: step.optimise_s,
-            fallback: step.fallback,
-            trajectory: step.trajectory,
-        }
-    }
 }
 
 /// The map after one fused frame, for figures of the map's evolution.
@@ -144,7 +103,7 @@ impl MissionRecord {
     /// Records a flown plan; the flown path is sampled along it up to mission time `end_s`.
     pub fn plan(&mut self, record: PlanRecord, end_s: f64) {
         self.path
-            .extend(&record.trajectory, record.t_start_s, end_s);
+            .extend(&record.step.trajectory, record.t_start_s, end_s);
         self.plans.push(record);
     }
 

@@ -137,40 +137,29 @@ impl RunLog {
     ) {
         let (x, y, h) = pose;
         // `{}` prints the shortest string that parses back to the same f64: lossless.
-        let prefix = [
-            frame.to_string(),
-            t_s.to_string(),
-            x.to_string(),
-            y.to_string(),
-            h.to_string(),
-        ];
+        let mut prefix = vec![frame.to_string()];
+        prefix.extend([t_s, x, y, h].map(|v| v.to_string()));
         append_rows(
             &mut self.measurements_csv,
             batch.iter().map(|meas| {
                 let b = meas.block;
-                let mut row = prefix.to_vec();
-                row.extend([
-                    b.row.to_string(),
-                    b.col.to_string(),
-                    b.rows.to_string(),
-                    b.cols.to_string(),
-                    meas.value.to_string(),
-                    meas.variance.to_string(),
-                ]);
-                row
+                let block = [b.row, b.col, b.rows, b.cols].map(|v| v.to_string());
+                let values = [meas.value, meas.variance].map(|v| v.to_string());
+                prefix.iter().cloned().chain(block).chain(values).collect()
             }),
         );
+        let metrics = [
+            t_s,
+            m.trace,
+            m.trace_interesting,
+            m.rmse,
+            m.wrmse,
+            m.mll,
+            m.wmll,
+        ];
         append_rows(
             &mut self.metrics_csv,
-            [vec![
-                t_s.to_string(),
-                m.trace.to_string(),
-                m.trace_interesting.to_string(),
-                m.rmse.to_string(),
-                m.wrmse.to_string(),
-                m.mll.to_string(),
-                m.wmll.to_string(),
-            ]],
+            [metrics.map(|v| v.to_string()).to_vec()],
         );
         self.captures.push((t_s, x, y, h));
         self.metrics.push((t_s, m));

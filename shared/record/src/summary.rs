@@ -40,14 +40,22 @@ impl From<&MapMetrics> for MetricsSummary {
 }
 
 impl From<MetricsSummary> for MapMetrics {
-    fn from(m: MetricsSummary) -> Self {
-        Self {
-            trace: m.trace,
-            trace_interesting: m.trace_interesting,
-            rmse: m.rmse,
-            wrmse: m.wrmse,
-            mll: m.mll,
-            wmll: m.wmll,
+    fn from(s: MetricsSummary) -> Self {
+        let MetricsSummary {
+            trace,
+            trace_interesting,
+            rmse,
+            wrmse,
+            mll,
+            wmll,
+        } = s;
+        MapMetrics {
+            trace,
+            trace_interesting,
+            rmse,
+            wrmse,
+            mll,
+            wmll,
         }
     }
 }

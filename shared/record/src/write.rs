@@ -78,22 +78,20 @@ pub fn plans_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
     csv_text(
         &PLANS_HEADER,
         plans.iter().map(|p| {
-            vec![
-                p.index.to_string(),
-                p.t_start_s.to_string(),
-                p.trajectory.duration().to_string(),
-                p.flown_s.to_string(),
-                p.objective.to_string(),
-                p.lattice_objective.to_string(),
-                p.gain.to_string(),
-                p.measurement_times_s.len().to_string(),
-                p.evaluations.to_string(),
-                p.lattice_evaluations.to_string(),
-                p.precompute_s.to_string(),
-                p.lattice_s.to_string(),
-                p.optimise_s.to_string(),
-                p.fallback.clone().unwrap_or_default(),
-            ]
+            let mut row = vec![p.index.to_string()];
+            let times = [p.t_start_s, p.step.trajectory.duration(), p.flown_s];
+            let objectives = [p.step.objective, p.step.lattice_objective, p.step.gain];
+            let counts = [
+                p.measurement_times_s.len(),
+                p.step.evaluations,
+                p.step.lattice_evaluations,
+            ];
+            let timings = [p.step.precompute_s, p.step.lattice_s, p.step.optimise_s];
+            row.extend(times.into_iter().chain(objectives).map(|v| v.to_string()));
+            row.extend(counts.map(|v| v.to_string()));
+            row.extend(timings.map(|v| v.to_string()));
+            row.push(p.step.fallback.clone().unwrap_or_default());
+            row
         }),
     )
 }
@@ -106,8 +104,8 @@ pub fn plan_points_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
     for p in plans {
         let plan = p.index.to_string();
         for (list, points) in [
-            ("waypoints", &p.waypoints),
-            ("lattice_waypoints", &p.lattice_waypoints),
+            ("waypoints", &p.step.waypoints),
+            ("lattice_waypoints", &p.step.lattice_waypoints),
         ] {
             for (i, q) in points.iter().enumerate() {
                 rows.push(vec![
@@ -122,7 +120,7 @@ pub fn plan_points_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
             }
         }
         for (list, values) in [
-            ("segment_durations_s", p.trajectory.segment_durations()),
+            ("segment_durations_s", p.step.trajectory.segment_durations()),
             ("measurement_times_s", &p.measurement_times_s[..]),
         ] {
             for (i, v) in values.iter().enumerate() {
@@ -146,14 +144,8 @@ pub fn plan_points_csv(plans: &[PlanRecord]) -> Result<String, csv::Error> {
 pub fn trajectory_csv(path: &[(f64, [f64; 3])]) -> Result<String, csv::Error> {
     csv_text(
         &["t_s", "x_m", "y_m", "altitude_m"],
-        path.iter().map(|(t, p)| {
-            vec![
-                t.to_string(),
-                p[0].to_string(),
-                p[1].to_string(),
-                p[2].to_string(),
-            ]
-        }),
+        path.iter()
+            .map(|(t, p)| [*t, p[0], p[1], p[2]].map(|v| v.to_string()).to_vec()),
     )
 }
 
@@ -195,14 +187,14 @@ pub fn write_outcome<E: Serialize>(
         .map(|p| ReplanSummary {
             plan: p.index,
             t_start_s: p.t_start_s,
-            evaluations: p.evaluations,
-            lattice_evaluations: p.lattice_evaluations,
-            precompute_s: p.precompute_s,
-            lattice_s: p.lattice_s,
-            optimise_s: p.optimise_s,
-            objective: finite(p.objective),
-            lattice_objective: finite(p.lattice_objective),
-            fallback: p.fallback.clone(),
+            evaluations: p.step.evaluations,
+            lattice_evaluations: p.step.lattice_evaluations,
+            precompute_s: p.step.precompute_s,
+            lattice_s: p.step.lattice_s,
+            optimise_s: p.step.optimise_s,
+            objective: finite(p.step.objective),
+            lattice_objective: finite(p.step.lattice_objective),
+            fallback: p.step.fallback.clone(),
         })
         .collect();
     let summary = MissionSummary {
@@ -225,7 +217,7 @@ pub fn write_outcome<E: Serialize>(
             fusion_update_s: o.fusion_s.clone(),
             fusion_total_s: o.fusion_s.iter().sum(),
             replans,
-            evaluations_total: o.plans.iter().map(|p| p.evaluations).sum::<usize>(),
+            evaluations_total: o.plans.iter().map(|p| p.step.evaluations).sum::<usize>(),
         },
         extra,
     };

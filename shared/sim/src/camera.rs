@@ -82,11 +82,11 @@ mod tests {
         )
     }
 
-    #[test]
-    fn noise_has_the_model_variance() {
-        let (g, mut cam) = setup(NoiseModel::Correct);
+    /// The sample variance of 40 captures of a flat field at altitude `h`, and the sensor's
+    /// model variance there.
+    fn noise_variance(noise: NoiseModel, h: f64) -> (f64, f64) {
+        let (g, mut cam) = setup(noise);
         let truth = vec![0.5; g.cells()];
-        let h = 8.66;
         let mut residuals = Vec::new();
         for _ in 0..40 {
             residuals.extend(
@@ -96,26 +96,20 @@ mod tests {
             );
         }
         let var = residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64;
-        let want = cam.sensor.variance(h);
+        (var, cam.sensor.variance(h))
+    }
+
+    #[test]
+    fn noise_has_the_model_variance() {
+        let (var, want) = noise_variance(NoiseModel::Correct, 8.66);
         // 9000 samples: the sample variance is within ~3 % of the truth with high probability.
         assert!((var / want - 1.0).abs() < 0.06, "{var} vs {want}");
     }
 
     #[test]
     fn authors_bug_uses_variance_as_std() {
-        let (g, mut cam) = setup(NoiseModel::AuthorsBug);
-        let truth = vec![0.5; g.cells()];
-        let h = 8.66;
-        let mut residuals = Vec::new();
-        for _ in 0..40 {
-            residuals.extend(
-                cam.capture(&g, &truth, 0.0, 0.0, h)
-                    .iter()
-                    .map(|m| m.value - 0.5),
-            );
-        }
-        let var = residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64;
-        let want = cam.sensor.variance(h).powi(2);
+        let (var, model) = noise_variance(NoiseModel::AuthorsBug, 8.66);
+        let want = model.powi(2);
         assert!((var / want - 1.0).abs() < 0.06, "{var} vs {want}");
     }
 

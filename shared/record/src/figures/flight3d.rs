@@ -133,26 +133,22 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
 
     let fonts = Fonts::for_area(area.dim_in_pixel(), (1000.0, 800.0));
     let tick_style = text_style(fonts.tick);
-    area.fill(&WHITE)?;
-    let body = if spec.title.is_empty() {
-        area.clone()
-    } else {
-        area.titled(&spec.title, text_style(fonts.title))?
-    };
-    let (body_w, body_h) = body.dim_in_pixel();
-    let (body_w, body_h) = (body_w as i32, body_h as i32);
-
     // Colour bar column on the right, as in the 2-D maps.
-    let bar = ColourBar::measure(
-        &body,
+    let FigureBody {
+        body,
+        size: (_, body_h),
+        plot: plot_area,
+        bar_area,
+        bar,
+    } = FigureBody::new(
+        area,
+        &spec.title,
         &fonts,
         10.0,
         spec.colormap,
         (lo, hi),
         &spec.colorbar_label,
-    );
-    let bar_column = bar.column;
-    let (plot_area, bar_area) = body.split_horizontally(body_w - bar_column);
+    )?;
 
     // Box proportions in (large, to keep integer rounding invisible) 3-D pixel units.
     const BASE: f64 = 10_000.0;
@@ -578,38 +574,8 @@ pub(crate) fn draw_flight_legend<DB: DrawingBackend>(
 
 /// Splits a 3-D polyline into the pieces inside the box; non-finite points break the line.
 pub(crate) fn clip_polyline_3d(points: &[[f64; 3]], bx: &Box3) -> Vec<Vec<[f64; 3]>> {
-    let mut pieces = Vec::new();
-    let mut current: Vec<[f64; 3]> = Vec::new();
     let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
-    for pair in points.windows(2) {
-        let clipped = if finite(&pair[0]) && finite(&pair[1]) {
-            clip_segment_3d(pair[0], pair[1], bx)
-        } else {
-            None
-        };
-        match clipped {
-            Some((p, q)) => {
-                if current.last() != Some(&p) {
-                    if current.len() >= 2 {
-                        pieces.push(std::mem::take(&mut current));
-                    }
-                    current.clear();
-                    current.push(p);
-                }
-                current.push(q);
-            }
-            None => {
-                if current.len() >= 2 {
-                    pieces.push(std::mem::take(&mut current));
-                }
-                current.clear();
-            }
-        }
-    }
-    if current.len() >= 2 {
-        pieces.push(current);
-    }
-    pieces
+    clip_pieces(points, finite, |a, b| clip_segment_3d(a, b, bx))
 }
 
 /// The part of segment `a`-`b` inside the box (Liang-Barsky in three dimensions), if any.

@@ -313,39 +313,8 @@ pub(crate) fn clip_polyline(
     points: &[(f64, f64)],
     bounds: (f64, f64, f64, f64),
 ) -> Vec<Vec<(f64, f64)>> {
-    let mut pieces = Vec::new();
-    let mut current: Vec<(f64, f64)> = Vec::new();
-    let finite = |p: (f64, f64)| p.0.is_finite() && p.1.is_finite();
-    for pair in points.windows(2) {
-        let (a, b) = (pair[0], pair[1]);
-        let clipped = if finite(a) && finite(b) {
-            clip_segment(a, b, bounds)
-        } else {
-            None
-        };
-        match clipped {
-            Some((p, q)) => {
-                if current.last() != Some(&p) {
-                    if current.len() >= 2 {
-                        pieces.push(std::mem::take(&mut current));
-                    }
-                    current.clear();
-                    current.push(p);
-                }
-                current.push(q);
-            }
-            None => {
-                if current.len() >= 2 {
-                    pieces.push(std::mem::take(&mut current));
-                }
-                current.clear();
-            }
-        }
-    }
-    if current.len() >= 2 {
-        pieces.push(current);
-    }
-    pieces
+    let finite = |p: &(f64, f64)| p.0.is_finite() && p.1.is_finite();
+    clip_pieces(points, finite, |a, b| clip_segment(a, b, bounds))
 }
 
 /// The part of segment `a`-`b` inside the rectangle (Liang-Barsky), if any.

@@ -17,25 +17,21 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let tick_style = text_style(fonts.tick);
     let label_style = text_style(fonts.label);
 
-    area.fill(&WHITE)?;
-    let body = if spec.title.is_empty() {
-        area.clone()
-    } else {
-        area.titled(&spec.title, text_style(fonts.title))?
-    };
-    let (body_w, body_h) = body.dim_in_pixel();
-    let (body_w, body_h) = (body_w as i32, body_h as i32);
-
-    let bar = ColourBar::measure(
-        &body,
+    let FigureBody {
+        body,
+        size: (_, body_h),
+        plot: map_area,
+        bar_area,
+        bar,
+    } = FigureBody::new(
+        area,
+        &spec.title,
         &fonts,
         18.0,
         spec.colormap,
         (lo, hi),
         &spec.colorbar_label,
-    );
-    let bar_column = bar.column;
-    let (map_area, bar_area) = body.split_horizontally(body_w - bar_column);
+    )?;
 
     // Map plot: keep one metre equally long on both axes, push the map next to the colour bar.
     let margin = fonts.px(12.0);
@@ -156,6 +152,48 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
         x: px_range,
         y: py_range,
     })
+}
+
+/// A figure with a colour bar: the area below the title, split into the plot and the bar's column.
+pub(crate) struct FigureBody<'a, DB: DrawingBackend> {
+    pub(crate) body: DrawingArea<DB, Shift>,
+    /// The body's size in pixels.
+    pub(crate) size: (i32, i32),
+    pub(crate) plot: DrawingArea<DB, Shift>,
+    pub(crate) bar_area: DrawingArea<DB, Shift>,
+    pub(crate) bar: ColourBar<'a>,
+}
+
+impl<'a, DB: DrawingBackend> FigureBody<'a, DB> {
+    /// Clears `area`, writes the title (if any) and lays out the colour bar `gap` base pixels
+    /// right of the plot.
+    pub(crate) fn new(
+        area: &DrawingArea<DB, Shift>,
+        title: &str,
+        fonts: &Fonts,
+        gap: f64,
+        colormap: Colormap,
+        range: (f64, f64),
+        label: &'a str,
+    ) -> Result<Self, FigureError> {
+        area.fill(&WHITE)?;
+        let body = if title.is_empty() {
+            area.clone()
+        } else {
+            area.titled(title, text_style(fonts.title))?
+        };
+        let (w, h) = body.dim_in_pixel();
+        let size = (w as i32, h as i32);
+        let bar = ColourBar::measure(&body, fonts, gap, colormap, range, label);
+        let (plot, bar_area) = body.split_horizontally(size.0 - bar.column);
+        Ok(Self {
+            body,
+            size,
+            plot,
+            bar_area,
+            bar,
+        })
+    }
 }
 
 /// Index of the cell containing offset `d` metres from the grid edge, clamped to `0..n`.

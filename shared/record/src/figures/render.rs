@@ -187,3 +187,44 @@ pub(crate) fn text_width<DB: DrawingBackend>(
         .map(|(w, _)| i32::try_from(w).unwrap_or(i32::MAX))
         .unwrap_or(0)
 }
+
+/// Splits a polyline into the pieces `clip` keeps of its segments; non-finite points (as
+/// `finite` says) break the line.
+pub(crate) fn clip_pieces<P: Copy + PartialEq>(
+    points: &[P],
+    finite: impl Fn(&P) -> bool,
+    clip: impl Fn(P, P) -> Option<(P, P)>,
+) -> Vec<Vec<P>> {
+    let mut pieces = Vec::new();
+    let mut current: Vec<P> = Vec::new();
+    for pair in points.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let clipped = if finite(&a) && finite(&b) {
+            clip(a, b)
+        } else {
+            None
+        };
+        match clipped {
+            Some((p, q)) => {
+                if current.last() != Some(&p) {
+                    if current.len() >= 2 {
+                        pieces.push(std::mem::take(&mut current));
+                    }
+                    current.clear();
+                    current.push(p);
+                }
+                current.push(q);
+            }
+            None => {
+                if current.len() >= 2 {
+                    pieces.push(std::mem::take(&mut current));
+                }
+                current.clear();
+            }
+        }
+    }
+    if current.len() >= 2 {
+        pieces.push(current);
+    }
+    pieces
+}
