@@ -520,7 +520,7 @@ fn read_run(spec: &BenchSpec, trial: usize, method: PlannerChoice) -> Result<Tri
         trial,
         seed: spec.seed(trial),
         method,
-        final_metrics: s.final_metrics.into(),
+        final_metrics: s.final_metrics,
         averaged: time_averaged_curve(&curve, spec.config.flight.budget_s),
         curve,
         plans: replans.len(),

@@ -7,9 +7,7 @@ use terrain_config::Config;
 use terrain_mapping::{GaussianMap, Par, SensorModel, metrics, prior_map};
 use terrain_record::poses::Pose;
 use terrain_record::rundir::{RunDir, RunLog};
-use terrain_record::summary::{
-    GridSummary, MetricsSummary, SurveySummary, SurveyTimings, to_json_text,
-};
+use terrain_record::summary::{GridSummary, SurveySummary, SurveyTimings, to_json_text};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 
@@ -142,8 +140,8 @@ fn survey_into(
         grid: GridSummary::from(&grid),
         frames: poses.len(),
         measurements,
-        prior: MetricsSummary::from(&prior_metrics),
-        final_metrics: MetricsSummary::from(&final_metrics),
+        prior: prior_metrics,
+        final_metrics,
         timings: SurveyTimings {
             prior_build_s,
             fusion_update_s: fusion_s.clone(),

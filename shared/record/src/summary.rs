@@ -9,9 +9,10 @@ fn nan_for_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
-/// The six map metrics.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct MetricsSummary {
+/// The six map metrics, as `summary.json` spells them (serde's mirror of [`MapMetrics`]).
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "MapMetrics")]
+pub struct MetricsDef {
     #[serde(deserialize_with = "nan_for_null")]
     pub trace: f64,
     #[serde(deserialize_with = "nan_for_null")]
@@ -24,40 +25,6 @@ pub struct MetricsSummary {
     pub mll: f64,
     #[serde(deserialize_with = "nan_for_null")]
     pub wmll: f64,
-}
-
-impl From<&MapMetrics> for MetricsSummary {
-    fn from(m: &MapMetrics) -> Self {
-        Self {
-            trace: m.trace,
-            trace_interesting: m.trace_interesting,
-            rmse: m.rmse,
-            wrmse: m.wrmse,
-            mll: m.mll,
-            wmll: m.wmll,
-        }
-    }
-}
-
-impl From<MetricsSummary> for MapMetrics {
-    fn from(s: MetricsSummary) -> Self {
-        let MetricsSummary {
-            trace,
-            trace_interesting,
-            rmse,
-            wrmse,
-            mll,
-            wmll,
-        } = s;
-        MapMetrics {
-            trace,
-            trace_interesting,
-            rmse,
-            wrmse,
-            mll,
-            wmll,
-        }
-    }
 }
 
 /// The map grid.
@@ -122,10 +89,12 @@ pub struct MissionSummary<E> {
     pub frames: usize,
     pub measurements: usize,
     pub plans: usize,
-    pub prior: MetricsSummary,
-    #[serde(rename = "final")]
-    pub final_metrics: MetricsSummary,
-    pub time_averaged: MetricsSummary,
+    #[serde(with = "MetricsDef")]
+    pub prior: MapMetrics,
+    #[serde(rename = "final", with = "MetricsDef")]
+    pub final_metrics: MapMetrics,
+    #[serde(with = "MetricsDef")]
+    pub time_averaged: MapMetrics,
     pub timings: MissionTimings,
     #[serde(flatten)]
     pub extra: E,
@@ -159,9 +128,10 @@ pub struct SurveySummary {
     pub grid: GridSummary,
     pub frames: usize,
     pub measurements: usize,
-    pub prior: MetricsSummary,
-    #[serde(rename = "final")]
-    pub final_metrics: MetricsSummary,
+    #[serde(with = "MetricsDef")]
+    pub prior: MapMetrics,
+    #[serde(rename = "final", with = "MetricsDef")]
+    pub final_metrics: MapMetrics,
     pub timings: SurveyTimings,
 }
 
@@ -176,9 +146,13 @@ pub fn to_json_text<T: Serialize>(summary: &T) -> Result<String, serde_json::Err
 mod tests {
     use super::*;
 
+    /// One metrics object, through [`MetricsDef`].
+    #[derive(Debug, Serialize, Deserialize)]
+    struct Metrics(#[serde(with = "MetricsDef")] MapMetrics);
+
     #[test]
     fn non_finite_metrics_are_null_and_read_back_as_nan() {
-        let m = MetricsSummary {
+        let m = MapMetrics {
             trace: 1.5,
             trace_interesting: f64::NAN,
             rmse: 0.1,
@@ -186,16 +160,16 @@ mod tests {
             mll: -1.0,
             wmll: -2.0,
         };
-        let text = to_json_text(&m).unwrap();
+        let text = to_json_text(&Metrics(m)).unwrap();
         assert!(text.contains("\"trace_interesting\": null"), "{text}");
-        let back: MetricsSummary = serde_json::from_str(&text).unwrap();
+        let Metrics(back) = serde_json::from_str(&text).unwrap();
         assert!(back.trace_interesting.is_nan() && back.wrmse.is_nan());
         assert_eq!(back.trace, 1.5);
     }
 
     #[test]
     fn a_missing_key_is_an_error_not_a_nan() {
-        let e = serde_json::from_str::<MetricsSummary>(
+        let e = serde_json::from_str::<Metrics>(
             r#"{"trace": 1, "trace_interesting": 1, "rmse": 1, "wrmse": 1, "mll": 1}"#,
         )
         .unwrap_err();

@@ -3,9 +3,7 @@
 use crate::figures::FigureError;
 use crate::outcome::{MissionOutcome, PlanRecord};
 use crate::rundir::{RunDir, RunDirError, RunLog};
-use crate::summary::{
-    GridSummary, MetricsSummary, MissionSummary, MissionTimings, ReplanSummary, to_json_text,
-};
+use crate::summary::{GridSummary, MissionSummary, MissionTimings, ReplanSummary, to_json_text};
 use serde::Serialize;
 use terrain_config::Config;
 use terrain_mapping::metrics::MapMetrics;
@@ -209,9 +207,9 @@ pub fn write_outcome<E: Serialize>(
         frames: o.log.metrics.len(),
         measurements: o.log.measurements_csv.lines().count() - 1,
         plans: o.plans.len(),
-        prior: MetricsSummary::from(&o.prior_metrics),
-        final_metrics: MetricsSummary::from(&final_metrics),
-        time_averaged: MetricsSummary::from(&averaged),
+        prior: o.prior_metrics,
+        final_metrics,
+        time_averaged: averaged,
         timings: MissionTimings {
             prior_build_s: o.prior_build_s,
             fusion_update_s: o.fusion_s.clone(),

@@ -585,29 +585,8 @@ pub(crate) fn clip_segment_3d(
     (lo, hi): &Box3,
 ) -> Option<([f64; 3], [f64; 3])> {
     let d = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for i in 0..3 {
-        for (p, q) in [(-d[i], a[i] - lo[i]), (d[i], hi[i] - a[i])] {
-            if p == 0.0 {
-                if q < 0.0 {
-                    return None;
-                }
-            } else {
-                let t = q / p;
-                if p < 0.0 {
-                    if t > t1 {
-                        return None;
-                    }
-                    t0 = t0.max(t);
-                } else {
-                    if t < t0 {
-                        return None;
-                    }
-                    t1 = t1.min(t);
-                }
-            }
-        }
-    }
+    let constraints = (0..3).flat_map(|i| [(-d[i], a[i] - lo[i]), (d[i], hi[i] - a[i])]);
+    let (t0, t1) = clip_range(constraints)?;
     let at = |t: f64| {
         if t == 0.0 {
             a

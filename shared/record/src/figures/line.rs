@@ -324,32 +324,13 @@ pub(crate) fn clip_segment(
     (x_min, x_max, y_min, y_max): (f64, f64, f64, f64),
 ) -> Option<((f64, f64), (f64, f64))> {
     let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [
+    let constraints = [
         (-dx, a.0 - x_min),
         (dx, x_max - a.0),
         (-dy, a.1 - y_min),
         (dy, y_max - a.1),
-    ] {
-        if p == 0.0 {
-            if q < 0.0 {
-                return None;
-            }
-        } else {
-            let t = q / p;
-            if p < 0.0 {
-                if t > t1 {
-                    return None;
-                }
-                t0 = t0.max(t);
-            } else {
-                if t < t0 {
-                    return None;
-                }
-                t1 = t1.min(t);
-            }
-        }
-    }
+    ];
+    let (t0, t1) = clip_range(constraints)?;
     let at = |t: f64| {
         if t == 0.0 {
             a

@@ -228,3 +228,30 @@ pub(crate) fn clip_pieces<P: Copy + PartialEq>(
     }
     pieces
 }
+
+/// The parameter range `t0..=t1` within `0..=1` of a segment's points `a + t (b - a)` that meet
+/// every constraint `p t <= q` (Liang-Barsky); None if the segment misses the region.
+pub(crate) fn clip_range(constraints: impl IntoIterator<Item = (f64, f64)>) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in constraints {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let t = q / p;
+            if p < 0.0 {
+                if t > t1 {
+                    return None;
+                }
+                t0 = t0.max(t);
+            } else {
+                if t < t0 {
+                    return None;
+                }
+                t1 = t1.min(t);
+            }
+        }
+    }
+    Some((t0, t1))
+}
