@@ -1,37 +1,18 @@
 //! `terrain-ipp survey`: fuse a user's own flight plan (a list of capture poses) over a simulated
 //! ground truth and write the run directory.
 
-use crate::camera::Camera;
-use crate::ground_truth::GroundTruth;
-use crate::io::{IoError, Pose};
-use crate::rundir::{RunDir, RunDirError, RunLog, metrics_json};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
-use terrain_mapping::{FusionError, GaussianMap, Par, PriorError, SensorModel, metrics, prior_map};
+use terrain_mapping::{GaussianMap, Par, SensorModel, metrics, prior_map};
+use terrain_record::poses::Pose;
+use terrain_record::rundir::{RunDir, RunLog};
+use terrain_record::summary::{GridSummary, SurveySummary, SurveyTimings, to_json_text};
+use terrain_sim::camera::Camera;
+use terrain_sim::ground_truth::GroundTruth;
 
-#[derive(Debug, thiserror::Error)]
-pub enum SurveyError {
-    #[error("{path} line {line}: {field} = {value} is outside the flight bounds [{lo}, {hi}]")]
-    PoseOutOfBounds {
-        path: PathBuf,
-        line: usize,
-        field: &'static str,
-        value: f64,
-        lo: f64,
-        hi: f64,
-    },
-    #[error(transparent)]
-    Io(#[from] IoError),
-    #[error(transparent)]
-    RunDir(#[from] RunDirError),
-    #[error("figure: {0}")]
-    Figure(#[from] crate::figures::FigureError),
-    #[error("GP prior: {0}")]
-    Prior(#[from] PriorError),
-    #[error("capture {frame}: {source}")]
-    Fusion { frame: usize, source: FusionError },
-}
+/// The survey's error is the front end's.
+pub type SurveyError = crate::RunError;
 
 /// What a finished survey reports.
 #[derive(Debug, Clone)]
@@ -124,7 +105,7 @@ fn survey_into(
         let batch = camera.capture(&grid, &truth.values, p.x_m, p.y_m, p.altitude_m);
         let t = Instant::now();
         map.fuse(&batch)
-            .map_err(|source| SurveyError::Fusion { frame: k, source })?;
+            .map_err(|source| SurveyError::SurveyFusion { frame: k, source })?;
         fusion_s.push(t.elapsed().as_secs_f64());
         measurements += batch.len();
         let m = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
@@ -148,29 +129,33 @@ fn survey_into(
     run.write_npy("map_cov.npy", n, n, map.covariance())?;
     run.write_text("measurements.csv", &log.measurements_csv)?;
     run.write_text("metrics.csv", &log.metrics_csv)?;
-    crate::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
+    terrain_record::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
 
     let total: f64 = fusion_s.iter().sum();
-    let summary = serde_json::json!({
-        "command": "survey",
-        "seed": seed,
-        "ground_truth": truth.description,
-        "cluster_radius_cells": truth.cluster_radius_cells,
-        "grid": { "rows": grid.rows, "cols": grid.cols, "resolution_m": grid.resolution_m,
-                  "origin_x_m": grid.origin_x_m, "origin_y_m": grid.origin_y_m },
-        "frames": poses.len(),
-        "measurements": measurements,
-        "prior": metrics_json(&prior_metrics),
-        "final": metrics_json(&final_metrics),
-        "timings": {
-            "prior_build_s": prior_build_s,
-            "fusion_update_s": fusion_s,
-            "fusion_total_s": total,
-            "fusion_mean_s": if fusion_s.is_empty() { 0.0 } else { total / fusion_s.len() as f64 },
-            "fusion_max_s": fusion_s.iter().cloned().fold(0.0, f64::max),
+    let summary = SurveySummary {
+        command: "survey".to_string(),
+        seed,
+        ground_truth: truth.description.clone(),
+        cluster_radius_cells: truth.cluster_radius_cells,
+        grid: GridSummary::from(&grid),
+        frames: poses.len(),
+        measurements,
+        prior: prior_metrics,
+        final_metrics,
+        timings: SurveyTimings {
+            prior_build_s,
+            fusion_update_s: fusion_s.clone(),
+            fusion_total_s: total,
+            fusion_mean_s: if fusion_s.is_empty() {
+                0.0
+            } else {
+                total / fusion_s.len() as f64
+            },
+            fusion_max_s: fusion_s.iter().cloned().fold(0.0, f64::max),
         },
-    });
-    run.write_text("summary.json", &format!("{summary:#}\n"))?;
+    };
+    let text = to_json_text(&summary)?;
+    run.write_text("summary.json", &text)?;
     Ok(SurveyReport {
         out: PathBuf::new(),
         frames: poses.len(),
