@@ -92,7 +92,7 @@ enum Command {
         /// lockstep: deterministic, the same results as `sim`; realtime: wall clock times
         /// --speed, planning time charged to the budget.
         #[arg(long, value_enum, default_value = "lockstep")]
-        clock: ClockArg,
+        clock: terrain_node::Clock,
         /// Realtime speed factor (mission seconds per wall second).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
@@ -183,12 +183,6 @@ enum Command {
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum ClockArg {
-    Lockstep,
-    Realtime,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
 enum NoiseArg {
     Correct,
     AuthorsBug,
@@ -216,45 +210,13 @@ fn main() {
     // built-in ones, so a fresh build needs no other binary); its arguments are the process's own.
     let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
     if args.get(1).is_some_and(|a| a == "process") {
-        std::process::exit(run_process(&args[2..]));
+        std::process::exit(terrain_processes::run_process(&args[2..]));
     }
     let cli = Cli::parse();
     init_tracing(&cli.log_level);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
-    }
-}
-
-fn run_process(args: &[std::ffi::OsString]) -> i32 {
-    use terrain_processes as p;
-    let Some(role) = args.first().and_then(|r| r.to_str()) else {
-        eprintln!("usage: terrain-ipp process <ingest|fusion|planner|executor|recorder> [ARGS]...");
-        return 2;
-    };
-    let argv = std::iter::once(std::ffi::OsString::from(format!("terrain-{role}")))
-        .chain(args[1..].iter().cloned());
-    let code = match role {
-        "ingest" => p::ingest::main_from(argv),
-        "fusion" => p::fusion::main_from(argv),
-        "planner" => p::planner::main_from(argv),
-        "executor" => p::executor::main_from(argv),
-        "recorder" => p::recorder::main_from(argv),
-        "probe" => p::probe::main_from(argv),
-        other => {
-            eprintln!(
-                "error: unknown process `{other}`; expected one of ingest, fusion, planner, executor, recorder, probe"
-            );
-            return 2;
-        }
-    };
-    // ExitCode has no accessor; the processes use 0, 1 and 130.
-    if code == std::process::ExitCode::SUCCESS {
-        0
-    } else if code == std::process::ExitCode::from(130) {
-        130
-    } else {
-        1
     }
 }
 
@@ -364,10 +326,7 @@ fn run(cli: Cli) -> Result<()> {
             });
             let args = terrain_processes::launcher::MissionArgs {
                 config: cfg,
-                clock: match clock {
-                    ClockArg::Lockstep => terrain_processes::common::Clock::Lockstep,
-                    ClockArg::Realtime => terrain_processes::common::Clock::Realtime,
-                },
+                clock,
                 speed,
                 planner,
                 seed,

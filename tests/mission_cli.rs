@@ -36,9 +36,40 @@ fn run(cmd: &str, args: &[&str], config: &Path, out: &Path) -> Output {
         .unwrap()
 }
 
+/// The replacement planner, a package of its own (so its dependency list is its own): cargo
+/// only builds this package's binaries for its tests, so build it (a no-op when it is up to
+/// date; never a stale binary of an older contract) next to `terrain-ipp`.
+fn coverage_planner() -> PathBuf {
+    let exe =
+        Path::new(env!("CARGO_BIN_EXE_terrain-ipp")).with_file_name("terrain-coverage-planner");
+    let status = Command::new(env!("CARGO"))
+        .args(["build", "-p", "terrain-coverage-planner"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .status()
+        .unwrap();
+    assert!(
+        status.success(),
+        "cargo build -p terrain-coverage-planner failed"
+    );
+    assert!(exe.exists(), "{} was not built", exe.display());
+    exe
+}
+
+/// The quick preset with `program` as the planner process, written into `dir`.
+fn quick_with_planner(dir: &Path, program: &str) -> PathBuf {
+    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let config = dir.join("planner.toml");
+    std::fs::write(
+        &config,
+        format!("{text}\n[pipeline]\ncommands = {{ planner = [{program:?}] }}\n"),
+    )
+    .unwrap();
+    config
+}
+
 /// Files of a domain still in the iceoryx2 directories.
 fn leftovers(domain: &str) -> Vec<PathBuf> {
-    terrain_msgs::bus::domain_files(domain)
+    terrain_node::bus::domain_files(domain)
 }
 
 fn assert_same_run(a: &Path, b: &Path) {
@@ -110,14 +141,9 @@ fn lockstep_mission_equals_sim_and_leaves_no_shared_memory() {
 #[test]
 fn a_swapped_in_planner_flies_the_coverage_pattern() {
     let d = scratch("swap");
-    let exe = env!("CARGO_BIN_EXE_terrain-coverage-planner");
-    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
-    let config = d.join("swap.toml");
-    std::fs::write(
-        &config,
-        format!("{text}\n[pipeline]\ncommands = {{ planner = [{exe:?}] }}\n"),
-    )
-    .unwrap();
+    let exe = coverage_planner();
+    let exe = exe.to_str().unwrap();
+    let config = quick_with_planner(&d, exe);
     let m = d.join("m");
     let o = run("mission", &["--seed", "2"], &config, &m);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -147,13 +173,7 @@ fn a_swapped_in_planner_flies_the_coverage_pattern() {
 #[test]
 fn a_dying_process_stops_the_mission_naming_it() {
     let d = scratch("die");
-    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
-    let config = d.join("die.toml");
-    std::fs::write(
-        &config,
-        format!("{text}\n[pipeline]\ncommands = {{ planner = [\"false\"] }}\n"),
-    )
-    .unwrap();
+    let config = quick_with_planner(&d, "false");
     let o = run("mission", &[], &config, &d.join("m"));
     assert!(!o.status.success());
     let err = stderr(&o);
@@ -271,8 +291,8 @@ fn bad_planner_and_speed_are_clear_errors() {
 
 #[test]
 fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
-    use terrain_msgs::bus::{Bus, slice_publisher, subscribers};
     use terrain_msgs::{BatchHeader, CONTRACT_VERSION, WireMeasurement};
+    use terrain_node::bus::{Bus, slice_publisher, subscribers};
     let d = scratch("inject");
     let mut child = bin()
         .args([

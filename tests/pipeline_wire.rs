@@ -6,11 +6,11 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{GaussianMap, Grid, Measurement, Par, SensorModel, prior_map};
-use terrain_msgs::bus::{Bus, slice_publisher, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
     BatchHeader, CONTRACT_VERSION, PlanRequest, SnapshotHeader, StatusEvent, WireMeasurement,
     status,
 };
+use terrain_node::bus::{Bus, slice_publisher, stream_publisher, subscriber, subscribers};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 
@@ -54,7 +54,7 @@ fn wait_for(what: &str, timeout_s: f64, mut cond: impl FnMut() -> bool) {
 }
 
 fn send_batch(
-    publisher: &terrain_msgs::bus::Pub<[WireMeasurement], BatchHeader>,
+    publisher: &terrain_node::bus::Pub<[WireMeasurement], BatchHeader>,
     header: BatchHeader,
     batch: &[WireMeasurement],
 ) {
@@ -74,7 +74,7 @@ fn header(frame: u64, count: usize) -> BatchHeader {
     }
 }
 
-fn done(bus_status: &terrain_msgs::bus::Pub<StatusEvent>) {
+fn done(bus_status: &terrain_node::bus::Pub<StatusEvent>) {
     bus_status
         .send_copy(StatusEvent {
             contract: CONTRACT_VERSION,
@@ -84,12 +84,18 @@ fn done(bus_status: &terrain_msgs::bus::Pub<StatusEvent>) {
         .unwrap();
 }
 
-#[test]
-fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
-    let dom = domain("f");
+/// The quick preset, its map and the map's cell count.
+fn quick() -> (Config, Grid, usize) {
     let config = Config::load(&root().join("configs/quick.toml")).unwrap();
     let grid = Grid::from_config(&config.grid);
     let n = grid.cells();
+    (config, grid, n)
+}
+
+#[test]
+fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
+    let dom = domain("f");
+    let (config, grid, n) = quick();
     let fusion = spawn("fusion", "configs/quick.toml", &dom, &[]);
     {
         let bus = Bus::new(&dom, "test").unwrap();
@@ -110,7 +116,7 @@ fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
         let good1 = camera.capture(&grid, &truth.values, 1.0, 2.0, 5.0);
         let good2 = camera.capture(&grid, &truth.values, -3.0, -1.0, 9.0);
         let wire = |b: &[Measurement]| -> Vec<WireMeasurement> {
-            b.iter().map(WireMeasurement::from).collect()
+            b.iter().map(terrain_processes::convert::wire).collect()
         };
         let (w1, w2) = (wire(&good1), wire(&good2));
         send_batch(&batches, header(0, w1.len()), &w1);
@@ -164,9 +170,9 @@ fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
     ] {
         assert!(err.contains(want), "fusion log lacks `{want}`:\n{err}");
     }
-    let stale = terrain_msgs::bus::close_domain(&dom);
+    let stale = terrain_node::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
-    assert!(terrain_msgs::bus::domain_files(&dom).is_empty());
+    assert!(terrain_node::bus::domain_files(&dom).is_empty());
 }
 
 #[test]
@@ -264,7 +270,8 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
             }
             if sent_at.elapsed() > Duration::from_millis(200) && frame < 40 {
                 let b = camera.capture(&grid, &truth.values, -10.0 + frame as f64 * 0.5, 0.0, 6.0);
-                let w: Vec<WireMeasurement> = b.iter().map(WireMeasurement::from).collect();
+                let w: Vec<WireMeasurement> =
+                    b.iter().map(terrain_processes::convert::wire).collect();
                 send_batch(&batches, header(frame, w.len()), &w);
                 frame += 1;
                 sent_at = Instant::now();
@@ -290,9 +297,9 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(err_p.contains("refused snapshot"), "{err_p}");
     assert!(err_p.contains("value 1607 = NaN is not finite"), "{err_p}");
     assert!(err_p.contains("2 snapshots refused"), "{err_p}");
-    let stale = terrain_msgs::bus::close_domain(&dom);
+    let stale = terrain_node::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
-    assert!(terrain_msgs::bus::domain_files(&dom).is_empty());
+    assert!(terrain_node::bus::domain_files(&dom).is_empty());
 }
 
 /// Runs a supervised fusion over `state` until it has handled `frames` batches, then ends it
@@ -357,9 +364,7 @@ fn supervised_fusion(
 #[test]
 fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
     let dom = domain("j");
-    let config = Config::load(&root().join("configs/quick.toml")).unwrap();
-    let grid = Grid::from_config(&config.grid);
-    let n = grid.cells();
+    let (config, grid, n) = quick();
     let state = std::env::temp_dir().join(format!("tipp-journal-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&state);
     let truth = GroundTruth::from_config(&config, 2).unwrap();
@@ -373,7 +378,7 @@ fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
         .collect();
     let wire: Vec<Vec<WireMeasurement>> = shots
         .iter()
-        .map(|b| b.iter().map(WireMeasurement::from).collect())
+        .map(|b| b.iter().map(terrain_processes::convert::wire).collect())
         .collect();
     let mut expected: GaussianMap = prior_map(&config, Par::Seq).unwrap();
     for b in &shots {
@@ -446,5 +451,5 @@ fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
     assert!(!ok);
     assert!(log.contains("format version 9"), "{log}");
     let _ = std::fs::remove_dir_all(&state);
-    let _ = terrain_msgs::bus::close_domain(&dom);
+    let _ = terrain_node::bus::close_domain(&dom);
 }

@@ -137,13 +137,10 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
     let d = scratch("lockstep");
     // Checkpoints every 4 frames, so a restart restores checkpoint + journal tail. A short
     // startup timeout makes a recorder that waits for a report in vain fail fast.
-    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let extra = "\n[pipeline]\ncheckpoint_every = 4\nstartup_timeout_s = 30\n";
+    let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap() + extra;
     let config = d.join("quick.toml");
-    std::fs::write(
-        &config,
-        format!("{text}\n[pipeline]\ncheckpoint_every = 4\nstartup_timeout_s = 30\n"),
-    )
-    .unwrap();
+    std::fs::write(&config, text).unwrap();
     let baseline = d.join("baseline");
     let m = Mission::start(&[], &config, &baseline);
     let (ok, log) = m.finish();

@@ -20,6 +20,7 @@ use serde::de::DeserializeOwned;
 use std::fs::{File, OpenOptions};
 use std::io::{Read as _, Seek as _, SeekFrom, Write as _};
 use std::path::{Path, PathBuf};
+use terrain_msgs::{NOTE_BYTES, PlanHeader};
 
 const LOG_MAGIC: &[u8; 8] = b"TIPPLOG\0";
 const STATE_MAGIC: &[u8; 8] = b"TIPPSTAT";
@@ -320,11 +321,80 @@ pub fn parse_state<T: DeserializeOwned>(bytes: &[u8], kind: &[u8; 4]) -> anyhow:
     decode(payload).map_err(|e| anyhow::anyhow!("undecodable payload: {e}"))
 }
 
-/// A supervised process's state directory (created on first use).
-pub fn state_dir(dir: &Path, role: &str) -> anyhow::Result<PathBuf> {
-    let d = dir.join(role);
-    std::fs::create_dir_all(&d).with_context(|| format!("create {}", d.display()))?;
-    Ok(d)
+/// Length of a plan header in the durable logs ([`plan_header_to_words`]).
+pub const PLAN_HEADER_WORDS: usize = 20 + NOTE_BYTES / 8;
+
+/// A plan header as 64-bit words (f64 by their bits), as the planner's plan log and the
+/// recorder's journal keep it.
+pub fn plan_header_to_words(h: &PlanHeader) -> Vec<u64> {
+    let mut w = vec![
+        u64::from(h.contract) | (u64::from(h.last) << 32),
+        h.plan,
+        h.waypoints,
+        h.lattice_waypoints,
+        h.segments,
+        h.coeffs,
+        h.derivative,
+        h.snapshot_version,
+        h.snapshot_newest,
+        h.evaluations,
+        h.lattice_evaluations,
+    ];
+    w.extend(
+        [
+            h.objective,
+            h.lattice_objective,
+            h.gain,
+            h.precompute_s,
+            h.lattice_s,
+            h.optimise_s,
+            h.planning_s,
+        ]
+        .map(f64::to_bits),
+    );
+    w.extend([h.snapshot_capture_ns, h.published_ns]);
+    w.extend(
+        h.note
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))),
+    );
+    w
+}
+
+/// Inverse of [`plan_header_to_words`]; None if the word count is wrong.
+pub fn plan_header_from_words(w: &[u64]) -> Option<PlanHeader> {
+    if w.len() != PLAN_HEADER_WORDS {
+        return None;
+    }
+    let f = |i: usize| f64::from_bits(w[i]);
+    let mut note = [0u8; NOTE_BYTES];
+    for (chunk, word) in note.chunks_exact_mut(8).zip(&w[20..]) {
+        chunk.copy_from_slice(&word.to_le_bytes());
+    }
+    Some(PlanHeader {
+        contract: w[0] as u32,
+        last: (w[0] >> 32) as u32,
+        plan: w[1],
+        waypoints: w[2],
+        lattice_waypoints: w[3],
+        segments: w[4],
+        coeffs: w[5],
+        derivative: w[6],
+        snapshot_version: w[7],
+        snapshot_newest: w[8],
+        evaluations: w[9],
+        lattice_evaluations: w[10],
+        objective: f(11),
+        lattice_objective: f(12),
+        gain: f(13),
+        precompute_s: f(14),
+        lattice_s: f(15),
+        optimise_s: f(16),
+        planning_s: f(17),
+        snapshot_capture_ns: w[18],
+        published_ns: w[19],
+        note,
+    })
 }
 
 #[cfg(test)]
@@ -443,5 +513,32 @@ mod tests {
         let e = format!("{:#}", parse_state::<Vec<f64>>(&v, b"STAT").unwrap_err());
         assert!(e.contains("format version 7"), "{e}");
         std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn plan_headers_round_trip_through_words() {
+        let mut h = PlanHeader {
+            last: 1,
+            plan: 4,
+            waypoints: 2,
+            lattice_waypoints: 1,
+            segments: 1,
+            coeffs: 4,
+            derivative: 2,
+            objective: -1.5,
+            gain: f64::NAN,
+            published_ns: 99,
+            ..PlanHeader::default()
+        };
+        h.set_note("fallback: lattice");
+        let words = plan_header_to_words(&h);
+        assert_eq!(words.len(), PLAN_HEADER_WORDS);
+        let back = plan_header_from_words(&words).unwrap();
+        assert_eq!(plan_header_to_words(&back), words);
+        assert_eq!(back.note_text().as_deref(), Some("fallback: lattice"));
+        assert_eq!((back.last, back.plan, back.published_ns), (1, 4, 99));
+        (h.gain, h.lattice_objective) = (0.0, 0.0);
+        assert_eq!(plan_header_from_words(&plan_header_to_words(&h)), Some(h));
+        assert_eq!(plan_header_from_words(&words[1..]), None);
     }
 }

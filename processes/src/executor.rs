@@ -11,49 +11,33 @@
 //! Subscribes `plan`, `snapshot` (to know fusion is up), `status`; publishes `plan_request`,
 //! `capture`, `status`.
 
-use crate::common::{
-    Clock, CommonArgs, Ending, Outcome, announce, exit_code, init_tracing, wait_until,
-};
 use crate::durable::{LogWriter, read_state, write_state};
-use clap::Parser;
 use serde::{Deserialize, Serialize};
 use std::ffi::OsString;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use terrain_config::Config;
-use terrain_msgs::bus::{Bus, Pub, Sub, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
-    CONTRACT_VERSION, CaptureEvent, PlanHeader, PlanRequest, StatusEvent, check_contract,
-    decode_plan, monotonic_ns, role, status,
+    CONTRACT_VERSION, CaptureEvent, PlanHeader, PlanRequest, Role, StatusEvent, decode_plan, status,
 };
+use terrain_node::bus::{Pub, Sub, stream_publisher, subscriber, subscribers};
+use terrain_node::{Clock, CommonArgs, Node, Outcome, monotonic_ns};
 use terrain_planning::trajectory::Trajectory;
 
-#[derive(Debug, Parser)]
-#[command(
-    name = "terrain-executor",
-    about = "Pipeline process: flies plans, fires the camera, owns mission time and the budget",
-    long_about = "Subscribes `terrain-ipp/v2/plan`, `terrain-ipp/v2/snapshot` and \
-                  `terrain-ipp/v2/status`; publishes `terrain-ipp/v2/plan_request`, \
-                  `terrain-ipp/v2/capture` and `terrain-ipp/v2/status`. Waits until every \
+const ABOUT: &str =
+    "Pipeline process: flies plans, fires the camera, owns mission time and the budget";
+const LONG_ABOUT: &str = "Subscribes `plan`, `snapshot` and \
+                  `status`; publishes `plan_request`, \
+                  `capture` and `status`. Waits until every \
                   process is connected, then flies: in lockstep it asks for the next plan once \
                   the current one is flown (the planner waits for every frame to be fused); in \
                   realtime it asks for the next plan as soon as it starts flying one, and hovers \
                   when a plan is late. Sends DONE when the budget is spent. With --state-dir it \
-                  resumes its flight after a crash."
-)]
-pub struct ExecutorArgs {
-    #[command(flatten)]
-    pub common: CommonArgs,
-}
+                  resumes its flight after a crash.";
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = ExecutorArgs::parse_from(args);
-    init_tracing("executor", &args.common.log_level);
-    exit_code(
-        "executor",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main_common("terrain-executor", ABOUT, LONG_ABOUT, args, run)
 }
 
 const FLIGHT_KIND: &[u8; 4] = b"EFLT";
@@ -128,20 +112,18 @@ struct StoredCapture {
 struct Ports {
     requests: Pub<PlanRequest>,
     captures: Pub<CaptureEvent>,
-    status: Pub<StatusEvent>,
     plans: Sub<[f64], PlanHeader>,
-    status_sub: Sub<StatusEvent>,
 }
 
 /// The executor's ports, memory and durable state.
 struct Exec {
+    node: Node,
     ports: Ports,
     flight: Flight,
     captures: Vec<StoredCapture>,
     statuses: Vec<StoredStatus>,
     last_request: Option<PlanRequest>,
     files: Option<Files>,
-    ending: Ending,
     fsync: bool,
 }
 
@@ -188,15 +170,13 @@ impl Exec {
     }
 
     fn send_status(&self, s: &StoredStatus) -> anyhow::Result<()> {
-        self.ports.status.send_copy(StatusEvent {
-            contract: CONTRACT_VERSION,
-            kind: s.kind,
+        self.node.send(StatusEvent {
             plan: s.plan,
             frames: s.frames,
             t_s: s.t_s,
             value: s.value,
-        })?;
-        Ok(())
+            ..self.node.event(s.kind)
+        })
     }
 
     fn request(&mut self, plan: u64, t_s: f64, start: [f64; 3], budget: f64) -> anyhow::Result<()> {
@@ -246,17 +226,12 @@ impl Exec {
 
     /// Answers restarted peers and notes the mission's end; call in every wait.
     fn service(&mut self) -> anyhow::Result<()> {
-        while let Some(s) = self.ports.status_sub.receive()? {
-            let s = *s.payload();
-            if check_contract("status", s.contract).is_err() {
-                continue;
-            }
-            self.ending.observe(s.kind);
+        for s in self.node.statuses()? {
             if s.kind != status::STARTED {
                 continue;
             }
-            match s.plan {
-                role::INGEST => {
+            match s.sender() {
+                Some(Role::Ingest) => {
                     let missed: Vec<StoredCapture> = self
                         .captures
                         .iter()
@@ -274,7 +249,7 @@ impl Exec {
                         );
                     }
                 }
-                role::PLANNER => {
+                Some(Role::Planner) => {
                     if let (Some(r), Phase::Waiting) = (self.last_request, &self.flight.phase) {
                         self.ports.requests.send_copy(r)?;
                         tracing::info!(
@@ -283,7 +258,7 @@ impl Exec {
                         );
                     }
                 }
-                role::RECORDER => {
+                Some(Role::Recorder) => {
                     for st in self.statuses.clone() {
                         self.send_status(&st)?;
                     }
@@ -334,7 +309,8 @@ impl Exec {
 }
 
 /// Waits until every process of the pipeline is connected and fusion has published a map.
-fn wait_for_pipeline(bus: &Bus, config: &Config, poll: Duration) -> anyhow::Result<bool> {
+fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
+    let bus = &node.bus;
     let captures = bus.captures()?;
     let measurements = bus.measurements()?;
     let frames = bus.frames()?;
@@ -347,7 +323,7 @@ fn wait_for_pipeline(bus: &Bus, config: &Config, poll: Duration) -> anyhow::Resu
     let mut prior = false;
     let timeout = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
     let mut last_report = std::time::Instant::now();
-    wait_until(bus, poll, timeout, "every process to connect", || {
+    node.wait_until(timeout, "every process to connect", || {
         while snap_sub.receive()?.is_some() {
             prior = true;
         }
@@ -381,78 +357,43 @@ fn start_of(config: &Config) -> [f64; 3] {
     [f.start_x_m, f.start_y_m, f.start_altitude_m]
 }
 
-pub fn run(args: &ExecutorArgs, config: &Config) -> anyhow::Result<Outcome> {
-    let common = &args.common;
-    let bus = Bus::new(&common.domain, "executor")?;
-    let poll = common.poll(config);
+pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let node = Node::open(Role::Executor, common, config)?;
     let ports = Ports {
-        requests: stream_publisher(&bus.plan_requests()?, "plan_request")?,
-        captures: stream_publisher(&bus.captures()?, "capture")?,
-        status: stream_publisher(&bus.status()?, "status")?,
-        plans: subscriber(&bus.plans()?, "plan")?,
-        status_sub: subscriber(&bus.status()?, "status")?,
-    };
-    let state = common.role_state("executor")?;
-    let fresh = Flight {
-        origin_unix_ns: 0,
-        time: 0.0,
-        position: start_of(config),
-        frame: 0,
-        index: 0,
-        hover_total: 0.0,
-        phase: Phase::Waiting,
+        requests: stream_publisher(&node.bus.plan_requests()?, "plan_request")?,
+        captures: stream_publisher(&node.bus.captures()?, "capture")?,
+        plans: subscriber(&node.bus.plans()?, "plan")?,
     };
     let mut exec = Exec {
+        node,
         ports,
-        flight: fresh.clone(),
+        flight: Flight {
+            origin_unix_ns: 0,
+            time: 0.0,
+            position: start_of(config),
+            frame: 0,
+            index: 0,
+            hover_total: 0.0,
+            phase: Phase::Waiting,
+        },
         captures: Vec::new(),
         statuses: Vec::new(),
         last_request: None,
         files: None,
-        ending: Ending::new(state.is_some(), config),
         fsync: config.pipeline.fsync,
     };
-    let mut restored = false;
-    if let Some(dir) = &state {
-        let flight_path = dir.join("flight.bin");
-        let fsync = config.pipeline.fsync;
-        let (captures, c) =
-            LogWriter::open::<StoredCapture>(&dir.join("captures.bin"), CAPTURES_KIND, fsync)?;
-        let (statuses, s) =
-            LogWriter::open::<StoredStatus>(&dir.join("status.bin"), STATUS_KIND, fsync)?;
-        if let Some(f) = read_state::<Flight>(&flight_path, FLIGHT_KIND)? {
-            tracing::info!(
-                "executor: resuming plan {} at t = {:.1} s, frame {} ({} captures, {} status events on record)",
-                f.index,
-                f.time,
-                f.frame,
-                c.records.len(),
-                s.records.len()
-            );
-            exec.flight = f;
-            restored = true;
-        }
-        exec.captures = c.records;
-        exec.statuses = s.records;
-        exec.files = Some(Files {
-            flight: flight_path,
-            captures,
-            statuses,
-        });
-    }
-    announce(
-        &exec.ports.status,
-        role::EXECUTOR,
-        exec.flight.frame,
-        common.incarnation,
-    )?;
-    if !wait_for_pipeline(&bus, config, poll)? {
+    let restored = match exec.node.state.clone() {
+        Some(dir) => exec.restore(&dir)?,
+        None => false,
+    };
+    exec.node.announce(exec.flight.frame)?;
+    if !wait_for_pipeline(&exec.node, config)? {
         return Ok(Outcome::Interrupted);
     }
     tracing::info!("executor: pipeline up ({} clock)", common.clock.name());
     let flown = match common.clock {
-        Clock::Lockstep => fly_lockstep(&bus, config, &mut exec, poll)?,
-        Clock::Realtime => fly_realtime(&bus, config, &mut exec, poll, common.speed, restored)?,
+        Clock::Lockstep => fly_lockstep(config, &mut exec)?,
+        Clock::Realtime => fly_realtime(config, &mut exec, common.speed, restored)?,
     };
     let Some((t_end, frames)) = flown else {
         return Ok(Outcome::Interrupted);
@@ -468,22 +409,50 @@ pub fn run(args: &ExecutorArgs, config: &Config) -> anyhow::Result<Outcome> {
     // Supervised: stay to answer a restarted recorder until it has written the run directory.
     loop {
         exec.service()?;
-        if exec.ending.may_exit(true) {
+        if exec.node.ending.may_exit(true) {
             return Ok(Outcome::Done);
         }
-        if !bus.wait(poll) {
+        if !exec.node.wait() {
             return Ok(Outcome::Interrupted);
         }
     }
 }
 
+impl Exec {
+    /// Loads the flight state, captures and status history; true if a flight was on record.
+    fn restore(&mut self, dir: &std::path::Path) -> anyhow::Result<bool> {
+        let flight_path = dir.join("flight.bin");
+        let fsync = self.fsync;
+        let (captures, c) =
+            LogWriter::open::<StoredCapture>(&dir.join("captures.bin"), CAPTURES_KIND, fsync)?;
+        let (statuses, s) =
+            LogWriter::open::<StoredStatus>(&dir.join("status.bin"), STATUS_KIND, fsync)?;
+        let mut restored = false;
+        if let Some(f) = read_state::<Flight>(&flight_path, FLIGHT_KIND)? {
+            tracing::info!(
+                "executor: resuming plan {} at t = {:.1} s, frame {} ({} captures, {} status events on record)",
+                f.index,
+                f.time,
+                f.frame,
+                c.records.len(),
+                s.records.len()
+            );
+            self.flight = f;
+            restored = true;
+        }
+        self.captures = c.records;
+        self.statuses = s.records;
+        self.files = Some(Files {
+            flight: flight_path,
+            captures,
+            statuses,
+        });
+        Ok(restored)
+    }
+}
+
 /// Flies in simulated time, exactly as `terrain-ipp sim` does. Returns (mission time, frames).
-fn fly_lockstep(
-    bus: &Bus,
-    config: &Config,
-    exec: &mut Exec,
-    poll: Duration,
-) -> anyhow::Result<Option<(f64, u64)>> {
+fn fly_lockstep(config: &Config, exec: &mut Exec) -> anyhow::Result<Option<(f64, u64)>> {
     let budget = config.flight.budget_s;
     let period = 1.0 / config.flight.camera_rate_hz;
     let coeffs = config.planning.polynomial_coeffs;
@@ -511,7 +480,7 @@ fn fly_lockstep(
                     if let Some(p) = exec.take_plan(index, coeffs)? {
                         break p;
                     }
-                    if !bus.wait(poll) {
+                    if !exec.node.wait() {
                         return Ok(None);
                     }
                 };
@@ -562,10 +531,8 @@ fn fly_lockstep(
 /// Flies on the wall clock times `speed`; the next plan is requested when a plan starts, from
 /// its end. Returns (mission time, frames).
 fn fly_realtime(
-    bus: &Bus,
     config: &Config,
     exec: &mut Exec,
-    poll: Duration,
     speed: f64,
     restored: bool,
 ) -> anyhow::Result<Option<(f64, u64)>> {
@@ -617,7 +584,7 @@ fn fly_realtime(
             if now() >= budget {
                 break None;
             }
-            if !bus.wait(poll) {
+            if !exec.node.wait() {
                 return Ok(None);
             }
         };
@@ -663,7 +630,7 @@ fn fly_realtime(
             if t >= end {
                 break;
             }
-            if !bus.wait(poll) {
+            if !exec.node.wait() {
                 return Ok(None);
             }
         }

@@ -11,9 +11,8 @@
 //!
 //! Subscribes `measurements`, `status`; publishes `frames`, `snapshot`, `ack`, `status`.
 
-use crate::common::{CommonArgs, Ending, Outcome, announce, exit_code, init_tracing};
+use crate::convert::{measurements, shape};
 use crate::durable::{LogWriter, read_log, read_state, write_state};
-use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections as _;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -23,39 +22,29 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{GaussianMap, Measurement, Par, prior_map};
-use terrain_msgs::bus::{Bus, Pub, slice_publisher, stream_publisher, subscriber};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, SnapshotHeader, ack,
-    decode_batch, measurement_f64s, measurement_from_f64s, monotonic_ns, role, status,
+    AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, MapShape, Role,
+    SnapshotHeader, StatusEvent, WireMeasurement, ack, decode_batch, measurement_f64s,
+    measurement_from_f64s, status,
 };
+use terrain_node::bus::{Pub, Sub, slice_publisher, stream_publisher, subscriber};
+use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 
-#[derive(Debug, Parser)]
-#[command(
-    name = "terrain-fusion",
-    about = "Pipeline process: Kalman fusion of measurement batches; publishes map snapshots",
-    long_about = "Subscribes `terrain-ipp/v2/measurements` and `terrain-ipp/v2/status`; publishes \
-                  `terrain-ipp/v2/frames` (FrameHeader + mean, variances and measurements after \
-                  each fused batch), `terrain-ipp/v2/snapshot` (SnapshotHeader + mean then \
+const ABOUT: &str =
+    "Pipeline process: Kalman fusion of measurement batches; publishes map snapshots";
+const LONG_ABOUT: &str = "Subscribes `measurements` and `status`; publishes \
+                  `frames` (FrameHeader + mean, variances and measurements after \
+                  each fused batch), `snapshot` (SnapshotHeader + mean then \
                   covariance, history 1, safe overflow: subscribers always see the newest map and \
-                  can never block fusion), `terrain-ipp/v2/ack` and `terrain-ipp/v2/status`. \
+                  can never block fusion), `ack` and `status`. \
                   Batches are fused in frame order (later ones wait, up to \
                   pipeline.gap_timeout_s, for a missing one); a batch that breaks the contract \
                   (version, count, block outside the map, NaN value, variance <= 0) is refused \
                   whole, logged with the field and value, and counted; a batch seen before is \
-                  dropped. With --state-dir: journal and checkpoints, restored on restart."
-)]
-pub struct FusionArgs {
-    #[command(flatten)]
-    pub common: CommonArgs,
-}
+                  dropped. With --state-dir: journal and checkpoints, restored on restart.";
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = FusionArgs::parse_from(args);
-    init_tracing("fusion", &args.common.log_level);
-    exit_code(
-        "fusion",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main_common("terrain-fusion", ABOUT, LONG_ABOUT, args, run)
 }
 
 /// Kind tag of fusion's journal.
@@ -117,7 +106,6 @@ struct Ports {
     frames: Pub<[f64], FrameHeader>,
     snapshots: Pub<[f64], SnapshotHeader>,
     acks: Pub<AckEvent>,
-    status: Pub<terrain_msgs::StatusEvent>,
 }
 
 struct Fusion {
@@ -205,10 +193,10 @@ impl Fusion {
         &mut self,
         ports: &Ports,
         header: &BatchHeader,
-        batch: &[Measurement],
+        batch: &[WireMeasurement],
     ) -> anyhow::Result<()> {
         let tu = Instant::now();
-        if let Err(e) = self.map.fuse(batch) {
+        if let Err(e) = self.map.fuse(&measurements(batch)) {
             return self.refuse(ports, header, &e.to_string());
         }
         let update_s = tu.elapsed().as_secs_f64();
@@ -404,8 +392,10 @@ fn restore(
                 mean,
                 ..
             } => {
-                let batch: Vec<Measurement> =
-                    measurements.iter().map(measurement_from_f64s).collect();
+                let batch: Vec<Measurement> = measurements
+                    .iter()
+                    .map(|m| crate::convert::measurement(&measurement_from_f64s(m)))
+                    .collect();
                 map.fuse(&batch).map_err(|e| {
                     anyhow::anyhow!("journal record {k} (frame {frame}) does not fuse: {e}")
                 })?;
@@ -469,13 +459,23 @@ fn replay_reports(ports: &Ports, dir: &Path, from: u64, n: usize) -> anyhow::Res
     Ok(sent)
 }
 
-pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
-    let common = &args.common;
-    let bus = Bus::new(&common.domain, "fusion")?;
-    let poll = common.poll(config);
-    let state = common.role_state("fusion")?;
+/// The fusion process: the map and its durable state, its ports, the batches that wait for an
+/// earlier frame.
+struct FusionProcess {
+    f: Fusion,
+    ports: Ports,
+    batches: Sub<[WireMeasurement], BatchHeader>,
+    shape: MapShape,
+    held: BTreeMap<u64, (BatchHeader, Vec<WireMeasurement>)>,
+    gap_since: Option<Instant>,
+    gap_timeout: Duration,
+    grace: Duration,
+}
+
+pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let mut node = Node::open(Role::Fusion, common, config)?;
     let fsync = config.pipeline.fsync;
-    let (map, seq, version, journal, prior_build_s) = match &state {
+    let (map, seq, version, journal, prior_build_s) = match &node.state {
         Some(dir) => {
             let (m, s, v, j, p) = restore(config, dir, fsync)?;
             (m, s, v, Some(j), p)
@@ -486,72 +486,91 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
             (m, Sequence::default(), 0, None, t0.elapsed().as_secs_f64())
         }
     };
-    let grid = map.grid;
-    let n = grid.cells();
-    let batches = subscriber(&bus.measurements()?, "measurements")?;
-    let status_sub = subscriber(&bus.status()?, "status")?;
-    let ports = Ports {
-        // Mean, variances and at most one measurement per cell.
-        frames: slice_publisher(&bus.frames()?, "frames", (2 + MEASUREMENT_F64S) * n, true)?,
-        snapshots: slice_publisher(&bus.snapshots()?, "snapshot", n + n * n, false)?,
-        acks: stream_publisher(&bus.acks()?, "ack")?,
-        status: stream_publisher(&bus.status()?, "status")?,
+    let n = map.grid.cells();
+    let bus = &node.bus;
+    let mut p = FusionProcess {
+        shape: shape(&map.grid),
+        batches: subscriber(&bus.measurements()?, "measurements")?,
+        ports: Ports {
+            // Mean, variances and at most one measurement per cell.
+            frames: slice_publisher(&bus.frames()?, "frames", (2 + MEASUREMENT_F64S) * n, true)?,
+            snapshots: slice_publisher(&bus.snapshots()?, "snapshot", n + n * n, false)?,
+            acks: stream_publisher(&bus.acks()?, "ack")?,
+        },
+        f: Fusion {
+            map,
+            seq,
+            version,
+            epoch: node.incarnation,
+            prior_build_s,
+            journal,
+            checkpoint: node.state.as_ref().map(|d| d.join(CHECKPOINT_FILE)),
+            since_checkpoint: 0,
+            checkpoint_every: config.pipeline.checkpoint_every,
+            fsync,
+        },
+        held: BTreeMap::new(),
+        gap_since: None,
+        gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
+        grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
     };
-    let mut f = Fusion {
-        map,
-        seq,
-        version,
-        epoch: common.incarnation,
-        prior_build_s,
-        journal,
-        checkpoint: state.as_ref().map(|d| d.join(CHECKPOINT_FILE)),
-        since_checkpoint: 0,
-        checkpoint_every: config.pipeline.checkpoint_every,
-        fsync,
-    };
-    f.snapshot(&ports)?;
-    f.ack(&ports, ack::STATE, 0)?;
-    announce(
-        &ports.status,
-        role::FUSION,
-        f.seq.next_frame,
-        common.incarnation,
-    )?;
+    p.f.snapshot(&p.ports)?;
+    p.f.ack(&p.ports, ack::STATE, 0)?;
+    node.announce(p.f.seq.next_frame)?;
     tracing::info!(
         "fusion: prior of {n} cells built in {prior_build_s:.2} s, snapshot {} published",
-        f.version - 1
+        p.f.version - 1
     );
-    let mut ending = Ending::new(state.is_some(), config);
-    // DONE carries the number of captures; their batches may still be on the way via ingest.
-    let mut done: Option<(u64, Instant)> = None;
-    let mut held: BTreeMap<u64, (BatchHeader, Vec<Measurement>)> = BTreeMap::new();
-    let mut gap_since: Option<Instant> = None;
-    let gap_timeout = Duration::from_secs_f64(config.pipeline.gap_timeout_s);
-    loop {
-        while let Some(s) = status_sub.receive()? {
-            let s = *s.payload();
-            ending.observe(s.kind);
-            match s.kind {
-                status::DONE => done = Some((s.frames, Instant::now())),
-                status::STARTED if s.plan == role::INGEST => f.ack(&ports, ack::STATE, 0)?,
-                status::STARTED if s.plan == role::RECORDER => {
-                    if let Some(dir) = &state {
-                        let sent = replay_reports(&ports, dir, s.frames, n)?;
-                        tracing::info!(
-                            "fusion: replayed {sent} frame reports from frame {} to the restarted recorder",
-                            s.frames
-                        );
-                    }
-                }
-                _ => {}
-            }
+    let outcome = terrain_node::run(&mut node, &mut p)?;
+    if outcome == Outcome::Done {
+        let f = &mut p.f;
+        if let Some(d) = node.done()
+            && f.seq.next_frame < d.frames
+        {
+            tracing::warn!(
+                "fusion: {} of {} batches arrived",
+                f.seq.next_frame,
+                d.frames
+            );
         }
-        while let Some(sample) = batches.receive()? {
+        f.write_checkpoint()?;
+        tracing::info!(
+            "fusion: {} frames fused, {} batches refused, {} skipped, {} duplicates dropped",
+            f.map.frames_fused,
+            f.seq.rejected,
+            f.seq.skipped,
+            f.seq.duplicates
+        );
+    }
+    Ok(outcome)
+}
+
+impl Process for FusionProcess {
+    fn on_status(&mut self, node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
+        match (s.kind, s.sender()) {
+            (status::STARTED, Some(Role::Ingest)) => self.f.ack(&self.ports, ack::STATE, 0)?,
+            (status::STARTED, Some(Role::Recorder)) => {
+                if let Some(dir) = &node.state {
+                    let sent = replay_reports(&self.ports, dir, s.frames, self.shape.cells())?;
+                    tracing::info!(
+                        "fusion: replayed {sent} frame reports from frame {} to the restarted recorder",
+                        s.frames
+                    );
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
+        let (f, ports) = (&mut self.f, &self.ports);
+        while let Some(sample) = self.batches.receive()? {
             let header = *sample.user_header();
-            let batch = match decode_batch(&header, sample.payload(), &grid) {
-                Ok(b) => b,
+            let batch = match decode_batch(&header, sample.payload(), &self.shape) {
+                Ok(b) => b.to_vec(),
                 Err(e) => {
-                    f.refuse(&ports, &header, &e.to_string())?;
+                    f.refuse(ports, &header, &e.to_string())?;
                     continue;
                 }
             };
@@ -559,13 +578,13 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
             if header.frame < f.seq.next_frame {
                 f.seq.duplicates += 1;
                 tracing::debug!("fusion: frame {} seen before, dropped", header.frame);
-                f.ack(&ports, ack::DUPLICATE, header.frame)?;
+                f.ack(ports, ack::DUPLICATE, header.frame)?;
                 continue;
             }
             if header.frame > f.seq.next_frame {
-                if held.len() >= MAX_HELD && !held.contains_key(&header.frame) {
+                if self.held.len() >= MAX_HELD && !self.held.contains_key(&header.frame) {
                     f.refuse(
-                        &ports,
+                        ports,
                         &header,
                         &format!(
                             "{MAX_HELD} later frames already wait for frame {}",
@@ -573,34 +592,37 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
                         ),
                     )?;
                 } else {
-                    held.insert(header.frame, (header, batch));
-                    gap_since.get_or_insert_with(Instant::now);
+                    self.held.insert(header.frame, (header, batch));
+                    self.gap_since.get_or_insert_with(Instant::now);
                 }
                 continue;
             }
-            f.fuse(&ports, &header, &batch)?;
-            gap_since = None;
+            f.fuse(ports, &header, &batch)?;
+            self.gap_since = None;
         }
         // Frames that waited for this one, in order; a gap that outlived its timeout is skipped.
         loop {
             let next = f.seq.next_frame;
-            if let Some((h, b)) = held.remove(&next) {
-                f.fuse(&ports, &h, &b)?;
-                gap_since = None;
+            if let Some((h, b)) = self.held.remove(&next) {
+                f.fuse(ports, &h, &b)?;
+                self.gap_since = None;
                 continue;
             }
-            let Some(&first) = held.keys().next() else {
+            let Some(&first) = self.held.keys().next() else {
                 break;
             };
             if first < next {
-                held.remove(&first);
+                self.held.remove(&first);
                 f.seq.duplicates += 1;
                 continue;
             }
-            if gap_since.is_some_and(|t| t.elapsed() > gap_timeout) {
+            if self
+                .gap_since
+                .is_some_and(|t| t.elapsed() > self.gap_timeout)
+            {
                 tracing::warn!(
                     "fusion: frames {next}..{first} never arrived within {:.1} s: skipped",
-                    gap_timeout.as_secs_f64()
+                    self.gap_timeout.as_secs_f64()
                 );
                 f.journal(&JournalRecord::Skipped {
                     from: next,
@@ -608,37 +630,21 @@ pub fn run(args: &FusionArgs, config: &Config) -> anyhow::Result<Outcome> {
                 })?;
                 f.seq.skipped += first - next;
                 f.seq.next_frame = first;
-                gap_since = None;
+                self.gap_since = None;
                 continue;
             }
             break;
         }
         // Hands the newest snapshot (history 1) to subscribers that connected since.
         ports.snapshots.update_connections()?;
-        let own_part_done = done.is_some_and(|(frames, since)| {
-            // A capture that ingest refused never becomes a batch: give up waiting after a while.
-            let grace = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
-            f.seq.next_frame >= frames || since.elapsed() > grace
-        });
-        if ending.may_exit(own_part_done) {
-            if let Some((frames, _)) = done
-                && f.seq.next_frame < frames
-            {
-                tracing::warn!("fusion: {} of {frames} batches arrived", f.seq.next_frame);
-            }
-            f.write_checkpoint()?;
-            tracing::info!(
-                "fusion: {} frames fused, {} batches refused, {} skipped, {} duplicates dropped",
-                f.map.frames_fused,
-                f.seq.rejected,
-                f.seq.skipped,
-                f.seq.duplicates
-            );
-            return Ok(Outcome::Done);
-        }
-        if !bus.wait(poll) {
-            return Ok(Outcome::Interrupted);
-        }
+        Ok(Flow::Wait)
+    }
+
+    fn own_part_done(&self, node: &Node) -> bool {
+        // DONE carries the number of captures; their batches may still be on the way via
+        // ingest, and a capture that ingest refused never becomes a batch: give up after a while.
+        node.done()
+            .is_some_and(|d| self.f.seq.next_frame >= d.frames || d.since.elapsed() > self.grace)
     }
 }
 

@@ -8,48 +8,35 @@
 //!
 //! Subscribes `capture`, `ack`, `status`; publishes `measurements`, `status`.
 
-use crate::common::{CommonArgs, Ending, Outcome, announce, exit_code, init_tracing};
+use crate::convert::wire;
 use crate::durable::LogWriter;
-use clap::Parser;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
-use terrain_msgs::bus::{Bus, Pub, slice_publisher, stream_publisher, subscriber};
 use terrain_msgs::{
-    BatchHeader, CONTRACT_VERSION, CaptureEvent, MEASUREMENT_F64S, WireMeasurement, ack,
-    check_contract, measurement_f64s, measurement_from_f64s, monotonic_ns, role, status,
+    AckEvent, BatchHeader, CONTRACT_VERSION, CaptureEvent, MEASUREMENT_F64S, Role, WireMeasurement,
+    ack, check_contract, measurement_f64s, measurement_from_f64s,
 };
+use terrain_node::bus::{Pub, Sub, slice_publisher, subscriber};
+use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 
-#[derive(Debug, Parser)]
-#[command(
-    name = "terrain-ingest",
-    about = "Pipeline process: capture events -> measurement batches (simulated camera)",
-    long_about = "Subscribes `terrain-ipp/v2/capture`, `terrain-ipp/v2/ack` and \
-                  `terrain-ipp/v2/status`; publishes `terrain-ipp/v2/measurements` \
+const ABOUT: &str = "Pipeline process: capture events -> measurement batches (simulated camera)";
+const LONG_ABOUT: &str = "Subscribes `capture`, `ack` and \
+                  `status`; publishes `measurements` \
                   (BatchHeader + [WireMeasurement]). Each capture is imaged by the simulated \
                   camera over the seed's ground truth (camera noise stream of the seed, drawn in \
                   frame order). Batches are kept until fusion acknowledges them and resent when \
                   fusion restarts; with --state-dir they survive a crash of ingest itself. Ends \
-                  on the executor's DONE once every batch is acknowledged."
-)]
-pub struct IngestArgs {
-    #[command(flatten)]
-    pub common: CommonArgs,
-}
+                  on the executor's DONE once every batch is acknowledged.";
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = IngestArgs::parse_from(args);
-    init_tracing("ingest", &args.common.log_level);
-    exit_code(
-        "ingest",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main_common("terrain-ingest", ABOUT, LONG_ABOUT, args, run)
 }
 
 pub const OUTBOX_KIND: &[u8; 4] = b"IOBX";
@@ -95,7 +82,7 @@ fn publish(
         sent_ns: monotonic_ns(),
     };
     sample
-        .write_from_fn(|i| WireMeasurement::from(&measurement_from_f64s(&r.measurements[i])))
+        .write_from_fn(|i| measurement_from_f64s(&r.measurements[i]))
         .send()?;
     Ok(())
 }
@@ -111,140 +98,178 @@ fn capture_ok(c: &CaptureEvent) -> Result<(), String> {
     Ok(())
 }
 
-pub fn run(args: &IngestArgs, config: &Config) -> anyhow::Result<Outcome> {
-    let common = &args.common;
-    let bus = Bus::new(&common.domain, "ingest")?;
-    let poll = common.poll(config);
+struct Ingest {
+    grid: Grid,
+    truth: GroundTruth,
+    camera: Camera,
+    /// Published batches fusion has not acknowledged yet, by frame.
+    unacked: BTreeMap<u64, OutboxRecord>,
+    /// Captures that wait for an earlier one.
+    pending: BTreeMap<u64, CaptureEvent>,
+    next_capture: u64,
+    outbox: Option<LogWriter>,
+    captures: Sub<CaptureEvent>,
+    acks: Sub<AckEvent>,
+    batches: Pub<[WireMeasurement], BatchHeader>,
+    grace: Duration,
+    stats: IngestStats,
+}
+
+pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let mut node = Node::open(Role::Ingest, common, config)?;
     let grid = Grid::from_config(&config.grid);
-    let truth = GroundTruth::from_config(config, common.seed)?;
-    let mut camera = Camera::new(
+    let camera = Camera::new(
         SensorModel::from_config(&config.sensor),
         config.sensor.noise_model,
         common.seed,
     );
-    let state = common.role_state("ingest")?;
-    // Published batches fusion has not acknowledged yet, by frame.
-    let mut unacked: BTreeMap<u64, OutboxRecord> = BTreeMap::new();
-    let mut next_capture: u64 = 0;
-    let mut outbox = match &state {
-        Some(dir) => {
-            let (w, contents) = LogWriter::open::<OutboxRecord>(
-                &dir.join(OUTBOX_FILE),
-                OUTBOX_KIND,
-                config.pipeline.fsync,
-            )?;
-            if let Some(last) = contents.records.last() {
-                next_capture = last.frame + 1;
-                camera.set_rng_position(last.rng_after);
-                tracing::info!(
-                    "ingest: restored {} batches from the outbox; next capture {next_capture}",
-                    contents.records.len()
-                );
-            }
-            // Unknown which of them fusion has: kept until its state says.
-            unacked.extend(contents.records.into_iter().map(|r| (r.frame, r)));
-            Some(w)
-        }
-        None => None,
+    let mut ingest = Ingest {
+        grid,
+        truth: GroundTruth::from_config(config, common.seed)?,
+        camera,
+        unacked: BTreeMap::new(),
+        pending: BTreeMap::new(),
+        next_capture: 0,
+        outbox: None,
+        captures: subscriber(&node.bus.captures()?, "capture")?,
+        acks: subscriber(&node.bus.acks()?, "ack")?,
+        // A capture can never yield more blocks than the map has cells.
+        batches: slice_publisher(
+            &node.bus.measurements()?,
+            "measurements",
+            grid.cells(),
+            true,
+        )?,
+        grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
+        stats: IngestStats::default(),
     };
-    let captures = subscriber(&bus.captures()?, "capture")?;
-    let acks = subscriber(&bus.acks()?, "ack")?;
-    let status_sub = subscriber(&bus.status()?, "status")?;
-    // A capture can never yield more blocks than the map has cells.
-    let batches = slice_publisher(&bus.measurements()?, "measurements", grid.cells(), true)?;
-    let status_pub = stream_publisher(&bus.status()?, "status")?;
-    announce(&status_pub, role::INGEST, next_capture, common.incarnation)?;
-    let mut stats = IngestStats::default();
-    let mut pending: BTreeMap<u64, CaptureEvent> = BTreeMap::new();
-    let mut ending = Ending::new(state.is_some(), config);
-    let mut done: Option<(u64, Instant)> = None;
-    loop {
-        while let Some(s) = status_sub.receive()? {
-            let s = *s.payload();
-            ending.observe(s.kind);
-            if s.kind == status::DONE {
-                done = Some((s.frames, Instant::now()));
-            }
+    if let Some(dir) = &node.state {
+        ingest.restore(&dir.join(OUTBOX_FILE), config.pipeline.fsync)?;
+    }
+    node.announce(ingest.next_capture)?;
+    let outcome = terrain_node::run(&mut node, &mut ingest)?;
+    if outcome == Outcome::Done {
+        let s = ingest.stats;
+        tracing::info!(
+            "ingest: {} batches published, {} resent, {} captures rejected",
+            s.batches,
+            s.resent,
+            s.rejected_captures
+        );
+    }
+    Ok(outcome)
+}
+
+impl Ingest {
+    fn restore(&mut self, path: &std::path::Path, fsync: bool) -> anyhow::Result<()> {
+        let (w, contents) = LogWriter::open::<OutboxRecord>(path, OUTBOX_KIND, fsync)?;
+        if let Some(last) = contents.records.last() {
+            self.next_capture = last.frame + 1;
+            self.camera.set_rng_position(last.rng_after);
+            tracing::info!(
+                "ingest: restored {} batches from the outbox; next capture {}",
+                contents.records.len(),
+                self.next_capture
+            );
         }
-        while let Some(a) = acks.receive()? {
+        // Unknown which of them fusion has: kept until its state says.
+        self.unacked
+            .extend(contents.records.into_iter().map(|r| (r.frame, r)));
+        self.outbox = Some(w);
+        Ok(())
+    }
+
+    fn take_acks(&mut self) -> anyhow::Result<()> {
+        while let Some(a) = self.acks.receive()? {
             let a = *a.payload();
             if check_contract("ack", a.contract).is_err() {
                 continue;
             }
             // Everything below `next_frame` is durably handled by fusion.
-            unacked = unacked.split_off(&a.next_frame);
+            self.unacked = self.unacked.split_off(&a.next_frame);
             if a.kind == ack::STATE {
-                for r in unacked.values() {
-                    publish(&batches, r)?;
-                    stats.resent += 1;
+                for r in self.unacked.values() {
+                    publish(&self.batches, r)?;
+                    self.stats.resent += 1;
                 }
-                if !unacked.is_empty() {
+                if !self.unacked.is_empty() {
                     tracing::info!(
                         "ingest: fusion (epoch {}) resumes at frame {}: resent {} batches",
                         a.epoch,
                         a.next_frame,
-                        unacked.len()
+                        self.unacked.len()
                     );
                 }
             } else {
-                unacked.remove(&a.frame);
+                self.unacked.remove(&a.frame);
             }
         }
-        while let Some(c) = captures.receive()? {
+        Ok(())
+    }
+
+    fn take_captures(&mut self) -> anyhow::Result<()> {
+        while let Some(c) = self.captures.receive()? {
             let c = *c.payload();
             if let Err(e) = capture_ok(&c) {
                 tracing::error!("rejected capture: {e}");
-                stats.rejected_captures += 1;
+                self.stats.rejected_captures += 1;
                 continue;
             }
-            if c.frame < next_capture {
+            if c.frame < self.next_capture {
                 continue; // a resend of a capture already imaged
             }
-            if pending.len() >= MAX_PENDING && !pending.contains_key(&c.frame) {
+            if self.pending.len() >= MAX_PENDING && !self.pending.contains_key(&c.frame) {
                 tracing::error!(
-                    "rejected capture: frame {}: {MAX_PENDING} captures already wait for frame {next_capture}",
-                    c.frame
+                    "rejected capture: frame {}: {MAX_PENDING} captures already wait for frame {}",
+                    c.frame,
+                    self.next_capture
                 );
-                stats.rejected_captures += 1;
+                self.stats.rejected_captures += 1;
                 continue;
             }
-            pending.insert(c.frame, c);
+            self.pending.insert(c.frame, c);
         }
+        Ok(())
+    }
+}
+
+impl Process for Ingest {
+    fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
+        self.take_acks()?;
+        self.take_captures()?;
         // Frame order keeps the camera's noise stream, and so the whole mission, deterministic.
-        while let Some(c) = pending.remove(&next_capture) {
-            let batch = camera.capture(&grid, &truth.values, c.pose[0], c.pose[1], c.pose[2]);
+        while let Some(c) = self.pending.remove(&self.next_capture) {
+            let batch = self.camera.capture(
+                &self.grid,
+                &self.truth.values,
+                c.pose[0],
+                c.pose[1],
+                c.pose[2],
+            );
             let record = OutboxRecord {
                 frame: c.frame,
                 plan: c.plan,
                 t_s: c.t_s,
                 pose: c.pose,
                 capture_ns: c.capture_ns,
-                rng_after: camera.rng_position(),
-                measurements: batch.iter().map(measurement_f64s).collect(),
+                rng_after: self.camera.rng_position(),
+                measurements: batch.iter().map(|m| measurement_f64s(&wire(m))).collect(),
             };
-            if let Some(w) = &mut outbox {
+            if let Some(w) = &mut self.outbox {
                 w.append(&record)?;
             }
-            publish(&batches, &record)?;
-            unacked.insert(record.frame, record);
-            stats.batches += 1;
-            next_capture += 1;
+            publish(&self.batches, &record)?;
+            self.unacked.insert(record.frame, record);
+            self.stats.batches += 1;
+            self.next_capture += 1;
         }
-        let grace = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
-        let own_part_done = done.is_some_and(|(frames, since)| {
-            (next_capture >= frames && unacked.is_empty()) || since.elapsed() > grace
-        });
-        if ending.may_exit(own_part_done) {
-            tracing::info!(
-                "ingest: {} batches published, {} resent, {} captures rejected",
-                stats.batches,
-                stats.resent,
-                stats.rejected_captures
-            );
-            return Ok(Outcome::Done);
-        }
-        if !bus.wait(poll) {
-            return Ok(Outcome::Interrupted);
-        }
+        Ok(Flow::Wait)
+    }
+
+    fn own_part_done(&self, node: &Node) -> bool {
+        node.done().is_some_and(|d| {
+            (self.next_capture >= d.frames && self.unacked.is_empty())
+                || d.since.elapsed() > self.grace
+        })
     }
 }

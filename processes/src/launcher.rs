@@ -6,13 +6,14 @@
 //! removes the domain's shared-memory files, writes `processes.json` into the run directory and
 //! adds the restarts to `summary.json`.
 
-use crate::common::Clock;
 use anyhow::Context as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use terrain_config::{Config, CrashPolicy};
-use terrain_msgs::bus::{Bus, cleanup_domain, close_domain};
+use terrain_msgs::Role;
+use terrain_node::Clock;
+use terrain_node::bus::{Bus, cleanup_domain, close_domain};
 use terrain_sim::mission::PlannerChoice;
 
 /// What to launch.
@@ -30,10 +31,16 @@ pub struct MissionArgs {
 }
 
 /// Start order: the listeners first, the executor (which waits for everyone) last.
-const ORDER: [&str; 5] = ["recorder", "fusion", "ingest", "planner", "executor"];
+const ORDER: [Role; 5] = [
+    Role::Recorder,
+    Role::Fusion,
+    Role::Ingest,
+    Role::Planner,
+    Role::Executor,
+];
 
 struct Proc {
-    role: &'static str,
+    role: Role,
     command: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
@@ -129,17 +136,17 @@ pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
 
 fn command_for(
     args: &MissionArgs,
-    role: &'static str,
+    role: Role,
     domain: &str,
     config: &Path,
     state: &Path,
 ) -> Vec<String> {
-    let mut cmd = match args.config.pipeline.commands.get(role) {
+    let mut cmd = match args.config.pipeline.commands.get(role.name()) {
         Some(c) => c.clone(),
         None => vec![
             args.self_exe.display().to_string(),
             "process".into(),
-            role.into(),
+            role.name().into(),
         ],
     };
     cmd.extend([
@@ -158,10 +165,10 @@ fn command_for(
         "--state-dir".into(),
         state.display().to_string(),
     ]);
-    if role == "planner" || role == "recorder" {
+    if matches!(role, Role::Planner | Role::Recorder) {
         cmd.extend(["--planner".into(), args.planner.name().into()]);
     }
-    if role == "recorder" {
+    if role == Role::Recorder {
         cmd.extend(["--out".into(), args.out.display().to_string()]);
     }
     cmd
@@ -182,7 +189,7 @@ fn launch(
     state: &Path,
 ) -> anyhow::Result<MissionReport> {
     // The launcher's own node gives it iceoryx2's SIGINT/SIGTERM handling.
-    let bus = Bus::new(domain, "launcher")?;
+    let bus = Bus::new(domain, Role::Launcher.name())?;
     let pipeline = &args.config.pipeline;
     let t0 = Instant::now();
     let mut procs: Vec<Proc> = Vec::new();
@@ -228,7 +235,7 @@ fn launch(
             };
             p.status = Some(s);
             if s.success() {
-                if p.role == "recorder" {
+                if p.role == Role::Recorder {
                     recorder_done = Some(Instant::now());
                 }
                 continue;
@@ -307,7 +314,7 @@ fn launch(
         .iter()
         .map(|p| {
             serde_json::json!({
-                "name": p.role,
+                "name": p.role.name(),
                 "command": p.command,
                 "pid": p.child.id(),
                 "exit_status": p.status.as_ref().map(status_text),

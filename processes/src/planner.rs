@@ -8,8 +8,8 @@
 //!
 //! Subscribes `plan_request`, `snapshot`, `status`; publishes `plan`, `status`.
 
-use crate::common::{Clock, CommonArgs, Ending, Outcome, announce, exit_code, init_tracing};
-use crate::durable::LogWriter;
+use crate::convert::shape;
+use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
 use std::collections::BTreeMap;
 use std::ffi::OsString;
@@ -17,22 +17,23 @@ use std::process::ExitCode;
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
-use terrain_msgs::bus::{
-    Bus, MAX_PLAN_VALUES, Pub, Sub, Svc, slice_publisher, stream_publisher, subscriber,
-};
 use terrain_msgs::{
-    PlanHeader, PlanParts, PlanRequest, SnapshotHeader, check_contract, decode_snapshot,
-    encode_plan, monotonic_ns, role, status,
+    MapShape, PlanHeader, PlanParts, PlanRequest, Role, SnapshotHeader, StatusEvent,
+    check_contract, decode_snapshot, encode_plan, status,
 };
+use terrain_node::bus::{MAX_PLAN_VALUES, Pub, SnapshotSample, Sub, slice_publisher, subscriber};
+use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 use terrain_planning::objective::MapView;
+use terrain_planning::planner::ReplanSettings;
+// Mission policy, shared with `terrain-ipp sim`.
 use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
 
 #[derive(Debug, Parser)]
 #[command(
     name = "terrain-planner",
     about = "Pipeline process: plans on the newest map snapshot (lattice, CMA-ES, IP, BO, RIG-tree or coverage)",
-    long_about = "Subscribes `terrain-ipp/v2/plan_request`, `terrain-ipp/v2/snapshot` and \
-                  `terrain-ipp/v2/status`; publishes `terrain-ipp/v2/plan` (PlanHeader + \
+    long_about = "Subscribes `plan_request`, `snapshot` and \
+                  `status`; publishes `plan` (PlanHeader + \
                   waypoints, lattice waypoints, segment durations, coefficients). In lockstep a \
                   request is answered on the first snapshot that includes every frame it asks \
                   for; in realtime on the newest snapshot. A snapshot of the wrong size or \
@@ -41,34 +42,25 @@ use terrain_sim::mission::{PlannerChoice, plan_step, replan_settings};
 pub struct PlannerArgs {
     #[command(flatten)]
     pub common: CommonArgs,
-    #[arg(long, default_value = "cmaes", value_parser = parse_planner)]
+    #[arg(long, default_value = "cmaes", value_parser = crate::parse_planner)]
     pub planner: PlannerChoice,
 }
 
-fn parse_planner(s: &str) -> Result<PlannerChoice, String> {
-    s.parse()
-}
+terrain_node::process_args!(PlannerArgs);
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = PlannerArgs::parse_from(args);
-    init_tracing("planner", &args.common.log_level);
-    exit_code(
-        "planner",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main("planner", args, run)
 }
-
-type Snapshot = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
 
 /// Keeps the newest snapshot that passes the contract checks.
 struct Latest {
     sub: Sub<[f64], SnapshotHeader>,
-    sample: Option<Snapshot>,
+    sample: Option<SnapshotSample>,
     refused: u64,
 }
 
 impl Latest {
-    fn refresh(&mut self, grid: &Grid) -> anyhow::Result<()> {
+    fn refresh(&mut self, grid: &MapShape) -> anyhow::Result<()> {
         while let Some(s) = self.sub.receive()? {
             match decode_snapshot(s.user_header(), s.payload(), grid) {
                 // A non-finite mean or covariance would make every objective NaN.
@@ -100,7 +92,7 @@ impl Latest {
 
 pub const PLAN_LOG_KIND: &[u8; 4] = b"PLOG";
 
-/// A published plan: header words ([`PlanHeader::to_words`]), payload, and the request's start
+/// A published plan: header words ([`plan_header_to_words`]), payload, and the request's start
 /// (a repeated request from the same start gets the same plan).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PlanRecord {
@@ -120,153 +112,187 @@ fn send_plan(
     Ok(())
 }
 
+struct Planner<'a> {
+    config: &'a Config,
+    args: &'a PlannerArgs,
+    grid: Grid,
+    sensor: SensorModel,
+    settings: ReplanSettings,
+    requests: Sub<PlanRequest>,
+    plans: Pub<[f64], PlanHeader>,
+    latest: Latest,
+    /// Every plan published, by index (kept on disk when supervised).
+    published: BTreeMap<u64, PlanRecord>,
+    log: Option<LogWriter>,
+    pending: Option<(PlanRequest, Instant)>,
+}
+
 pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
-    let common = &args.common;
-    let bus = Bus::new(&common.domain, "planner")?;
-    let poll = common.poll(config);
+    let mut node = Node::open(Role::Planner, &args.common, config)?;
     let grid = Grid::from_config(&config.grid);
     let sensor = SensorModel::from_config(&config.sensor);
-    let settings = replan_settings(config, &grid, &sensor);
-    let requests = subscriber(&bus.plan_requests()?, "plan_request")?;
-    let status_sub = subscriber(&bus.status()?, "status")?;
-    let plans = slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?;
-    let status_pub = stream_publisher(&bus.status()?, "status")?;
-    let mut latest = Latest {
-        sub: subscriber(&bus.snapshots()?, "snapshot")?,
-        sample: None,
-        refused: 0,
+    let bus = &node.bus;
+    let mut p = Planner {
+        config,
+        args,
+        settings: replan_settings(config, &grid, &sensor),
+        grid,
+        sensor,
+        requests: subscriber(&bus.plan_requests()?, "plan_request")?,
+        plans: slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?,
+        latest: Latest {
+            sub: subscriber(&bus.snapshots()?, "snapshot")?,
+            sample: None,
+            refused: 0,
+        },
+        published: BTreeMap::new(),
+        log: None,
+        pending: None,
     };
-    let state = common.role_state("planner")?;
-    let mut published: BTreeMap<u64, PlanRecord> = BTreeMap::new();
-    let mut log = match &state {
-        Some(dir) => {
-            let (w, c) = LogWriter::open::<PlanRecord>(
-                &dir.join("plans.bin"),
-                PLAN_LOG_KIND,
-                config.pipeline.fsync,
-            )?;
-            for r in c.records {
-                match PlanHeader::from_words(&r.header) {
-                    Some(h) => {
-                        published.insert(h.plan, r);
-                    }
-                    None => anyhow::bail!(
-                        "plan log {}: a record has {} header words",
-                        dir.join("plans.bin").display(),
-                        r.header.len()
-                    ),
+    if let Some(dir) = &node.state {
+        p.restore(&dir.join("plans.bin"))?;
+    }
+    node.announce(p.published.len() as u64)?;
+    let outcome = terrain_node::run(&mut node, &mut p)?;
+    if outcome == Outcome::Done {
+        tracing::info!(
+            "planner: mission over, {} snapshots refused",
+            p.latest.refused
+        );
+    }
+    Ok(outcome)
+}
+
+impl Planner<'_> {
+    fn restore(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        let (w, c) =
+            LogWriter::open::<PlanRecord>(path, PLAN_LOG_KIND, self.config.pipeline.fsync)?;
+        for r in c.records {
+            match plan_header_from_words(&r.header) {
+                Some(h) => {
+                    self.published.insert(h.plan, r);
                 }
-            }
-            if !published.is_empty() {
-                tracing::info!("planner: {} plans on record", published.len());
-            }
-            Some(w)
-        }
-        None => None,
-    };
-    announce(
-        &status_pub,
-        role::PLANNER,
-        published.len() as u64,
-        common.incarnation,
-    )?;
-    let mut ending = Ending::new(state.is_some(), config);
-    let mut done = false;
-    let mut pending: Option<(PlanRequest, Instant)> = None;
-    loop {
-        while let Some(s) = status_sub.receive()? {
-            let s = *s.payload();
-            ending.observe(s.kind);
-            match s.kind {
-                status::DONE => done = true,
-                status::STARTED if s.plan == role::RECORDER => {
-                    for r in published.values() {
-                        let h = PlanHeader::from_words(&r.header).expect("checked when stored");
-                        send_plan(&plans, &h, &r.payload)?;
-                    }
-                }
-                _ => {}
+                None => anyhow::bail!(
+                    "plan log {}: a record has {} header words",
+                    path.display(),
+                    r.header.len()
+                ),
             }
         }
-        if ending.may_exit(done) {
-            tracing::info!(
-                "planner: mission over, {} snapshots refused",
-                latest.refused
-            );
-            return Ok(Outcome::Done);
+        if !self.published.is_empty() {
+            tracing::info!("planner: {} plans on record", self.published.len());
         }
-        while let Some(r) = requests.receive()? {
+        self.log = Some(w);
+        Ok(())
+    }
+
+    /// Sends a plan on record again.
+    fn resend(&self, r: &PlanRecord) -> anyhow::Result<()> {
+        match plan_header_from_words(&r.header) {
+            Some(h) => send_plan(&self.plans, &h, &r.payload),
+            None => anyhow::bail!("a stored plan has {} header words", r.header.len()),
+        }
+    }
+
+    /// Plans for `request` on the newest snapshot and publishes the plan.
+    fn answer(&mut self, request: PlanRequest, received: Instant) -> anyhow::Result<()> {
+        let shape = shape(&self.grid);
+        let Some(snapshot) = self.latest.sample.as_ref() else {
+            anyhow::bail!("plan {}: no snapshot to plan on", request.plan);
+        };
+        let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape)?;
+        let version = snapshot.user_header().version;
+        let capture_ns = snapshot.user_header().capture_ns;
+        let view = MapView {
+            grid: self.grid,
+            mean,
+            cov,
+        };
+        let (mut header, payload, duration) = make_plan(
+            self.config,
+            self.args.planner,
+            &self.settings,
+            view,
+            &self.sensor,
+            &request,
+            self.args.common.seed,
+            version,
+        )?;
+        // What fusion published meanwhile.
+        self.latest.refresh(&shape)?;
+        header.snapshot_newest = self
+            .latest
+            .sample
+            .as_ref()
+            .map_or(version, |s| s.user_header().version);
+        header.planning_s = received.elapsed().as_secs_f64();
+        header.snapshot_capture_ns = capture_ns;
+        header.published_ns = monotonic_ns();
+        let record = PlanRecord {
+            header: plan_header_to_words(&header),
+            payload,
+            start: request.start,
+        };
+        if let Some(w) = &mut self.log {
+            w.append(&record)?;
+        }
+        send_plan(&self.plans, &header, &record.payload)?;
+        self.published.insert(header.plan, record);
+        tracing::info!(
+            "planner: plan {}: {} waypoints, {duration:.1} s, {} evaluations in {:.2} s (snapshot {version}, newest {})",
+            header.plan,
+            header.waypoints,
+            header.evaluations,
+            header.planning_s,
+            header.snapshot_newest
+        );
+        Ok(())
+    }
+}
+
+impl Process for Planner<'_> {
+    fn on_status(&mut self, _node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
+        if s.kind == status::STARTED && s.sender() == Some(Role::Recorder) {
+            for r in self.published.values() {
+                self.resend(r)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn own_part_done(&self, node: &Node) -> bool {
+        node.done().is_some()
+    }
+
+    fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
+        while let Some(r) = self.requests.receive()? {
             let r = *r.payload();
             match check_contract("plan request", r.contract) {
-                Ok(()) => pending = Some((r, Instant::now())),
+                Ok(()) => self.pending = Some((r, Instant::now())),
                 Err(e) => tracing::error!("planner: refused request: {e}"),
             }
         }
         // A request answered before (the executor restarted): the same plan again.
-        if let Some((r, _)) = &pending
-            && let Some(rec) = published.get(&r.plan)
+        if let Some((r, _)) = &self.pending
+            && let Some(rec) = self.published.get(&r.plan)
             && rec.start == r.start
         {
-            let h = PlanHeader::from_words(&rec.header).expect("checked when stored");
-            send_plan(&plans, &h, &rec.payload)?;
+            self.resend(rec)?;
             tracing::info!("planner: plan {} sent again", r.plan);
-            pending = None;
-            continue;
+            self.pending = None;
+            return Ok(Flow::Again);
         }
-        latest.refresh(&grid)?;
-        let ready = match (&pending, common.clock) {
-            (Some((r, _)), Clock::Lockstep) => latest.covers(r.frames_required),
-            (Some(_), Clock::Realtime) => latest.sample.is_some(),
+        self.latest.refresh(&shape(&self.grid))?;
+        let ready = match (&self.pending, self.args.common.clock) {
+            (Some((r, _)), Clock::Lockstep) => self.latest.covers(r.frames_required),
+            (Some(_), Clock::Realtime) => self.latest.sample.is_some(),
             (None, _) => false,
         };
-        if ready && let Some((request, received)) = pending.take() {
-            let snapshot = latest.sample.as_ref().expect("ready implies a snapshot");
-            let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
-            let version = snapshot.user_header().version;
-            let capture_ns = snapshot.user_header().capture_ns;
-            let view = MapView { grid, mean, cov };
-            let (mut header, payload, duration) = make_plan(
-                config,
-                args.planner,
-                &settings,
-                view,
-                &sensor,
-                &request,
-                common.seed,
-                version,
-            )?;
-            // What fusion published meanwhile.
-            latest.refresh(&grid)?;
-            header.snapshot_newest = latest
-                .sample
-                .as_ref()
-                .map_or(version, |s| s.user_header().version);
-            header.planning_s = received.elapsed().as_secs_f64();
-            header.snapshot_capture_ns = capture_ns;
-            header.published_ns = monotonic_ns();
-            let record = PlanRecord {
-                header: header.to_words(),
-                payload,
-                start: request.start,
-            };
-            if let Some(w) = &mut log {
-                w.append(&record)?;
-            }
-            send_plan(&plans, &header, &record.payload)?;
-            published.insert(header.plan, record);
-            tracing::info!(
-                "planner: plan {}: {} waypoints, {duration:.1} s, {} evaluations in {:.2} s (snapshot {version}, newest {})",
-                header.plan,
-                header.waypoints,
-                header.evaluations,
-                header.planning_s,
-                header.snapshot_newest
-            );
-            continue;
+        if ready && let Some((request, received)) = self.pending.take() {
+            self.answer(request, received)?;
+            return Ok(Flow::Again);
         }
-        if !bus.wait(poll) {
-            return Ok(Outcome::Interrupted);
-        }
+        Ok(Flow::Wait)
     }
 }
 
@@ -276,7 +302,7 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
 fn make_plan(
     config: &Config,
     planner: PlannerChoice,
-    settings: &terrain_planning::planner::ReplanSettings,
+    settings: &ReplanSettings,
     view: MapView<'_>,
     sensor: &SensorModel,
     request: &PlanRequest,

@@ -6,7 +6,6 @@
 //!
 //! Subscribes `snapshot`, `status`.
 
-use crate::common::{CommonArgs, Outcome, exit_code, init_tracing};
 use clap::Parser;
 use std::ffi::OsString;
 use std::io::Write as _;
@@ -14,8 +13,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 use terrain_config::Config;
-use terrain_msgs::bus::{Bus, subscriber};
-use terrain_msgs::{monotonic_ns, status};
+use terrain_msgs::{Role, SnapshotHeader};
+use terrain_node::bus::{Sub, subscriber};
+use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -33,64 +33,76 @@ pub struct ProbeArgs {
     pub out: PathBuf,
 }
 
+terrain_node::process_args!(ProbeArgs);
+
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = ProbeArgs::parse_from(args);
-    init_tracing("probe", &args.common.log_level);
-    exit_code(
-        "probe",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main("probe", args, run)
 }
 
 pub const PROBE_HEADER: &str = "version,capture_ns,published_ns,received_ns";
+
+struct Probe {
+    snapshots: Sub<[f64], SnapshotHeader>,
+    hold: Duration,
+    /// version, capture_ns, published_ns, received_ns of every snapshot seen.
+    seen: Vec<[u64; 4]>,
+    checksum: f64,
+}
 
 pub fn run(args: &ProbeArgs, config: &Config) -> anyhow::Result<Outcome> {
     if !(args.hold_ms.is_finite() && args.hold_ms >= 0.0) {
         anyhow::bail!("--hold-ms = {}: must be finite and >= 0", args.hold_ms);
     }
-    let bus = Bus::new(&args.common.domain, "probe")?;
-    let poll = args.common.poll(config);
-    let snapshots = subscriber(&bus.snapshots()?, "snapshot")?;
-    let status_sub = subscriber(&bus.status()?, "status")?;
-    let hold = Duration::from_secs_f64(args.hold_ms / 1000.0);
-    let mut seen: Vec<[u64; 4]> = Vec::new();
-    let mut checksum = 0.0;
-    let outcome = 'outer: loop {
-        while let Some(s) = status_sub.receive()? {
-            if s.payload().kind == status::DONE {
-                break 'outer Outcome::Done;
-            }
-        }
-        let mut newest = None;
-        while let Some(s) = snapshots.receive()? {
-            let received = monotonic_ns();
-            let h = *s.user_header();
-            seen.push([h.version, h.capture_ns, h.published_ns, received]);
-            newest = Some(s);
-        }
-        if let Some(s) = newest {
-            // Read the map in place while holding it, as an objective evaluation would.
-            let t0 = Instant::now();
-            let p = s.payload();
-            let stride = (p.len() / 4096).max(1);
-            checksum += p.iter().step_by(stride).sum::<f64>();
-            while t0.elapsed() < hold {
-                if !bus.wait(poll) {
-                    break 'outer Outcome::Interrupted;
-                }
-            }
-            continue;
-        }
-        if !bus.wait(poll) {
-            break Outcome::Interrupted;
-        }
+    let mut node = Node::open(Role::Probe, &args.common, config)?;
+    let mut probe = Probe {
+        snapshots: subscriber(&node.bus.snapshots()?, "snapshot")?,
+        hold: Duration::from_secs_f64(args.hold_ms / 1000.0),
+        seen: Vec::new(),
+        checksum: 0.0,
     };
+    let outcome = terrain_node::run(&mut node, &mut probe)?;
     let mut f = std::io::BufWriter::new(std::fs::File::create(&args.out)?);
     writeln!(f, "{PROBE_HEADER}")?;
-    for r in &seen {
+    for r in &probe.seen {
         writeln!(f, "{},{},{},{}", r[0], r[1], r[2], r[3])?;
     }
     f.flush()?;
-    tracing::debug!("probe: {} snapshots seen (checksum {checksum})", seen.len());
+    tracing::debug!(
+        "probe: {} snapshots seen (checksum {})",
+        probe.seen.len(),
+        probe.checksum
+    );
     Ok(outcome)
+}
+
+impl Process for Probe {
+    /// The probe leaves at DONE, whatever else is going on.
+    fn may_exit(&mut self, node: &mut Node) -> bool {
+        node.done().is_some()
+    }
+
+    fn step(&mut self, node: &mut Node) -> anyhow::Result<Flow> {
+        let mut newest = None;
+        while let Some(s) = self.snapshots.receive()? {
+            let received = monotonic_ns();
+            let h = *s.user_header();
+            self.seen
+                .push([h.version, h.capture_ns, h.published_ns, received]);
+            newest = Some(s);
+        }
+        let Some(s) = newest else {
+            return Ok(Flow::Wait);
+        };
+        // Read the map in place while holding it, as an objective evaluation would.
+        let t0 = Instant::now();
+        let p = s.payload();
+        let stride = (p.len() / 4096).max(1);
+        self.checksum += p.iter().step_by(stride).sum::<f64>();
+        while t0.elapsed() < self.hold {
+            if !node.wait() {
+                return Ok(Flow::Exit(Outcome::Interrupted));
+            }
+        }
+        Ok(Flow::Again)
+    }
 }

@@ -9,8 +9,8 @@
 //!
 //! Subscribes `frames`, `snapshot`, `plan`, `status`; publishes `status`.
 
-use crate::common::{CommonArgs, Outcome, announce, exit_code, init_tracing};
-use crate::durable::LogWriter;
+use crate::convert::{measurement, shape};
+use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -21,14 +21,16 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
-use terrain_msgs::bus::{Bus, Pub, Svc, stream_publisher, subscriber, subscribers};
 use terrain_msgs::{
-    CONTRACT_VERSION, MEASUREMENT_F64S, PlanHeader, PlanParts, SnapshotHeader, StatusEvent,
-    check_contract, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
-    measurement_from_f64s, role, status,
+    FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
+    StatusEvent, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
+    measurement_from_f64s, status,
 };
+use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
+use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
 use terrain_planning::trajectory::Trajectory;
 use terrain_sim::ground_truth::GroundTruth;
+// Mission records and run-directory writing, shared with `terrain-ipp sim`.
 use terrain_sim::mission::{
     FrameSnapshot, MissionOutcome, PlanRecord, PlannerChoice, TRAJECTORY_HZ, write_outcome,
 };
@@ -38,9 +40,9 @@ use terrain_sim::rundir::{RunDir, RunLog};
 #[command(
     name = "terrain-recorder",
     about = "Pipeline process: records the mission and writes its run directory",
-    long_about = "Subscribes `terrain-ipp/v2/frames`, `terrain-ipp/v2/snapshot`, \
-                  `terrain-ipp/v2/plan` and `terrain-ipp/v2/status`; publishes \
-                  `terrain-ipp/v2/status` (STARTED, FINISHED). After the executor's DONE and the \
+    long_about = "Subscribes `frames`, `snapshot`, \
+                  `plan` and `status`; publishes \
+                  `status` (STARTED, FINISHED). After the executor's DONE and the \
                   snapshot that includes the last frame, writes --out like `terrain-ipp sim` \
                   (map, metrics after each frame, measurements, plans, flown trajectory, \
                   figures, summary). With --state-dir it survives a crash."
@@ -49,27 +51,18 @@ pub struct RecorderArgs {
     #[command(flatten)]
     pub common: CommonArgs,
     /// Planner name recorded in summary.json.
-    #[arg(long, default_value = "cmaes", value_parser = parse_planner)]
+    #[arg(long, default_value = "cmaes", value_parser = crate::parse_planner)]
     pub planner: PlannerChoice,
     /// Run directory to write.
     #[arg(long)]
     pub out: PathBuf,
 }
 
-fn parse_planner(s: &str) -> Result<PlannerChoice, String> {
-    s.parse()
-}
+terrain_node::process_args!(RecorderArgs);
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    let args = RecorderArgs::parse_from(args);
-    init_tracing("recorder", &args.common.log_level);
-    exit_code(
-        "recorder",
-        args.common.load_config().and_then(|c| run(&args, &c)),
-    )
+    terrain_node::main("recorder", args, run)
 }
-
-type Snapshot = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
 
 pub const JOURNAL_KIND: &[u8; 4] = b"RJRN";
 
@@ -125,7 +118,7 @@ struct Record {
     prior: Option<MapMetrics>,
     prior_build_s: f64,
     /// The newest valid snapshot, held in shared memory (copied once, at the end).
-    final_map: Option<Snapshot>,
+    final_map: Option<SnapshotSample>,
     done: Option<(f64, u64)>,
     refused: u64,
 }
@@ -167,14 +160,17 @@ impl Record {
                         update_s: *update_s,
                         mean: mean.clone(),
                         variances: variances.clone(),
-                        measurements: measurements.iter().map(measurement_from_f64s).collect(),
+                        measurements: measurements
+                            .iter()
+                            .map(|m| measurement(&measurement_from_f64s(m)))
+                            .collect(),
                         metrics: m,
                     },
                 );
                 true
             }
             Received::Plan { header, payload } => {
-                let Some(h) = PlanHeader::from_words(header) else {
+                let Some(h) = plan_header_from_words(header) else {
                     return false;
                 };
                 let Ok(parts) = decode_plan(&h, payload) else {
@@ -237,184 +233,206 @@ fn keys_missing<A, B>(wanted: &BTreeMap<u64, A>, have: &BTreeMap<u64, B>) -> Vec
         .collect()
 }
 
-pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
-    let common = &args.common;
-    let bus = Bus::new(&common.domain, "recorder")?;
-    let poll = common.poll(config);
-    let grid = Grid::from_config(&config.grid);
-    let truth = GroundTruth::from_config(config, common.seed)?;
-    let threshold = config.metrics.interesting_threshold;
-    let run_dir = RunDir::create(&args.out)?;
+struct Recorder<'a> {
+    args: &'a RecorderArgs,
+    config: &'a Config,
+    grid: Grid,
+    shape: MapShape,
+    truth: GroundTruth,
+    threshold: f64,
+    /// Taken when the run directory is written.
+    run_dir: Option<RunDir>,
+    frames: Sub<[f64], FrameHeader>,
+    snapshots: Sub<[f64], SnapshotHeader>,
+    plans: Sub<[f64], PlanHeader>,
+    r: Record,
+    journal: Option<LogWriter>,
+    waited_final: Duration,
+}
 
-    let frames = subscriber(&bus.frames()?, "frames")?;
-    let snapshots = subscriber(&bus.snapshots()?, "snapshot")?;
-    let plans = subscriber(&bus.plans()?, "plan")?;
-    let status_sub = subscriber(&bus.status()?, "status")?;
-    let status_pub = stream_publisher(&bus.status()?, "status")?;
-    let mut r = Record::default();
-    let mut journal = match common.role_state("recorder")? {
-        Some(dir) => {
-            let (w, c) = LogWriter::open::<Received>(
-                &dir.join("journal.bin"),
-                JOURNAL_KIND,
-                config.pipeline.fsync,
-            )?;
-            for item in &c.records {
-                r.take(item, &truth.values, threshold);
-            }
-            if !c.records.is_empty() {
-                tracing::info!(
-                    "recorder: restored {} frames, {} plans from its journal",
-                    r.frames.len(),
-                    r.plans.len()
-                );
-            }
-            Some(w)
-        }
-        None => None,
+pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let mut node = Node::open(Role::Recorder, &args.common, config)?;
+    let grid = Grid::from_config(&config.grid);
+    let bus = &node.bus;
+    let mut rec = Recorder {
+        args,
+        config,
+        grid,
+        shape: shape(&grid),
+        truth: GroundTruth::from_config(config, args.common.seed)?,
+        threshold: config.metrics.interesting_threshold,
+        run_dir: Some(RunDir::create(&args.out)?),
+        frames: subscriber(&bus.frames()?, "frames")?,
+        snapshots: subscriber(&bus.snapshots()?, "snapshot")?,
+        plans: subscriber(&bus.plans()?, "plan")?,
+        r: Record::default(),
+        journal: None,
+        waited_final: Duration::ZERO,
     };
-    announce(
-        &status_pub,
-        role::RECORDER,
-        r.first_missing(),
-        common.incarnation,
-    )?;
-    let mut keep = |r: &mut Record, item: Received| -> anyhow::Result<()> {
-        if r.take(&item, &truth.values, threshold)
-            && let Some(w) = &mut journal
+    if let Some(dir) = &node.state {
+        rec.restore(&dir.join("journal.bin"))?;
+    }
+    node.announce(rec.r.first_missing())?;
+    let outcome = terrain_node::run(&mut node, &mut rec)?;
+    if outcome == Outcome::Interrupted
+        && let Some(d) = rec.run_dir.take()
+    {
+        d.discard();
+    }
+    Ok(outcome)
+}
+
+impl Recorder<'_> {
+    fn restore(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        let (w, c) = LogWriter::open::<Received>(path, JOURNAL_KIND, self.config.pipeline.fsync)?;
+        for item in &c.records {
+            self.r.take(item, &self.truth.values, self.threshold);
+        }
+        if !c.records.is_empty() {
+            tracing::info!(
+                "recorder: restored {} frames, {} plans from its journal",
+                self.r.frames.len(),
+                self.r.plans.len()
+            );
+        }
+        self.journal = Some(w);
+        Ok(())
+    }
+
+    /// Records an item (journaled first) unless it is known already.
+    fn keep(&mut self, item: Received) -> anyhow::Result<()> {
+        if self.r.take(&item, &self.truth.values, self.threshold)
+            && let Some(w) = &mut self.journal
         {
             w.append(&item)?;
         }
         Ok(())
-    };
-    let mut waited_final = Duration::ZERO;
-    loop {
-        while let Some(s) = frames.receive()? {
+    }
+
+    fn take_inputs(&mut self) -> anyhow::Result<()> {
+        while let Some(s) = self.frames.receive()? {
             let h = *s.user_header();
-            match decode_frame(&h, s.payload(), &grid) {
-                Ok(parts) => keep(
-                    &mut r,
-                    Received::Frame {
-                        frame: h.frame,
-                        plan: h.plan,
-                        t_s: h.t_s,
-                        pose: h.pose,
-                        update_s: h.update_s,
-                        mean: parts.mean.to_vec(),
-                        variances: parts.variances.to_vec(),
-                        measurements: parts.measurements.iter().map(measurement_f64s).collect(),
-                    },
-                )?,
+            match decode_frame(&h, s.payload(), &self.shape) {
+                Ok(parts) => self.keep(Received::Frame {
+                    frame: h.frame,
+                    plan: h.plan,
+                    t_s: h.t_s,
+                    pose: h.pose,
+                    update_s: h.update_s,
+                    mean: parts.mean.to_vec(),
+                    variances: parts.variances.to_vec(),
+                    measurements: parts.measurements.iter().map(measurement_f64s).collect(),
+                })?,
                 Err(e) => {
-                    r.refused += 1;
+                    self.r.refused += 1;
                     tracing::error!("recorder: refused frame report: {e}");
                 }
             }
         }
-        while let Some(s) = snapshots.receive()? {
+        while let Some(s) = self.snapshots.receive()? {
             let h = *s.user_header();
-            let (mean, cov) = match decode_snapshot(&h, s.payload(), &grid) {
+            let (mean, cov) = match decode_snapshot(&h, s.payload(), &self.shape) {
                 Ok(v) => v,
                 Err(e) => {
-                    r.refused += 1;
+                    self.r.refused += 1;
                     tracing::error!("recorder: refused snapshot: {e}");
                     continue;
                 }
             };
             if h.version == 0 && h.epoch == 0 {
-                let variances = terrain_mapping::fusion::diagonal(cov, grid.cells());
-                let m = metrics::compute(mean, &variances, &truth.values, threshold);
-                r.prior = Some(m);
+                let variances = terrain_mapping::fusion::diagonal(cov, self.grid.cells());
+                let m = metrics::compute(mean, &variances, &self.truth.values, self.threshold);
+                self.r.prior = Some(m);
             }
-            r.prior_build_s = h.prior_build_s;
+            self.r.prior_build_s = h.prior_build_s;
             // The newest map; the one that includes the last frame closes the mission.
-            r.final_map = Some(s);
+            self.r.final_map = Some(s);
         }
-        while let Some(s) = plans.receive()? {
+        while let Some(s) = self.plans.receive()? {
             let h = *s.user_header();
             match decode_plan(&h, s.payload()) {
-                Ok(_) => keep(
-                    &mut r,
-                    Received::Plan {
-                        header: h.to_words(),
-                        payload: s.payload().to_vec(),
-                    },
-                )?,
+                Ok(_) => self.keep(Received::Plan {
+                    header: plan_header_to_words(&h),
+                    payload: s.payload().to_vec(),
+                })?,
                 Err(e) => {
-                    r.refused += 1;
+                    self.r.refused += 1;
                     tracing::error!("recorder: refused plan: {e}");
                 }
             }
         }
-        while let Some(s) = status_sub.receive()? {
-            let s = *s.payload();
-            if check_contract("status", s.contract).is_err() {
-                r.refused += 1;
-                continue;
-            }
-            // A fusion killed after journaling a frame but before publishing its report restores
-            // the frame without sending it; announcing again makes it replay what is missing.
-            if s.kind == status::STARTED && s.plan == role::FUSION && s.value > 0.0 {
-                let from = r.first_missing();
-                tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
-                announce(&status_pub, role::RECORDER, from, common.incarnation)?;
-            }
-            if matches!(s.kind, status::PLAN_FLOWN | status::HOVER | status::DONE) {
-                keep(
-                    &mut r,
-                    Received::Status {
-                        kind: s.kind,
-                        plan: s.plan,
-                        frames: s.frames,
-                        t_s: s.t_s,
-                        value: s.value,
-                    },
-                )?;
-            }
+        Ok(())
+    }
+
+    /// Everything is in: DONE, the snapshot with the last frame, every frame and flown plan.
+    fn complete(&self) -> bool {
+        let closing = self.r.final_map.as_ref().map(|s| *s.user_header());
+        matches!((self.r.done, closing), (Some((_, frames_total)), Some(h))
+            if h.next_frame >= frames_total
+                && self.r.frames.len() as u64 >= h.frames_fused
+                && self.r.plans_missing().is_empty())
+    }
+}
+
+impl Process for Recorder<'_> {
+    fn on_status(&mut self, node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
+        // A fusion killed after journaling a frame but before publishing its report restores
+        // the frame without sending it; announcing again makes it replay what is missing.
+        if s.kind == status::STARTED && s.sender() == Some(Role::Fusion) && s.incarnation > 0 {
+            let from = self.r.first_missing();
+            tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
+            node.announce(from)?;
         }
-        let closing = r.final_map.as_ref().map(|s| *s.user_header());
-        if let (Some((_, frames_total)), Some(h)) = (r.done, closing)
-            && h.next_frame >= frames_total
-            && r.frames.len() as u64 >= h.frames_fused
-            && r.plans_missing().is_empty()
+        if matches!(s.kind, status::PLAN_FLOWN | status::HOVER | status::DONE) {
+            self.keep(Received::Status {
+                kind: s.kind,
+                plan: s.plan,
+                frames: s.frames,
+                t_s: s.t_s,
+                value: s.value,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// The recorder leaves when it has written the run directory, never before.
+    fn may_exit(&mut self, _node: &mut Node) -> bool {
+        false
+    }
+
+    fn step(&mut self, node: &mut Node) -> anyhow::Result<Flow> {
+        self.take_inputs()?;
+        if self.complete()
+            && let Some(run_dir) = self.run_dir.take()
         {
-            let outcome = finish(args, config, run_dir, r, truth, grid)?;
-            announce_finished(&status_pub)?;
+            let mut r = std::mem::take(&mut self.r);
+            r.refused += node.refused_status;
+            let truth = self.truth.clone();
+            let outcome = finish(self.args, self.config, run_dir, r, truth, self.grid)?;
+            node.send(node.event(status::FINISHED))?;
             // A dropped publisher takes its unread samples along: stay until the others, who
             // leave on FINISHED, have read it (or a few seconds).
-            let status_service = bus.status()?;
+            let status_service = node.bus.status()?;
             let t0 = std::time::Instant::now();
             while subscribers(&status_service) > 1 && t0.elapsed() < Duration::from_secs(5) {
-                if !bus.wait(poll) {
+                if !node.wait() {
                     break;
                 }
             }
-            return Ok(outcome);
+            return Ok(Flow::Exit(outcome));
         }
-        if r.done.is_some() {
-            waited_final += poll;
-            if waited_final > Duration::from_secs_f64(config.pipeline.startup_timeout_s) {
-                let missing = r.plans_missing();
+        if self.r.done.is_some() {
+            self.waited_final += node.poll;
+            if self.waited_final > Duration::from_secs_f64(self.config.pipeline.startup_timeout_s) {
+                let missing = self.r.plans_missing();
                 if !missing.is_empty() {
                     anyhow::bail!("the mission ended but flown plans {missing:?} never arrived");
                 }
                 anyhow::bail!("the mission ended but the final snapshot never arrived");
             }
         }
-        if !bus.wait(poll) {
-            run_dir.discard();
-            return Ok(Outcome::Interrupted);
-        }
+        Ok(Flow::Wait)
     }
-}
-
-fn announce_finished(status_pub: &Pub<StatusEvent>) -> anyhow::Result<()> {
-    status_pub.send_copy(StatusEvent {
-        contract: CONTRACT_VERSION,
-        kind: status::FINISHED,
-        ..Default::default()
-    })?;
-    Ok(())
 }
 
 fn finish(
@@ -430,7 +448,7 @@ fn finish(
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
     let plan_of_frames: Vec<u64> = r.frames.values().map(|f| f.plan).collect();
-    let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &grid)?;
+    let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;
     let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
     map.mean = mean.to_vec();
     drop(snapshot);
@@ -551,7 +569,7 @@ fn finish(
             "messages_refused_by_recorder": r.refused,
             "hover_s": r.hover_s.values().sum::<f64>(),
             "planning_wall_s": planning_s,
-            "planning_charged_s": if args.common.clock == crate::common::Clock::Realtime {
+            "planning_charged_s": if args.common.clock == Clock::Realtime {
                 r.hover_s.values().sum::<f64>()
             } else {
                 0.0

@@ -18,10 +18,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
-use terrain_msgs::bus::{Bus, MAX_SNAPSHOT_SUBSCRIBERS, stream_publisher, subscriber, subscribers};
-use terrain_msgs::{
-    CONTRACT_VERSION, CaptureEvent, PlanRequest, StatusEvent, monotonic_ns, status,
-};
+use terrain_msgs::{CONTRACT_VERSION, CaptureEvent, PlanRequest, Role, StatusEvent, status};
+use terrain_node::bus::{Bus, MAX_SNAPSHOT_SUBSCRIBERS, stream_publisher, subscriber, subscribers};
+use terrain_node::monotonic_ns;
 
 /// One stress point.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -134,7 +133,7 @@ fn usage(pid: u32) -> (f64, f64) {
 }
 
 struct Spawned {
-    role: String,
+    role: Role,
     child: Child,
     usage: (f64, f64),
 }
@@ -155,7 +154,7 @@ pub struct PointResult {
     pub plans: u64,
     pub keeps_up: bool,
     pub hops: Vec<(String, Histogram<u64>)>,
-    pub processes: Vec<(String, f64, f64)>,
+    pub processes: Vec<(Role, f64, f64)>,
 }
 
 pub fn run_stress(args: &StressArgs) -> anyhow::Result<Vec<PointResult>> {
@@ -223,13 +222,13 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<Vec<PointResult>> {
 
 fn spawn_role(
     args: &StressArgs,
-    role: &str,
+    role: Role,
     config: &Path,
     domain: &str,
     extra: &[String],
 ) -> anyhow::Result<Spawned> {
     let child = Command::new(&args.self_exe)
-        .args(["process", role, "--config"])
+        .args(["process", role.name(), "--config"])
         .arg(config)
         .args(["--domain", domain, "--clock", "realtime", "--log-level"])
         .arg(&args.log_level)
@@ -239,7 +238,7 @@ fn spawn_role(
         .spawn()
         .with_context(|| format!("start the {role} process"))?;
     Ok(Spawned {
-        role: role.to_string(),
+        role,
         child,
         usage: (f64::NAN, f64::NAN),
     })
@@ -252,7 +251,7 @@ fn run_point(args: &StressArgs, p: &Point) -> anyhow::Result<PointResult> {
     std::fs::create_dir_all(&work)?;
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string())?;
-    let bus = Bus::new(&domain, "stress")?;
+    let bus = Bus::new(&domain, Role::Stress.name())?;
     let result = drive(
         args,
         p,
@@ -264,7 +263,7 @@ fn run_point(args: &StressArgs, p: &Point) -> anyhow::Result<PointResult> {
         &work,
     );
     drop(bus);
-    let _ = terrain_msgs::bus::close_domain(&domain);
+    let _ = terrain_node::bus::close_domain(&domain);
     let _ = std::fs::remove_dir_all(&work);
     result
 }
@@ -287,11 +286,11 @@ fn drive(
     let frames = subscriber(&bus.frames()?, "frames")?;
     let plans = subscriber(&bus.plans()?, "plan")?;
     let mut procs = vec![
-        spawn_role(args, "fusion", config_path, domain, &[])?,
-        spawn_role(args, "ingest", config_path, domain, &[])?,
+        spawn_role(args, Role::Fusion, config_path, domain, &[])?,
+        spawn_role(args, Role::Ingest, config_path, domain, &[])?,
         spawn_role(
             args,
-            "planner",
+            Role::Planner,
             config_path,
             domain,
             &["--planner".into(), "lattice".into()],
@@ -301,7 +300,7 @@ fn drive(
         let out = work.join(format!("probe{k}.csv"));
         procs.push(spawn_role(
             args,
-            "probe",
+            Role::Probe,
             config_path,
             domain,
             &[
@@ -346,8 +345,8 @@ fn drive(
     result
 }
 
-type P<T> = terrain_msgs::bus::Pub<T>;
-type S<T, H> = terrain_msgs::bus::Sub<T, H>;
+type P<T> = terrain_node::bus::Pub<T>;
+type S<T, H> = terrain_node::bus::Sub<T, H>;
 
 #[allow(clippy::too_many_arguments)]
 fn measure(
@@ -491,17 +490,15 @@ fn measure(
         s.usage = usage(s.child.id());
     }
     status_pub.send_copy(StatusEvent {
-        contract: CONTRACT_VERSION,
-        kind: status::DONE,
         frames: sent,
-        ..Default::default()
+        ..StatusEvent::new(status::DONE, Role::Stress)
     })?;
     // Let the probes write their logs, and fusion finish what it had (bounded).
     let t_end = Instant::now();
     while t_end.elapsed() < Duration::from_secs(10)
         && procs
             .iter_mut()
-            .filter(|s| s.role == "probe")
+            .filter(|s| s.role == Role::Probe)
             .any(|s| s.child.try_wait().ok().flatten().is_none())
     {
         drain(sent, &mut fused, &mut late, &mut plans_got, &mut plan_index)?;
@@ -556,7 +553,7 @@ fn measure(
         ],
         processes: procs
             .iter()
-            .map(|s| (s.role.clone(), s.usage.0, s.usage.1))
+            .map(|s| (s.role, s.usage.0, s.usage.1))
             .collect(),
     })
 }
@@ -662,9 +659,9 @@ fn write_csv(path: &Path, results: &[PointResult], args: &StressArgs) -> anyhow:
             });
             row.push(h.len().to_string());
         }
-        for role in ["fusion", "ingest", "planner", "probe"] {
-            let of_role: Vec<&(String, f64, f64)> =
-                r.processes.iter().filter(|(n, _, _)| n == role).collect();
+        for role in [Role::Fusion, Role::Ingest, Role::Planner, Role::Probe] {
+            let of_role: Vec<&(Role, f64, f64)> =
+                r.processes.iter().filter(|(n, _, _)| *n == role).collect();
             let cpu: f64 = of_role.iter().map(|p| p.1).sum();
             let rss = of_role.iter().map(|p| p.2).fold(f64::NAN, f64::max);
             row.push(format!("{cpu:.3}"));

@@ -16,9 +16,8 @@
 use proptest::prelude::*;
 use proptest::test_runner::FileFailurePersistence;
 use std::path::{Path, PathBuf};
-use terrain_mapping::Grid;
 use terrain_msgs::{
-    BatchHeader, CONTRACT_VERSION, FrameHeader, NOTE_BYTES, PlanHeader, SnapshotHeader,
+    BatchHeader, CONTRACT_VERSION, FrameHeader, MapShape, NOTE_BYTES, PlanHeader, SnapshotHeader,
     WireMeasurement, decode_batch, decode_frame, decode_plan, decode_snapshot,
 };
 
@@ -39,14 +38,8 @@ fn config() -> ProptestConfig {
     }
 }
 
-fn grid(rows: usize, cols: usize) -> Grid {
-    Grid {
-        rows,
-        cols,
-        resolution_m: 0.75,
-        origin_x_m: -1.0,
-        origin_y_m: 2.0,
-    }
+fn grid(rows: usize, cols: usize) -> MapShape {
+    MapShape { rows, cols }
 }
 
 // ---- strategies ----------------------------------------------------------------------------
@@ -173,7 +166,7 @@ fn assert_value_after(message: &str, needle: &str, want: f64) {
     }
 }
 
-fn on_map(w: &WireMeasurement, g: &Grid) -> bool {
+fn on_map(w: &WireMeasurement, g: &MapShape) -> bool {
     let (row, rows, col, cols) = (
         u64::from(w.row),
         u64::from(w.rows),
@@ -201,7 +194,7 @@ fn names_value(needle: String, value: f64) -> Verdict {
     }))
 }
 
-fn batch_verdict(h: &BatchHeader, payload: &[WireMeasurement], g: &Grid) -> Verdict {
+fn batch_verdict(h: &BatchHeader, payload: &[WireMeasurement], g: &MapShape) -> Verdict {
     if h.contract != CONTRACT_VERSION {
         return contains(format!("contract version {}", h.contract));
     }
@@ -458,12 +451,12 @@ proptest! {
             (Verdict::Accept, Ok(ms)) => {
                 prop_assert_eq!(ms.len(), payload.len());
                 for (m, w) in ms.iter().zip(&payload) {
-                    prop_assert!(m.block.fits(&g));
-                    prop_assert!(m.block.row + m.block.rows <= rows);
-                    prop_assert!(m.block.col + m.block.cols <= cols);
+                    prop_assert!(on_map(m, &g));
+                    prop_assert!(m.row as usize + m.rows as usize <= rows);
+                    prop_assert!(m.col as usize + m.cols as usize <= cols);
                     prop_assert_eq!(
-                        (m.block.row, m.block.col, m.block.rows, m.block.cols),
-                        (w.row as usize, w.col as usize, w.rows as usize, w.cols as usize)
+                        (m.row, m.col, m.rows, m.cols),
+                        (w.row, w.col, w.rows, w.cols)
                     );
                     prop_assert!(m.value.is_finite());
                     prop_assert!(m.variance.is_finite() && m.variance > 0.0);
@@ -707,7 +700,7 @@ fn parse_case(path: &Path) -> Case {
 }
 
 impl Case {
-    fn grid(&self) -> Grid {
+    fn grid(&self) -> MapShape {
         let (r, c) = self
             .grid
             .unwrap_or_else(|| panic!("{}: needs `grid = R x C`", self.path.display()));

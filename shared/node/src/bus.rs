@@ -8,10 +8,6 @@
 //! overflow on, history 1 and a one-sample buffer: a slow planner always gets the newest map and
 //! can never hold fusion back.
 
-use crate::{
-    AckEvent, BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, SnapshotHeader,
-    StatusEvent, WireMeasurement, service,
-};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory as _;
@@ -22,10 +18,18 @@ use iceoryx2::service::builder::publish_subscribe::{
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::fmt::Debug;
 use std::time::Duration;
+use terrain_msgs::{
+    AckEvent, BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, Service,
+    SnapshotHeader, StatusEvent, WireMeasurement,
+};
 
 pub type Svc = ipc::Service;
 pub type Pub<P, H = ()> = Publisher<Svc, P, H>;
 pub type Sub<P, H = ()> = Subscriber<Svc, P, H>;
+/// A subscriber of the snapshot service.
+pub type SnapshotSub = Sub<[f64], SnapshotHeader>;
+/// A received map snapshot, read in place in shared memory.
+pub type SnapshotSample = iceoryx2::sample::Sample<Svc, [f64], SnapshotHeader>;
 
 /// An iceoryx2 failure, with what was being done.
 #[derive(Debug, thiserror::Error)]
@@ -140,8 +144,9 @@ fn is_permanent(e: &PublishSubscribeOpenOrCreateError) -> bool {
 
 /// Opens a non-overflowing stream service with the project's settings.
 macro_rules! stream {
-    ($bus:expr, $payload:ty, $header:ty, $name:expr) => {{
-        let name: &str = $name;
+    ($bus:expr, $payload:ty, $header:ty, $service:expr) => {{
+        let name = $service.name();
+        let name: &str = &name;
         let service_name: ServiceName =
             name.try_into().map_err(err(format!("service `{name}`")))?;
         open_retrying!(
@@ -189,37 +194,38 @@ impl Bus {
     }
 
     pub fn captures(&self) -> Result<PortFactory<Svc, CaptureEvent, ()>, BusError> {
-        stream!(self, CaptureEvent, (), service::CAPTURE)
+        stream!(self, CaptureEvent, (), Service::Capture)
     }
 
     pub fn measurements(
         &self,
     ) -> Result<PortFactory<Svc, [WireMeasurement], BatchHeader>, BusError> {
-        stream!(self, [WireMeasurement], BatchHeader, service::MEASUREMENTS)
+        stream!(self, [WireMeasurement], BatchHeader, Service::Measurements)
     }
 
     pub fn frames(&self) -> Result<PortFactory<Svc, [f64], FrameHeader>, BusError> {
-        stream!(self, [f64], FrameHeader, service::FRAMES)
+        stream!(self, [f64], FrameHeader, Service::Frames)
     }
 
     pub fn plan_requests(&self) -> Result<PortFactory<Svc, PlanRequest, ()>, BusError> {
-        stream!(self, PlanRequest, (), service::PLAN_REQUEST)
+        stream!(self, PlanRequest, (), Service::PlanRequest)
     }
 
     pub fn plans(&self) -> Result<PortFactory<Svc, [f64], PlanHeader>, BusError> {
-        stream!(self, [f64], PlanHeader, service::PLAN)
+        stream!(self, [f64], PlanHeader, Service::Plan)
     }
 
     pub fn acks(&self) -> Result<PortFactory<Svc, AckEvent, ()>, BusError> {
-        stream!(self, AckEvent, (), service::ACK)
+        stream!(self, AckEvent, (), Service::Ack)
     }
 
     pub fn status(&self) -> Result<PortFactory<Svc, StatusEvent, ()>, BusError> {
-        stream!(self, StatusEvent, (), service::STATUS)
+        stream!(self, StatusEvent, (), Service::Status)
     }
 
     pub fn snapshots(&self) -> Result<PortFactory<Svc, [f64], SnapshotHeader>, BusError> {
-        let name = service::SNAPSHOT;
+        let name = Service::Snapshot.name();
+        let name: &str = &name;
         let service_name: ServiceName =
             name.try_into().map_err(err(format!("service `{name}`")))?;
         open_retrying!(
@@ -431,7 +437,7 @@ mod tests {
         let domain = format!("bustypes{}", std::process::id());
         let bus = Bus::new(&domain, "mismatch").unwrap();
         // A swapped-in process that publishes captures as bare integers.
-        let name: ServiceName = service::CAPTURE.try_into().unwrap();
+        let name: ServiceName = Service::Capture.name().as_str().try_into().unwrap();
         let theirs = bus
             .node
             .service_builder(&name)
@@ -441,7 +447,7 @@ mod tests {
         let Err(e) = bus.captures() else {
             panic!("a capture service of another payload type was opened");
         };
-        assert!(e.context.contains(service::CAPTURE), "{e}");
+        assert!(e.context.contains(&Service::Capture.name()), "{e}");
         assert!(e.detail.contains("IncompatibleTypes"), "{e}");
         drop(theirs);
         drop(bus);

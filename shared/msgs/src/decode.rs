@@ -1,0 +1,401 @@
+//! The decoders: every message a process receives is checked here before it is used, and a
+//! refusal names the field and the value.
+
+use crate::{
+    BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, PlanHeader, SnapshotHeader,
+    WireMeasurement,
+};
+
+/// A message that breaks the contract.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WireError {
+    Contract {
+        what: &'static str,
+        got: u32,
+    },
+    Length {
+        what: &'static str,
+        field: &'static str,
+        header: u64,
+        payload: usize,
+    },
+    Field {
+        what: &'static str,
+        field: String,
+        value: String,
+        reason: &'static str,
+    },
+    SnapshotSize {
+        rows: u64,
+        cols: u64,
+        len: usize,
+        want_rows: usize,
+        want_cols: usize,
+        want_len: usize,
+    },
+    FrameSize {
+        cells: u64,
+        measurements: u64,
+        len: usize,
+        want_cells: usize,
+        want_len: usize,
+    },
+    PlanLength {
+        waypoints: u64,
+        lattice_waypoints: u64,
+        segments: u64,
+        coeffs: u64,
+        len: usize,
+    },
+}
+
+impl std::fmt::Display for WireError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Contract { what, got } => write!(
+                f,
+                "{what}: contract version {got}, this process speaks {CONTRACT_VERSION}"
+            ),
+            Self::Length {
+                what,
+                field,
+                header,
+                payload,
+            } => write!(
+                f,
+                "{what}: header says {field} = {header} but the payload holds {payload}"
+            ),
+            Self::Field {
+                what,
+                field,
+                value,
+                reason,
+            } => write!(f, "{what}: {field} = {value}: {reason}"),
+            Self::SnapshotSize {
+                rows,
+                cols,
+                len,
+                want_rows,
+                want_cols,
+                want_len,
+            } => write!(
+                f,
+                "snapshot: header says rows = {rows}, cols = {cols} and the payload holds {len} values; this map is {want_rows} x {want_cols} ({want_len} values: mean, then covariance)"
+            ),
+            Self::FrameSize {
+                cells,
+                measurements,
+                len,
+                want_cells,
+                want_len,
+            } => write!(
+                f,
+                "frame report: header says cells = {cells}, measurements = {measurements} and the payload holds {len} values; this map has {want_cells} cells ({want_len} values: mean, variances, then 6 per measurement)"
+            ),
+            Self::PlanLength {
+                waypoints,
+                lattice_waypoints,
+                segments,
+                coeffs,
+                len,
+            } => write!(
+                f,
+                "plan: header says waypoints = {waypoints}, lattice_waypoints = {lattice_waypoints}, segments = {segments}, coeffs = {coeffs} but the payload holds {len} values (needs segments >= 1, coeffs >= 1 and 3 waypoints + 3 lattice_waypoints + segments + 3 segments coeffs values)"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for WireError {}
+
+/// The size of the map every process of a mission shares: what the decoders check against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MapShape {
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl MapShape {
+    pub fn cells(&self) -> usize {
+        self.rows * self.cols
+    }
+
+    /// A block of cells lies on the map: at least one cell, within the rows and columns.
+    pub fn holds(&self, [row, col, rows, cols]: [u32; 4]) -> bool {
+        let within = |start: u32, extent: u32, limit: usize| {
+            u64::from(start) + u64::from(extent) <= limit as u64
+        };
+        rows > 0 && cols > 0 && within(row, rows, self.rows) && within(col, cols, self.cols)
+    }
+}
+
+/// Refuses a message from another contract version.
+pub fn check_contract(what: &'static str, got: u32) -> Result<(), WireError> {
+    if got == CONTRACT_VERSION {
+        Ok(())
+    } else {
+        Err(WireError::Contract { what, got })
+    }
+}
+
+/// Checks a received batch against the map: header consistent, every block on the map, values
+/// finite, variances finite and > 0. Nothing is accepted unless all is; then the payload is
+/// handed back as it is.
+pub fn decode_batch<'a>(
+    header: &BatchHeader,
+    payload: &'a [WireMeasurement],
+    grid: &MapShape,
+) -> Result<&'a [WireMeasurement], WireError> {
+    const WHAT: &str = "measurement batch";
+    check_contract(WHAT, header.contract)?;
+    if header.count != payload.len() as u64 {
+        return Err(WireError::Length {
+            what: WHAT,
+            field: "count",
+            header: header.count,
+            payload: payload.len(),
+        });
+    }
+    let field = |name: String, value: String, reason| WireError::Field {
+        what: WHAT,
+        field: name,
+        value,
+        reason,
+    };
+    if !header.t_s.is_finite() {
+        return Err(field("t_s".into(), header.t_s.to_string(), "not finite"));
+    }
+    if let Some(k) = header.pose.iter().position(|v| !v.is_finite()) {
+        return Err(field(
+            format!("pose[{k}]"),
+            header.pose[k].to_string(),
+            "not finite",
+        ));
+    }
+    // Every block covers at least one cell: a camera frame never holds more blocks than the map
+    // has cells. A larger batch is a fault (or an attack on fusion's time), not a measurement.
+    if payload.len() > grid.cells() {
+        return Err(field(
+            "count".into(),
+            payload.len().to_string(),
+            "more measurements than the map has cells",
+        ));
+    }
+    for (i, w) in payload.iter().enumerate() {
+        measurement(WHAT, i, w, grid)?;
+    }
+    Ok(payload)
+}
+
+/// One measurement checked against the map: block on it, value finite, variance finite and > 0.
+fn measurement(
+    what: &'static str,
+    i: usize,
+    m: &WireMeasurement,
+    grid: &MapShape,
+) -> Result<(), WireError> {
+    let field = |name: String, value: String, reason| WireError::Field {
+        what,
+        field: name,
+        value,
+        reason,
+    };
+    let [row, col, rows, cols] = [m.row, m.col, m.rows, m.cols];
+    let (value, variance) = (m.value, m.variance);
+    if !grid.holds([row, col, rows, cols]) {
+        return Err(field(
+            format!("measurement[{i}].block"),
+            format!("rows {row}+{rows} cols {col}+{cols}"),
+            "outside the map",
+        ));
+    }
+    if !value.is_finite() {
+        return Err(field(
+            format!("measurement[{i}].value"),
+            value.to_string(),
+            "not finite",
+        ));
+    }
+    if !(variance.is_finite() && variance > 0.0) {
+        return Err(field(
+            format!("measurement[{i}].variance"),
+            variance.to_string(),
+            "must be finite and > 0",
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a snapshot against the map it should describe; returns (mean, covariance).
+pub fn decode_snapshot<'a>(
+    header: &SnapshotHeader,
+    payload: &'a [f64],
+    grid: &MapShape,
+) -> Result<(&'a [f64], &'a [f64]), WireError> {
+    check_contract("snapshot", header.contract)?;
+    let n = grid.cells();
+    if header.rows != grid.rows as u64
+        || header.cols != grid.cols as u64
+        || payload.len() != n + n * n
+    {
+        return Err(WireError::SnapshotSize {
+            rows: header.rows,
+            cols: header.cols,
+            len: payload.len(),
+            want_rows: grid.rows,
+            want_cols: grid.cols,
+            want_len: n + n * n,
+        });
+    }
+    Ok(payload.split_at(n))
+}
+
+/// A frame report's payload, checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameParts<'a> {
+    pub mean: &'a [f64],
+    pub variances: &'a [f64],
+    pub measurements: Vec<WireMeasurement>,
+}
+
+/// Checks a frame report against the map: sizes, and every measurement as in [`decode_batch`].
+pub fn decode_frame<'a>(
+    header: &FrameHeader,
+    payload: &'a [f64],
+    grid: &MapShape,
+) -> Result<FrameParts<'a>, WireError> {
+    const WHAT: &str = "frame report";
+    check_contract(WHAT, header.contract)?;
+    let n = grid.cells();
+    let want = (header.measurements as usize)
+        .checked_mul(MEASUREMENT_F64S)
+        .and_then(|m| m.checked_add(2 * n));
+    if header.cells != n as u64 || want != Some(payload.len()) {
+        return Err(WireError::FrameSize {
+            cells: header.cells,
+            measurements: header.measurements,
+            len: payload.len(),
+            want_cells: n,
+            want_len: want.unwrap_or(usize::MAX),
+        });
+    }
+    let (mean, rest) = payload.split_at(n);
+    let (variances, wire) = rest.split_at(n);
+    let measurements = wire
+        .chunks_exact(MEASUREMENT_F64S)
+        .enumerate()
+        .map(|(i, m)| {
+            let mut coords = [0u32; 4];
+            for (k, (c, name)) in coords
+                .iter_mut()
+                .zip(["row", "col", "rows", "cols"])
+                .enumerate()
+            {
+                let v = m[k];
+                if !(v.fract() == 0.0 && (0.0..=f64::from(u32::MAX)).contains(&v)) {
+                    return Err(WireError::Field {
+                        what: WHAT,
+                        field: format!("measurement[{i}].{name}"),
+                        value: v.to_string(),
+                        reason: "not a cell index",
+                    });
+                }
+                *c = v as u32;
+            }
+            let [row, col, rows, cols] = coords;
+            let w = WireMeasurement {
+                row,
+                col,
+                rows,
+                cols,
+                value: m[4],
+                variance: m[5],
+            };
+            measurement(WHAT, i, &w, grid).map(|()| w)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(FrameParts {
+        mean,
+        variances,
+        measurements,
+    })
+}
+
+/// The inverse of [`measurement_f64s`], for values this project wrote itself (a journal, an
+/// outbox); values from the wire go through [`decode_frame`], which checks them.
+pub fn measurement_from_f64s(m: &[f64; MEASUREMENT_F64S]) -> WireMeasurement {
+    WireMeasurement {
+        row: m[0] as u32,
+        col: m[1] as u32,
+        rows: m[2] as u32,
+        cols: m[3] as u32,
+        value: m[4],
+        variance: m[5],
+    }
+}
+
+/// A measurement as the [`MEASUREMENT_F64S`] values of a frame report.
+pub fn measurement_f64s(m: &WireMeasurement) -> [f64; MEASUREMENT_F64S] {
+    [
+        f64::from(m.row),
+        f64::from(m.col),
+        f64::from(m.rows),
+        f64::from(m.cols),
+        m.value,
+        m.variance,
+    ]
+}
+
+/// A plan's payload split into its parts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanParts {
+    pub waypoints: Vec<[f64; 3]>,
+    pub lattice_waypoints: Vec<[f64; 3]>,
+    pub durations_s: Vec<f64>,
+    pub coefficients: Vec<f64>,
+}
+
+pub fn decode_plan(header: &PlanHeader, payload: &[f64]) -> Result<PlanParts, WireError> {
+    const WHAT: &str = "plan";
+    check_contract(WHAT, header.contract)?;
+    if header.segments == 0
+        || header.coeffs == 0
+        || header.checked_payload_len() != Some(payload.len())
+    {
+        return Err(WireError::PlanLength {
+            waypoints: header.waypoints,
+            lattice_waypoints: header.lattice_waypoints,
+            segments: header.segments,
+            coeffs: header.coeffs,
+            len: payload.len(),
+        });
+    }
+    if let Some(i) = payload.iter().position(|v| !v.is_finite()) {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: format!("payload[{i}]"),
+            value: payload[i].to_string(),
+            reason: "not finite",
+        });
+    }
+    let points = |s: &[f64]| s.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let w = 3 * header.waypoints as usize;
+    let l = 3 * header.lattice_waypoints as usize;
+    let s = header.segments as usize;
+    Ok(PlanParts {
+        waypoints: points(&payload[..w]),
+        lattice_waypoints: points(&payload[w..w + l]),
+        durations_s: payload[w + l..w + l + s].to_vec(),
+        coefficients: payload[w + l + s..].to_vec(),
+    })
+}
+
+/// Encodes plan parts in payload order.
+pub fn encode_plan(parts: &PlanParts) -> Vec<f64> {
+    let mut out = Vec::new();
+    out.extend(parts.waypoints.iter().flatten());
+    out.extend(parts.lattice_waypoints.iter().flatten());
+    out.extend(&parts.durations_s);
+    out.extend(&parts.coefficients);
+    out
+}

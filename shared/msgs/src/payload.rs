@@ -1,0 +1,315 @@
+//! The payloads: `#[repr(C)]`, `ZeroCopySend`, each named with an explicit `#[type_name]`.
+
+use crate::{CONTRACT_VERSION, Role};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// A capture the executor asks for: the camera fires at `pose` at mission time `t_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::CaptureEvent")]
+pub struct CaptureEvent {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// Frame number, 0, 1, ... in capture order.
+    pub frame: u64,
+    /// Plan during which the capture is taken.
+    pub plan: u64,
+    pub t_s: f64,
+    /// x, y, altitude (m).
+    pub pose: [f64; 3],
+    /// When the camera fired (monotonic ns).
+    pub capture_ns: u64,
+}
+
+/// Header of one measurement batch (one camera frame).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::BatchHeader")]
+pub struct BatchHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub frame: u64,
+    /// Plan during which the frame was taken.
+    pub plan: u64,
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    /// Must equal the payload's length.
+    pub count: u64,
+    /// The capture's time, carried along (monotonic ns).
+    pub capture_ns: u64,
+    /// When ingest published the batch (a resend carries the time of the resend).
+    pub sent_ns: u64,
+}
+
+/// One measurement: a block of cells (lowest row and column, extent), its value and variance.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::WireMeasurement")]
+pub struct WireMeasurement {
+    pub row: u32,
+    pub col: u32,
+    pub rows: u32,
+    pub cols: u32,
+    pub value: f64,
+    pub variance: f64,
+}
+
+/// Header of a fused frame's report to the recorder; payload: mean (n), variances (n), then
+/// the frame's measurements, [`MEASUREMENT_F64S`] values each (row, col, rows, cols, value,
+/// variance): everything the run directory needs about a frame, in one message that fusion
+/// can replay from its journal.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::FrameHeader")]
+pub struct FrameHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub frame: u64,
+    pub plan: u64,
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    /// Wall time of the Kalman update (s).
+    pub update_s: f64,
+    pub cells: u64,
+    pub measurements: u64,
+    pub capture_ns: u64,
+    /// When the frame was fused (monotonic ns).
+    pub fused_ns: u64,
+}
+
+/// f64 values per measurement in a frame report.
+pub const MEASUREMENT_F64S: usize = 6;
+
+/// Header of a map snapshot; payload: mean (n) then the full covariance (n x n, row-major).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::SnapshotHeader")]
+pub struct SnapshotHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// 0 for the prior, +1 per published snapshot (restarts at 0 when fusion restarts without
+    /// a state directory; with one it continues where it left off, from its checkpoint and journal).
+    pub version: u64,
+    /// Batches fused into this map.
+    pub frames_fused: u64,
+    /// Frames handled in capture order: every frame below it is fused, refused or skipped. A
+    /// lockstep planner waits for `next_frame >= frames_required`.
+    pub next_frame: u64,
+    /// Mission time of the last fused frame (0 for the prior).
+    pub t_s: f64,
+    pub rows: u64,
+    pub cols: u64,
+    pub resolution_m: f64,
+    pub origin_m: [f64; 2],
+    /// Batches fusion refused so far.
+    pub rejected_batches: u64,
+    /// Frames given up after `pipeline.gap_timeout_s` of waiting for them.
+    pub skipped_frames: u64,
+    /// Batches that arrived again after being handled (resends), dropped.
+    pub duplicate_batches: u64,
+    /// Fusion's incarnation: 0, +1 per restart.
+    pub epoch: u64,
+    /// Capture time of the newest fused frame (0 for the prior).
+    pub capture_ns: u64,
+    /// When the snapshot was published (monotonic ns).
+    pub published_ns: u64,
+    /// Wall time fusion took to build the prior (s).
+    pub prior_build_s: f64,
+}
+
+/// The executor asks for plan `plan` from `start` once `frames_required` frames are fused.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::PlanRequest")]
+pub struct PlanRequest {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub plan: u64,
+    pub t_s: f64,
+    pub start: [f64; 3],
+    pub frames_required: u64,
+    pub remaining_budget_s: f64,
+}
+
+/// Length of [`PlanHeader::note`].
+pub const NOTE_BYTES: usize = 120;
+
+/// Header of a plan; payload: waypoints (3 w), lattice waypoints (3 l), segment durations (s),
+/// polynomial coefficients (s x 3 x coeffs, normalised time, as `Trajectory::coefficients`).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::PlanHeader")]
+pub struct PlanHeader {
+    pub contract: u32,
+    /// 1: the mission ends with this plan (a coverage pattern spends the budget at once).
+    pub last: u32,
+    pub plan: u64,
+    pub waypoints: u64,
+    pub lattice_waypoints: u64,
+    pub segments: u64,
+    pub coeffs: u64,
+    pub derivative: u64,
+    /// Snapshot the plan was made on.
+    pub snapshot_version: u64,
+    /// Newest snapshot fusion had published when the plan was finished: larger than
+    /// `snapshot_version` when the map moved on while the planner was evaluating.
+    pub snapshot_newest: u64,
+    pub evaluations: u64,
+    pub lattice_evaluations: u64,
+    pub objective: f64,
+    pub lattice_objective: f64,
+    pub gain: f64,
+    pub precompute_s: f64,
+    pub lattice_s: f64,
+    pub optimise_s: f64,
+    /// Wall time from request to publication (s).
+    pub planning_s: f64,
+    /// Capture time of the newest frame in the snapshot planned on (monotonic ns).
+    pub snapshot_capture_ns: u64,
+    /// When the plan was published.
+    pub published_ns: u64,
+    /// Set when a fallback plan was flown: why (UTF-8, zero-padded).
+    pub note: [u8; NOTE_BYTES],
+}
+
+impl Default for PlanHeader {
+    fn default() -> Self {
+        Self {
+            contract: CONTRACT_VERSION,
+            last: 0,
+            plan: 0,
+            waypoints: 0,
+            lattice_waypoints: 0,
+            segments: 0,
+            coeffs: 0,
+            derivative: 0,
+            snapshot_version: 0,
+            snapshot_newest: 0,
+            evaluations: 0,
+            lattice_evaluations: 0,
+            objective: f64::NAN,
+            lattice_objective: f64::NAN,
+            gain: f64::NAN,
+            precompute_s: 0.0,
+            lattice_s: 0.0,
+            optimise_s: 0.0,
+            planning_s: 0.0,
+            snapshot_capture_ns: 0,
+            published_ns: 0,
+            note: [0; NOTE_BYTES],
+        }
+    }
+}
+
+impl PlanHeader {
+    /// Payload length the header announces: 3 w + 3 l + s + 3 s c values; `None` when the counts
+    /// overflow (no payload can be that long).
+    pub fn checked_payload_len(&self) -> Option<usize> {
+        let w = usize::try_from(self.waypoints).ok()?;
+        let l = usize::try_from(self.lattice_waypoints).ok()?;
+        let s = usize::try_from(self.segments).ok()?;
+        let c = usize::try_from(self.coeffs).ok()?;
+        let points = w.checked_add(l)?.checked_mul(3)?;
+        let coefficients = s.checked_mul(3)?.checked_mul(c)?;
+        points.checked_add(s)?.checked_add(coefficients)
+    }
+
+    /// Payload length the header announces; `usize::MAX` (longer than any payload) when the
+    /// counts overflow.
+    pub fn payload_len(&self) -> usize {
+        self.checked_payload_len().unwrap_or(usize::MAX)
+    }
+
+    pub fn note_text(&self) -> Option<String> {
+        let end = self.note.iter().position(|&b| b == 0).unwrap_or(NOTE_BYTES);
+        (end > 0).then(|| String::from_utf8_lossy(&self.note[..end]).into_owned())
+    }
+
+    pub fn set_note(&mut self, text: &str) {
+        self.note = [0; NOTE_BYTES];
+        let mut end = text.len().min(NOTE_BYTES);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.note[..end].copy_from_slice(&text.as_bytes()[..end]);
+    }
+}
+
+/// What an [`AckEvent`] acknowledges.
+pub mod ack {
+    /// The batch of `frame` is fused and journaled.
+    pub const FUSED: u32 = 1;
+    /// The batch of `frame` was refused (it will never be fused; resending cannot help).
+    pub const REFUSED: u32 = 2;
+    /// The batch of `frame` was handled before; this copy was dropped.
+    pub const DUPLICATE: u32 = 3;
+    /// Fusion's state (on start and when asked): every frame below `next_frame` is handled.
+    pub const STATE: u32 = 4;
+}
+
+/// Fusion tells ingest what it has durably handled, so ingest can forget or resend batches.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::AckEvent")]
+pub struct AckEvent {
+    pub contract: u32,
+    pub kind: u32,
+    pub frame: u64,
+    pub next_frame: u64,
+    pub epoch: u64,
+}
+
+/// What a [`StatusEvent`] reports.
+pub mod status {
+    /// A plan was flown (to its end or cut by the budget): `plan`, `t_s` = its start,
+    /// `value` = time flown, `frames` = frames captured so far.
+    pub const PLAN_FLOWN: u32 = 1;
+    /// The mission is over: `t_s` = mission time, `frames` = frames captured in all.
+    pub const DONE: u32 = 2;
+    /// The executor hovered waiting for a late plan (realtime): `plan` = the plan waited
+    /// for, `value` = seconds.
+    pub const HOVER: u32 = 3;
+    /// A process (re)started: `role` = its [`Role`](crate::Role) code, `incarnation` = how many
+    /// times it was started before (0 first), `frames` = where it resumes (ingest: next capture
+    /// it needs; fusion: next frame; recorder: next frame report; planner: plans on record;
+    /// executor: next frame). Peers answer by resending what it may have missed.
+    pub const STARTED: u32 = 4;
+    /// The recorder wrote the run directory: everyone may exit.
+    pub const FINISHED: u32 = 5;
+}
+
+/// A mission event, or a process announcing itself; see [`status`] for what each field means
+/// per kind.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::StatusEvent")]
+pub struct StatusEvent {
+    pub contract: u32,
+    pub kind: u32,
+    pub plan: u64,
+    pub frames: u64,
+    pub t_s: f64,
+    pub value: f64,
+    /// The sender's [`Role::code`].
+    pub role: u32,
+    pub _reserved: u32,
+    /// The sender's incarnation: 0 the first time, +1 per restart.
+    pub incarnation: u64,
+}
+
+impl StatusEvent {
+    /// An event of `kind` from `role` (incarnation 0); fill in the rest with struct update.
+    pub fn new(kind: u32, role: Role) -> Self {
+        Self {
+            contract: CONTRACT_VERSION,
+            kind,
+            role: role.code(),
+            ..Self::default()
+        }
+    }
+
+    /// The sender, if its role code is known.
+    pub fn sender(&self) -> Option<Role> {
+        Role::from_code(self.role)
+    }
+}
