@@ -398,27 +398,37 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     let Some((t_end, frames)) = flown else {
         return Ok(Outcome::Interrupted);
     };
-    if !exec.statuses.iter().any(|s| s.kind == status::DONE) {
-        exec.flight.phase = Phase::Done;
-        exec.flight.time = t_end;
-        exec.flight.frame = frames;
-        exec.save()?;
-        exec.status(status::DONE, 0, frames, t_end, 0.0)?;
-        tracing::info!("executor: mission over at t = {t_end:.1} s after {frames} captures");
-    }
-    // Supervised: stay to answer a restarted recorder until it has written the run directory.
-    loop {
-        exec.service()?;
-        if exec.node.ending.may_exit(true) {
-            return Ok(Outcome::Done);
-        }
-        if !exec.node.wait() {
-            return Ok(Outcome::Interrupted);
-        }
-    }
+    exec.end_mission(t_end, frames)?;
+    exec.linger()
 }
 
 impl Exec {
+    /// Announces the end (once: a restarted executor may find it on record).
+    fn end_mission(&mut self, t_end: f64, frames: u64) -> anyhow::Result<()> {
+        if !self.statuses.iter().any(|s| s.kind == status::DONE) {
+            self.flight.phase = Phase::Done;
+            self.flight.time = t_end;
+            self.flight.frame = frames;
+            self.save()?;
+            self.status(status::DONE, 0, frames, t_end, 0.0)?;
+            tracing::info!("executor: mission over at t = {t_end:.1} s after {frames} captures");
+        }
+        Ok(())
+    }
+
+    /// Supervised: stays to answer a restarted recorder until it has written the run directory.
+    fn linger(&mut self) -> anyhow::Result<Outcome> {
+        loop {
+            self.service()?;
+            if self.node.ending.may_exit(true) {
+                return Ok(Outcome::Done);
+            }
+            if !self.node.wait() {
+                return Ok(Outcome::Interrupted);
+            }
+        }
+    }
+
     /// Loads the flight state, captures and status history; true if a flight was on record.
     fn restore(&mut self, dir: &std::path::Path) -> anyhow::Result<bool> {
         let flight_path = dir.join("flight.bin");

@@ -475,17 +475,7 @@ struct FusionProcess {
 pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     let mut node = Node::open(Role::Fusion, common, config)?;
     let fsync = config.pipeline.fsync;
-    let (map, seq, version, journal, prior_build_s) = match &node.state {
-        Some(dir) => {
-            let (m, s, v, j, p) = restore(config, dir, fsync)?;
-            (m, s, v, Some(j), p)
-        }
-        None => {
-            let t0 = Instant::now();
-            let m = prior_map(config, Par::Seq)?;
-            (m, Sequence::default(), 0, None, t0.elapsed().as_secs_f64())
-        }
-    };
+    let (map, seq, version, journal, prior_build_s) = open_map(config, node.state.as_deref())?;
     let n = map.grid.cells();
     let bus = &node.bus;
     let mut p = FusionProcess {
@@ -523,7 +513,35 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     );
     let outcome = terrain_node::run(&mut node, &mut p)?;
     if outcome == Outcome::Done {
-        let f = &mut p.f;
+        p.close(&node)?;
+    }
+    Ok(outcome)
+}
+
+/// The map to start from: restored from the state folder (checkpoint and journal), or the
+/// prior; with the sequence, the next snapshot version, the journal and the prior's build time.
+#[allow(clippy::type_complexity)]
+fn open_map(
+    config: &Config,
+    state: Option<&Path>,
+) -> anyhow::Result<(GaussianMap, Sequence, u64, Option<LogWriter>, f64)> {
+    Ok(match state {
+        Some(dir) => {
+            let (m, s, v, j, p) = restore(config, dir, config.pipeline.fsync)?;
+            (m, s, v, Some(j), p)
+        }
+        None => {
+            let t0 = Instant::now();
+            let m = prior_map(config, Par::Seq)?;
+            (m, Sequence::default(), 0, None, t0.elapsed().as_secs_f64())
+        }
+    })
+}
+
+impl FusionProcess {
+    /// The mission is over: the last checkpoint and the counts.
+    fn close(&mut self, node: &Node) -> anyhow::Result<()> {
+        let f = &mut self.f;
         if let Some(d) = node.done()
             && f.seq.next_frame < d.frames
         {
@@ -541,8 +559,8 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             f.seq.skipped,
             f.seq.duplicates
         );
+        Ok(())
     }
-    Ok(outcome)
 }
 
 impl Process for FusionProcess {
