@@ -446,7 +446,8 @@ pub fn line_plot_png(
     series: &[Series],
 ) -> Result<(), FigureError> {
     let (rgb, _) = render_rgb(spec.size, |root| draw_line_plot(root, spec, series))?;
-    write_png(path, spec.size, &rgb)
+    write_png(path, spec.size, &rgb)?;
+    write_svg(path, spec.size, |root| draw_line_plot(root, spec, series))
 }
 
 /// Writes a grid of panels to one PNG: `cols` panels per row (fewer if there are fewer panels),
@@ -458,19 +459,31 @@ pub fn panels_png(
     panels: &[Panel<'_>],
 ) -> Result<(), FigureError> {
     let (size, rows, cols) = panels_layout(cols, panel_size, panels.len())?;
-    let (rgb, _) = render_rgb(size, |root| {
-        for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
-            match *panel {
-                Panel::Map { grid, values, spec } => {
-                    draw_map(area, grid, values, spec)?;
-                }
-                Panel::Line { spec, series } => draw_line_plot(area, spec, series)?,
-                Panel::Blank => {}
+    let (rgb, _) = render_rgb(size, |root| draw_panels(root, (rows, cols), panels))?;
+    write_png(path, size, &rgb)?;
+    // Heat maps are drawn pixel by pixel: as vectors they would be one element per pixel.
+    if panels.iter().all(|p| !matches!(p, Panel::Map { .. })) {
+        write_svg(path, size, |root| draw_panels(root, (rows, cols), panels))?;
+    }
+    Ok(())
+}
+
+/// Draws `panels` row by row into a `(rows, cols)` grid of `root`.
+fn draw_panels<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    (rows, cols): (usize, usize),
+    panels: &[Panel<'_>],
+) -> Result<(), FigureError> {
+    for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
+        match *panel {
+            Panel::Map { grid, values, spec } => {
+                draw_map(area, grid, values, spec)?;
             }
+            Panel::Line { spec, series } => draw_line_plot(area, spec, series)?,
+            Panel::Blank => {}
         }
-        Ok(())
-    })?;
-    write_png(path, size, &rgb)
+    }
+    Ok(())
 }
 
 /// Whole-image size, rows and columns of a panel grid.

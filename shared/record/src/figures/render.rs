@@ -255,3 +255,23 @@ pub(crate) fn clip_range(constraints: impl IntoIterator<Item = (f64, f64)>) -> O
     }
     Some((t0, t1))
 }
+
+/// Writes the vector twin of the figure `png_path` (the same name with `.svg`) drawn by `draw`.
+/// The text is kept as text in the file, so its font is the viewer's.
+pub(crate) fn write_svg(
+    png_path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Result<(), FigureError>,
+) -> Result<(), FigureError> {
+    check_size(size)?;
+    ensure_font()?;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE)?;
+        draw(&root)?;
+        root.present()?;
+    }
+    let path = png_path.with_extension("svg");
+    std::fs::write(&path, svg).map_err(|source| FigureError::Io { path, source })
+}

@@ -203,7 +203,46 @@ fn line_plot_png_writes_valid_pngs() {
                 .any(|p| close((p[0], p[1], p[2]), colour, 2));
             assert!(found, "colour {colour:?} missing (log_y = {log_y})");
         }
+        // The vector twin: the same size, the title as text, one polyline per curve at least.
+        let svg = std::fs::read_to_string(path.with_extension("svg")).unwrap();
+        assert!(svg.contains("width=\"900\"") && svg.contains("height=\"500\""));
+        let first_text = svg.find("<text").map(|i| &svg[i..(i + 300).min(svg.len())]);
+        assert!(
+            svg.contains("Uncertainty"),
+            "title missing from the SVG: {first_text:?}"
+        );
+        assert!(svg.matches("<polyline").count() >= series.len());
     }
+}
+
+/// A grid of line panels also has its SVG; one with a heat map (drawn pixel by pixel) has none.
+#[test]
+fn line_panels_have_an_svg_twin() {
+    let dir = TempDir::new("svg-panels");
+    let series = sample_series();
+    let spec = LinePlotSpec::default();
+    let lines = [
+        Panel::Line {
+            spec: &spec,
+            series: &series,
+        },
+        Panel::Blank,
+    ];
+    let path = dir.file("lines.png");
+    panels_png(&path, 2, (400, 300), &lines).unwrap();
+    let svg = std::fs::read_to_string(path.with_extension("svg")).unwrap();
+    assert!(svg.contains("width=\"800\"") && svg.contains("<polyline"));
+    let grid = paper_grid();
+    let mean = field(&grid);
+    let map_spec = sample_map_spec(&mean);
+    let with_map = [Panel::Map {
+        grid: &grid,
+        values: &mean,
+        spec: &map_spec,
+    }];
+    let path = dir.file("map.png");
+    panels_png(&path, 1, (400, 300), &with_map).unwrap();
+    assert!(!path.with_extension("svg").exists());
 }
 
 /// Panels tile into one image of cols x rows panel sizes; unused cells stay white.
