@@ -383,32 +383,33 @@ fn map_evolution(
             Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
         })
         .filter(|(lo, hi)| hi > lo);
-    let mean_specs: Vec<MapSpec> = columns
+    // Each column's mean (hatched, with the path and captures so far) and variance panels.
+    let (mean_specs, variance_specs): (Vec<MapSpec>, Vec<MapSpec>) = columns
         .iter()
-        .map(|c| MapSpec {
-            title: format!("Mean, {}", c.title),
-            colorbar_label: "map mean".into(),
-            colormap: Colormap::BrownGreen,
-            range: Some((0.0, 1.0)),
-            points: c.captures.clone(),
-            path: c.path.clone(),
-            hatch: Some(Hatch {
-                threshold,
-                values: None,
-            }),
-            ..MapSpec::default()
+        .map(|c| {
+            let mean = MapSpec {
+                title: format!("Mean, {}", c.title),
+                colorbar_label: "map mean".into(),
+                colormap: Colormap::BrownGreen,
+                range: Some((0.0, 1.0)),
+                points: c.captures.clone(),
+                path: c.path.clone(),
+                hatch: Some(Hatch {
+                    threshold,
+                    values: None,
+                }),
+                ..MapSpec::default()
+            };
+            let variance = MapSpec {
+                title: format!("Variance, {}", c.title),
+                colorbar_label: "variance".into(),
+                colormap: Colormap::Viridis,
+                range: variance_range,
+                ..MapSpec::default()
+            };
+            (mean, variance)
         })
-        .collect();
-    let variance_specs: Vec<MapSpec> = columns
-        .iter()
-        .map(|c| MapSpec {
-            title: format!("Variance, {}", c.title),
-            colorbar_label: "variance".into(),
-            colormap: Colormap::Viridis,
-            range: variance_range,
-            ..MapSpec::default()
-        })
-        .collect();
+        .unzip();
     let truth_spec = MapSpec {
         title: format!("Ground truth (hatched: < {threshold})"),
         colorbar_label: "value".into(),

@@ -17,13 +17,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let tick_style = text_style(fonts.tick);
     let label_style = text_style(fonts.label);
 
-    let FigureBody {
-        body,
-        size: (_, body_h),
-        plot: map_area,
-        bar_area,
-        bar,
-    } = FigureBody::new(
+    let layout = FigureBody::new(
         area,
         &spec.title,
         &fonts,
@@ -38,13 +32,13 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let x_axis_h = (fonts.tick * 1.2 + fonts.label * 1.4).round() as i32 + fonts.px(14.0);
     let widest_y = [y_min, y_max, 0.5 * (y_min + y_max)]
         .iter()
-        .map(|&v| text_width(&body, &format!("{}0", compact(v)), &tick_style))
+        .map(|&v| text_width(&layout.body, &format!("{}0", compact(v)), &tick_style))
         .max()
         .unwrap_or(0);
     let y_axis_w = widest_y + (fonts.label * 1.4).round() as i32 + fonts.px(14.0);
-    let (map_w, _) = map_area.dim_in_pixel();
+    let (map_w, _) = layout.plot.dim_in_pixel();
     let avail_w = map_w as i32 - y_axis_w - 2 * margin;
-    let avail_h = body_h - x_axis_h - 2 * margin;
+    let avail_h = layout.size.1 - x_axis_h - 2 * margin;
     if avail_w < 8 || avail_h < 8 {
         let (width, height) = area.dim_in_pixel();
         return Err(FigureError::InvalidSize { width, height });
@@ -56,7 +50,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let spare_w = avail_w - plot_w;
     let spare_h = avail_h - plot_h;
 
-    let mut chart = ChartBuilder::on(&map_area)
+    let mut chart = ChartBuilder::on(&layout.plot)
         .margin_left(margin + spare_w)
         .margin_right(margin)
         .margin_top(margin + spare_h / 2)
@@ -144,9 +138,11 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     }
 
     // Colour bar, aligned with the plot rows.
-    let (_, bar_y0) = bar_area.get_base_pixel();
+    let (_, bar_y0) = layout.bar_area.get_base_pixel();
     let top = py_range.start - bar_y0;
-    bar.draw(&bar_area, (top, ph as i32), &fonts)?;
+    layout
+        .bar
+        .draw(&layout.bar_area, (top, ph as i32), &fonts)?;
 
     Ok(PlotRect {
         x: px_range,
