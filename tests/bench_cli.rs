@@ -126,8 +126,7 @@ fn two_trials_of_every_method_aggregate_and_resume() {
 
     // Another camera noise model is another benchmark: refused in the same folder.
     let o = bench(&[&args[..], &["--noise", "authors-bug"]].concat(), &out);
-    assert!(!o.status.success());
-    assert!(stderr(&o).contains("another config"), "{}", stderr(&o));
+    common::assert_fails_with(&o, "another config");
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -144,11 +143,9 @@ fn bad_methods_and_zero_trials_are_clear_errors() {
         "{err}"
     );
     let o = bench(&["--trials", "0"], &d.join("b"));
-    assert!(!o.status.success());
-    assert!(stderr(&o).contains("--trials = 0"), "{}", stderr(&o));
+    common::assert_fails_with(&o, "--trials = 0");
     let o = bench(&["--trials", "1", "--jobs", "0"], &d.join("c"));
-    assert!(!o.status.success());
-    assert!(stderr(&o).contains("--jobs = 0"), "{}", stderr(&o));
+    common::assert_fails_with(&o, "--jobs = 0");
     for f in ["a", "b", "c"] {
         assert!(
             !d.join(f).exists(),

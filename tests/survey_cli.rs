@@ -285,8 +285,7 @@ fn check_config_prints_the_resolved_config() {
         .arg(d.join("bad.toml"))
         .output()
         .unwrap();
-    assert!(!o.status.success());
-    assert!(stderr(&o).contains("missing field"), "{}", stderr(&o));
+    common::assert_fails_with(&o, "missing field");
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -16,6 +16,15 @@ pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// Asserts that a command failed and that its stderr says `needle`.
+pub fn assert_fails_with(o: &Output, needle: &str) {
+    assert!(
+        !o.status.success(),
+        "succeeded, expected a failure saying {needle:?}"
+    );
+    assert!(stderr(o).contains(needle), "{}", stderr(o));
+}
+
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
