@@ -4,9 +4,9 @@
 mod common;
 
 use common::*;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Lines};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Child, ChildStderr, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 fn bin() -> Command {
@@ -34,6 +34,36 @@ fn run(cmd: &str, args: &[&str], config: &Path, out: &Path) -> Output {
         .arg(out)
         .output()
         .unwrap()
+}
+
+/// Spawns `cmd` with its stderr piped, to be read line by line as it runs.
+fn spawn_logged(cmd: &mut Command) -> (Child, Lines<BufReader<ChildStderr>>) {
+    let mut child = cmd
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    (child, lines)
+}
+
+/// Reads a launcher's log up to the first line for which `stop` holds (or its end) and returns
+/// the domain the launcher named.
+fn read_domain_until(
+    lines: &mut Lines<BufReader<ChildStderr>>,
+    mut stop: impl FnMut(&str) -> bool,
+) -> String {
+    let mut domain = None;
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if let Some(rest) = line.split("started in domain ").nth(1) {
+            domain = rest.split_whitespace().next().map(str::to_string);
+        }
+        if stop(&line) {
+            break;
+        }
+    }
+    domain.expect("the launcher names its domain")
 }
 
 /// The replacement planner, a package of its own (so its dependency list is its own): cargo
@@ -198,26 +228,11 @@ fn a_dying_process_stops_the_mission_naming_it() {
 fn sigint_mid_mission_stops_everything_and_cleans_up() {
     let d = scratch("sigint");
     // The paper preset: replans take seconds, so the mission is surely in flight.
-    let mut child = bin()
-        .args(["mission", "--out"])
-        .arg(d.join("m"))
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let mut domain = None;
+    let (mut child, mut lines) = spawn_logged(bin().args(["mission", "--out"]).arg(d.join("m")));
     let t0 = Instant::now();
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        if let Some(rest) = line.split("started in domain ").nth(1) {
-            domain = rest.split_whitespace().next().map(str::to_string);
-        }
-        if line.contains("capture   1") || t0.elapsed() > Duration::from_secs(120) {
-            break;
-        }
-    }
-    let domain = domain.expect("the launcher names its domain");
+    let domain = read_domain_until(&mut lines, |line| {
+        line.contains("capture   1") || t0.elapsed() > Duration::from_secs(120)
+    });
     unsafe {
         libc::kill(child.id() as libc::pid_t, libc::SIGINT);
     }
@@ -276,16 +291,12 @@ fn realtime_missions_complete_and_report_planning_time() {
 fn bad_planner_and_speed_are_clear_errors() {
     let d = scratch("bad");
     let config = root().join("configs/quick.toml");
-    let o = run("mission", &["--planner", "nope"], &config, &d.join("a"));
-    assert!(!o.status.success());
-    assert!(
-        stderr(&o).contains("unknown planner `nope`"),
-        "{}",
-        stderr(&o)
-    );
-    let o = run("mission", &["--speed", "0"], &config, &d.join("b"));
-    assert!(!o.status.success());
-    assert!(stderr(&o).contains("--speed = 0"), "{}", stderr(&o));
+    for (out, args, want) in [
+        ("a", ["--planner", "nope"], "unknown planner `nope`"),
+        ("b", ["--speed", "0"], "--speed = 0"),
+    ] {
+        assert_fails_with(&run("mission", &args, &config, &d.join(out)), want);
+    }
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -294,36 +305,23 @@ fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
     use terrain_msgs::{BatchHeader, CONTRACT_VERSION, WireMeasurement};
     use terrain_node::bus::{Bus, slice_publisher, subscribers};
     let d = scratch("inject");
-    let mut child = bin()
-        .args([
-            "mission",
-            "--clock",
-            "realtime",
-            "--speed",
-            "1",
-            "--budget-s",
-            "8",
-        ])
-        .arg("--config")
-        .arg(root().join("configs/quick.toml"))
-        .arg("--out")
-        .arg(d.join("m"))
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let mut domain = None;
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        if let Some(rest) = line.split("started in domain ").nth(1) {
-            domain = rest.split_whitespace().next().map(str::to_string);
-        }
-        if line.contains("pipeline up") {
-            break;
-        }
-    }
-    let domain = domain.expect("the launcher names its domain");
+    let (mut child, mut lines) = spawn_logged(
+        bin()
+            .args([
+                "mission",
+                "--clock",
+                "realtime",
+                "--speed",
+                "1",
+                "--budget-s",
+                "8",
+            ])
+            .arg("--config")
+            .arg(root().join("configs/quick.toml"))
+            .arg("--out")
+            .arg(d.join("m")),
+    );
+    let domain = read_domain_until(&mut lines, |line| line.contains("pipeline up"));
     let good = WireMeasurement {
         row: 1,
         col: 1,

@@ -12,8 +12,6 @@ use crate::convert::shape;
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
 use std::collections::BTreeMap;
-use std::ffi::OsString;
-use std::process::ExitCode;
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
@@ -46,11 +44,7 @@ pub struct PlannerArgs {
     pub planner: PlannerChoice,
 }
 
-terrain_node::process_args!(PlannerArgs);
-
-pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    terrain_node::main("planner", args, run)
-}
+terrain_node::process_args!(PlannerArgs, "planner", run);
 
 /// Keeps the newest snapshot that passes the contract checks.
 struct Latest {

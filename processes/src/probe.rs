@@ -7,10 +7,8 @@
 //! Subscribes `snapshot`, `status`.
 
 use clap::Parser;
-use std::ffi::OsString;
 use std::io::Write as _;
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_msgs::{Role, SnapshotHeader};
@@ -33,11 +31,7 @@ pub struct ProbeArgs {
     pub out: PathBuf,
 }
 
-terrain_node::process_args!(ProbeArgs);
-
-pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    terrain_node::main("probe", args, run)
-}
+terrain_node::process_args!(ProbeArgs, "probe", run);
 
 pub const PROBE_HEADER: &str = "version,capture_ns,published_ns,received_ns";
 

@@ -14,13 +14,12 @@ use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::ffi::OsString;
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
+use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
     FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
     StatusEvent, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
@@ -29,7 +28,6 @@ use terrain_msgs::{
 use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
 use terrain_planning::trajectory::Trajectory;
-use terrain_mission::{PlanStep, PlannerChoice};
 // Mission records and run-directory writing, shared with `terrain-ipp sim`.
 use terrain_record::{FrameSnapshot, MissionRecord, PlanRecord, RunDir, write_outcome};
 use terrain_sim::ground_truth::GroundTruth;
@@ -56,25 +54,28 @@ pub struct RecorderArgs {
     pub out: PathBuf,
 }
 
-terrain_node::process_args!(RecorderArgs);
-
-pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
-    terrain_node::main("recorder", args, run)
-}
+terrain_node::process_args!(RecorderArgs, "recorder", run);
 
 pub const JOURNAL_KIND: &[u8; 4] = b"RJRN";
+
+/// A frame report as the recorder journals and keeps it (the measurements apart: they are
+/// journaled as plain numbers and kept decoded).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameReport {
+    pub plan: u64,
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    pub update_s: f64,
+    pub mean: Vec<f64>,
+    pub variances: Vec<f64>,
+}
 
 /// What the recorder journals.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Received {
     Frame {
         frame: u64,
-        plan: u64,
-        t_s: f64,
-        pose: [f64; 3],
-        update_s: f64,
-        mean: Vec<f64>,
-        variances: Vec<f64>,
+        report: FrameReport,
         measurements: Vec<[f64; MEASUREMENT_F64S]>,
     },
     Plan {
@@ -96,12 +97,7 @@ struct Flown {
 }
 
 struct FrameData {
-    plan: u64,
-    t_s: f64,
-    pose: [f64; 3],
-    update_s: f64,
-    mean: Vec<f64>,
-    variances: Vec<f64>,
+    report: FrameReport,
     measurements: Vec<Measurement>,
     metrics: MapMetrics,
 }
@@ -127,18 +123,14 @@ impl Record {
         match item {
             Received::Frame {
                 frame,
-                plan,
-                t_s,
-                pose,
-                update_s,
-                mean,
-                variances,
+                report,
                 measurements,
             } => {
                 if self.frames.contains_key(frame) {
                     return false;
                 }
-                let m = metrics::compute(mean, variances, truth, threshold);
+                let m = metrics::compute(&report.mean, &report.variances, truth, threshold);
+                let FrameReport { t_s, pose, .. } = report;
                 tracing::info!(
                     "t = {:6.1} s  capture {:>3} at ({:6.2}, {:6.2}, {:5.2}) m  Tr(P) = {:9.4}  RMSE = {:.4}",
                     t_s,
@@ -152,12 +144,7 @@ impl Record {
                 self.frames.insert(
                     *frame,
                     FrameData {
-                        plan: *plan,
-                        t_s: *t_s,
-                        pose: *pose,
-                        update_s: *update_s,
-                        mean: mean.clone(),
-                        variances: variances.clone(),
+                        report: report.clone(),
                         measurements: measurements
                             .iter()
                             .map(|m| measurement(&measurement_from_f64s(m)))
@@ -313,12 +300,14 @@ impl Recorder<'_> {
             match decode_frame(&h, s.payload(), &self.shape) {
                 Ok(parts) => self.keep(Received::Frame {
                     frame: h.frame,
-                    plan: h.plan,
-                    t_s: h.t_s,
-                    pose: h.pose,
-                    update_s: h.update_s,
-                    mean: parts.mean.to_vec(),
-                    variances: parts.variances.to_vec(),
+                    report: FrameReport {
+                        plan: h.plan,
+                        t_s: h.t_s,
+                        pose: h.pose,
+                        update_s: h.update_s,
+                        mean: parts.mean.to_vec(),
+                        variances: parts.variances.to_vec(),
+                    },
                     measurements: parts.measurements.iter().map(measurement_f64s).collect(),
                 })?,
                 Err(e) => {
@@ -473,21 +462,26 @@ fn finish(
         prior_metrics,
         prior_build_s,
     );
-    let frame_plans: Vec<(u64, f64)> = r.frames.values().map(|f| (f.plan, f.t_s)).collect();
+    let frame_plans: Vec<(u64, f64)> = r
+        .frames
+        .values()
+        .map(|f| (f.report.plan, f.report.t_s))
+        .collect();
     for (frame, f) in std::mem::take(&mut r.frames) {
+        let FrameReport {
+            t_s,
+            pose,
+            update_s,
+            mean,
+            variances,
+            ..
+        } = f.report;
         let snapshot = FrameSnapshot {
-            t_s: f.t_s,
-            mean: f.mean,
-            variances: f.variances,
+            t_s,
+            mean,
+            variances,
         };
-        record.frame(
-            frame,
-            f.pose,
-            &f.measurements,
-            f.metrics,
-            snapshot,
-            f.update_s,
-        );
+        record.frame(frame, pose, &f.measurements, f.metrics, snapshot, update_s);
     }
     let mut planning_s = Vec::new();
     for (index, (h, parts)) in &r.plans {

@@ -166,6 +166,29 @@ fn assert_value_after(message: &str, needle: &str, want: f64) {
     }
 }
 
+/// Judges the two refusals the snapshot, frame and plan decoders share: a foreign contract
+/// version (the message names it) and a size that disagrees with the header or the map (the
+/// message names each of `size_words`). Hands `got` back when neither applies.
+fn past_common_refusals<T: std::fmt::Debug, E: std::fmt::Display>(
+    got: Result<T, E>,
+    contract: u32,
+    wrong_size: bool,
+    size_words: &[String],
+) -> Result<Option<Result<T, E>>, TestCaseError> {
+    if contract != CONTRACT_VERSION {
+        let e = got.expect_err("wrong contract accepted").to_string();
+        prop_assert!(e.contains(&format!("contract version {contract}")), "{}", e);
+    } else if wrong_size {
+        let e = got.expect_err("wrong size accepted").to_string();
+        for word in size_words {
+            prop_assert!(e.contains(word.as_str()), "{} lacks {}", e, word);
+        }
+    } else {
+        return Ok(Some(got));
+    }
+    Ok(None)
+}
+
 fn on_map(w: &WireMeasurement, g: &MapShape) -> bool {
     let (row, rows, col, cols) = (
         u64::from(w.row),
@@ -480,22 +503,16 @@ proptest! {
     ) {
         let g = grid(rows, cols);
         let n = rows * cols;
-        let got = decode_snapshot(&header, &payload, &g);
-        if header.contract != CONTRACT_VERSION {
-            let e = got.expect_err("wrong contract accepted").to_string();
-            prop_assert!(e.contains(&format!("contract version {}", header.contract)), "{}", e);
-        } else if header.rows != rows as u64
+        let wrong_size = header.rows != rows as u64
             || header.cols != cols as u64
-            || payload.len() != n + n * n
-        {
-            let e = got.expect_err("wrong size accepted").to_string();
-            prop_assert!(
-                e.contains(&format!("rows = {}, cols = {}", header.rows, header.cols)),
-                "{}", e
-            );
-            prop_assert!(e.contains(&format!("holds {} values", payload.len())), "{}", e);
-            prop_assert!(e.contains(&format!("{rows} x {cols}")), "{}", e);
-        } else {
+            || payload.len() != n + n * n;
+        let size_words = [
+            format!("rows = {}, cols = {}", header.rows, header.cols),
+            format!("holds {} values", payload.len()),
+            format!("{rows} x {cols}"),
+        ];
+        let got = decode_snapshot(&header, &payload, &g);
+        if let Some(got) = past_common_refusals(got, header.contract, wrong_size, &size_words)? {
             let (mean, cov) = got.expect("a snapshot of the right size was refused");
             prop_assert_eq!((mean.len(), cov.len()), (n, n * n));
             prop_assert!(std::ptr::eq(mean.as_ptr(), payload.as_ptr()));
@@ -509,16 +526,14 @@ proptest! {
     ) {
         let g = grid(rows, cols);
         let n = rows * cols;
+        let wrong_size = header.cells != n as u64 || payload.len() != 2 * n;
+        let size_words = [
+            format!("cells = {}", header.cells),
+            format!("holds {} values", payload.len()),
+            format!("has {n} cells"),
+        ];
         let got = decode_frame(&header, &payload, &g);
-        if header.contract != CONTRACT_VERSION {
-            let e = got.expect_err("wrong contract accepted").to_string();
-            prop_assert!(e.contains(&format!("contract version {}", header.contract)), "{}", e);
-        } else if header.cells != n as u64 || payload.len() != 2 * n {
-            let e = got.expect_err("wrong size accepted").to_string();
-            prop_assert!(e.contains(&format!("cells = {}", header.cells)), "{}", e);
-            prop_assert!(e.contains(&format!("holds {} values", payload.len())), "{}", e);
-            prop_assert!(e.contains(&format!("has {n} cells")), "{}", e);
-        } else {
+        if let Some(got) = past_common_refusals(got, header.contract, wrong_size, &size_words)? {
             let parts = got.expect("a frame of the right size was refused");
             prop_assert_eq!((parts.mean.len(), parts.variances.len()), (n, n));
             prop_assert!(parts.measurements.is_empty());
@@ -530,26 +545,25 @@ proptest! {
     fn plans_are_accepted_only_when_counts_match_and_values_are_finite(
         (header, payload) in plan_case()
     ) {
+        let wrong_size = header.segments == 0
+            || header.coeffs == 0
+            || plan_len(&header) != Some(payload.len() as u128);
+        let mut size_words: Vec<String> = [
+            ("waypoints", header.waypoints),
+            ("lattice_waypoints", header.lattice_waypoints),
+            ("segments", header.segments),
+            ("coeffs", header.coeffs),
+        ]
+        .iter()
+        .map(|(field, v)| format!(" {field} = {v}"))
+        .collect();
+        size_words.push(format!("holds {} values", payload.len()));
         let got = decode_plan(&header, &payload);
         let first_bad = payload.iter().position(|v| !v.is_finite());
-        if header.contract != CONTRACT_VERSION {
-            let e = got.expect_err("wrong contract accepted").to_string();
-            prop_assert!(e.contains(&format!("contract version {}", header.contract)), "{}", e);
-        } else if header.segments == 0
-            || header.coeffs == 0
-            || plan_len(&header) != Some(payload.len() as u128)
-        {
-            let e = got.expect_err("a plan of the wrong length was accepted").to_string();
-            for (field, v) in [
-                ("waypoints", header.waypoints),
-                ("lattice_waypoints", header.lattice_waypoints),
-                ("segments", header.segments),
-                ("coeffs", header.coeffs),
-            ] {
-                prop_assert!(e.contains(&format!(" {field} = {v}")), "{} lacks {}", e, field);
-            }
-            prop_assert!(e.contains(&format!("holds {} values", payload.len())), "{}", e);
-        } else if let Some(i) = first_bad {
+        let Some(got) = past_common_refusals(got, header.contract, wrong_size, &size_words)? else {
+            return Ok(());
+        };
+        if let Some(i) = first_bad {
             let e = got.expect_err("a non-finite plan was accepted").to_string();
             assert_value_after(&e, &format!("payload[{i}] = "), payload[i]);
         } else {
@@ -699,6 +713,13 @@ fn parse_case(path: &Path) -> Case {
     case
 }
 
+/// Where a `header.NAME = VALUE` line of a case goes, by the field's type.
+enum Field<'a> {
+    U32(&'a mut u32),
+    U64(&'a mut u64),
+    F64(&'a mut f64),
+}
+
 impl Case {
     fn grid(&self) -> MapShape {
         let (r, c) = self
@@ -707,22 +728,24 @@ impl Case {
         grid(r, c)
     }
 
-    /// Applies the `header.*` lines through `set`, which answers false for an unknown field.
-    fn apply(&self, mut set: impl FnMut(&str, &str) -> bool) {
+    /// Applies the `header.*` lines to `fields`, the header fields a case may set.
+    fn apply(&self, fields: &mut [(&str, Field<'_>)]) {
         for (k, v) in &self.header {
-            assert!(
-                set(k, v),
-                "{}: unknown header field `{k}`",
-                self.path.display()
-            );
+            let (_, field) = fields
+                .iter_mut()
+                .find(|(name, _)| name == k)
+                .unwrap_or_else(|| panic!("{}: unknown header field `{k}`", self.path.display()));
+            match field {
+                Field::U32(x) => **x = v.parse().unwrap(),
+                Field::U64(x) => **x = v.parse().unwrap(),
+                Field::F64(x) => **x = f64_token(v, &self.path),
+            }
         }
     }
 
     /// The decoder's error message; panics if the message was accepted.
     fn refusal(&self) -> String {
-        let u64_of = |v: &str| v.parse::<u64>().unwrap();
-        let u32_of = |v: &str| v.parse::<u32>().unwrap();
-        let f = |v: &str| f64_token(v, &self.path);
+        use Field::{F64, U32, U64};
         let result = match self.decoder.as_str() {
             "batch" => {
                 let mut h = BatchHeader {
@@ -730,17 +753,13 @@ impl Case {
                     count: self.measurements.len() as u64,
                     ..BatchHeader::default()
                 };
-                self.apply(|k, v| {
-                    match k {
-                        "contract" => h.contract = u32_of(v),
-                        "count" => h.count = u64_of(v),
-                        "frame" => h.frame = u64_of(v),
-                        "t_s" => h.t_s = f(v),
-                        "pose.z" => h.pose[2] = f(v),
-                        _ => return false,
-                    }
-                    true
-                });
+                self.apply(&mut [
+                    ("contract", U32(&mut h.contract)),
+                    ("count", U64(&mut h.count)),
+                    ("frame", U64(&mut h.frame)),
+                    ("t_s", F64(&mut h.t_s)),
+                    ("pose.z", F64(&mut h.pose[2])),
+                ]);
                 decode_batch(&h, &self.measurements, &self.grid()).map(|m| format!("{m:?}"))
             }
             "snapshot" => {
@@ -751,15 +770,11 @@ impl Case {
                     cols: g.cols as u64,
                     ..SnapshotHeader::default()
                 };
-                self.apply(|k, v| {
-                    match k {
-                        "contract" => h.contract = u32_of(v),
-                        "rows" => h.rows = u64_of(v),
-                        "cols" => h.cols = u64_of(v),
-                        _ => return false,
-                    }
-                    true
-                });
+                self.apply(&mut [
+                    ("contract", U32(&mut h.contract)),
+                    ("rows", U64(&mut h.rows)),
+                    ("cols", U64(&mut h.cols)),
+                ]);
                 decode_snapshot(&h, &self.payload, &g).map(|p| format!("{p:?}"))
             }
             "frame" => {
@@ -769,29 +784,21 @@ impl Case {
                     cells: g.cells() as u64,
                     ..FrameHeader::default()
                 };
-                self.apply(|k, v| {
-                    match k {
-                        "contract" => h.contract = u32_of(v),
-                        "cells" => h.cells = u64_of(v),
-                        _ => return false,
-                    }
-                    true
-                });
+                self.apply(&mut [
+                    ("contract", U32(&mut h.contract)),
+                    ("cells", U64(&mut h.cells)),
+                ]);
                 decode_frame(&h, &self.payload, &g).map(|p| format!("{p:?}"))
             }
             "plan" => {
                 let mut h = PlanHeader::default();
-                self.apply(|k, v| {
-                    match k {
-                        "contract" => h.contract = u32_of(v),
-                        "waypoints" => h.waypoints = u64_of(v),
-                        "lattice_waypoints" => h.lattice_waypoints = u64_of(v),
-                        "segments" => h.segments = u64_of(v),
-                        "coeffs" => h.coeffs = u64_of(v),
-                        _ => return false,
-                    }
-                    true
-                });
+                self.apply(&mut [
+                    ("contract", U32(&mut h.contract)),
+                    ("waypoints", U64(&mut h.waypoints)),
+                    ("lattice_waypoints", U64(&mut h.lattice_waypoints)),
+                    ("segments", U64(&mut h.segments)),
+                    ("coeffs", U64(&mut h.coeffs)),
+                ]);
                 decode_plan(&h, &self.payload).map(|p| format!("{p:?}"))
             }
             other => panic!("{}: unknown decoder `{other}`", self.path.display()),

@@ -126,7 +126,8 @@ pub trait ProcessArgs: Parser {
     fn common(&self) -> &CommonArgs;
 }
 
-/// Implements [`ProcessArgs`] for a clap struct with a `common: CommonArgs` field.
+/// Implements [`ProcessArgs`] for a clap struct with a `common: CommonArgs` field. Given the
+/// process's name and its `run` as well, also writes the process's `main_from` (as [`main`]).
 #[macro_export]
 macro_rules! process_args {
     ($args:ty) => {
@@ -134,6 +135,16 @@ macro_rules! process_args {
             fn common(&self) -> &$crate::CommonArgs {
                 &self.common
             }
+        }
+    };
+    ($args:ty, $process:literal, $run:path) => {
+        $crate::process_args!($args);
+
+        /// Runs the process on a command line (the program name first).
+        pub fn main_from(
+            args: impl IntoIterator<Item = std::ffi::OsString>,
+        ) -> std::process::ExitCode {
+            $crate::main($process, args, $run)
         }
     };
 }
