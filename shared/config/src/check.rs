@@ -10,6 +10,15 @@ pub(crate) fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
+/// `check` of an optional key's value when the key is present.
+pub(crate) fn if_present<T>(
+    key: &str,
+    v: Option<T>,
+    check: fn(&str, T) -> Result<(), ConfigError>,
+) -> Result<(), ConfigError> {
+    v.map_or(Ok(()), |v| check(key, v))
+}
+
 pub(crate) fn positive_count(key: &str, v: usize) -> Result<(), ConfigError> {
     at_least(key, v, 1, "must be >= 1")
 }

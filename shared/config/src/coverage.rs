@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
-use crate::check::positive;
+use crate::check::{if_present, positive};
 
 /// How the lawnmower's waypoints are laid out.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,9 +51,7 @@ impl CoverageConfig {
             ("coverage.leg_spacing_m", self.leg_spacing_m),
             ("coverage.waypoint_spacing_m", self.waypoint_spacing_m),
         ] {
-            if let Some(v) = v {
-                positive(key, v)?;
-            }
+            if_present(key, v, positive)?;
         }
         if self.layout == CoverageLayout::Cells {
             for (key, v) in [

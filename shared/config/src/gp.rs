@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 
 use crate::ConfigError;
-use crate::check::{finite, positive};
+use crate::check::{finite, if_present, positive};
 
 /// Covariance function of the GP prior.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -50,9 +50,10 @@ impl GpConfig {
         positive("gp.signal_variance", self.signal_variance)?;
         positive("gp.noise_variance", self.noise_variance)?;
         finite("gp.prior_mean", self.prior_mean)?;
-        if let Some(r) = self.training_resolution_m {
-            positive("gp.training_resolution_m", r)?;
-        }
-        Ok(())
+        if_present(
+            "gp.training_resolution_m",
+            self.training_resolution_m,
+            positive,
+        )
     }
 }

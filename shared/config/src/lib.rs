@@ -351,10 +351,30 @@ mod tests {
         assert!(e.contains("spiral") && e.contains("layout"), "{e}");
     }
 
+    /// One edit of the file each: a fov of 180, a start outside the bounds, a file source
+    /// without a path; the error names the key (and the value where it has one).
     #[test]
-    fn fov_of_180_or_more_is_rejected() {
-        let e = with(|t| t.replace("fov_y_deg = 60.0", "fov_y_deg = 180.0")).unwrap_err();
-        assert!(e.to_string().contains("`sensor.fov_y_deg` = 180"), "{e}");
+    fn single_bad_values_are_rejected_by_key() {
+        for (from, to, shown) in [
+            (
+                "fov_y_deg = 60.0",
+                "fov_y_deg = 180.0",
+                "`sensor.fov_y_deg` = 180",
+            ),
+            (
+                "start_x_m = 7.5",
+                "start_x_m = 70.5",
+                "`flight.start_x_m` = 70.5",
+            ),
+            (
+                "source = \"random-field\"",
+                "source = \"npy\"",
+                "ground_truth.path",
+            ),
+        ] {
+            let e = with(|t| t.replace(from, to)).unwrap_err();
+            assert!(e.to_string().contains(shown), "{e}");
+        }
     }
 
     #[test]
@@ -371,18 +391,6 @@ mod tests {
                 .contains("`sensor.envelopes[1].above_altitude_m` = 5"),
             "{e}"
         );
-    }
-
-    #[test]
-    fn start_outside_bounds_is_rejected() {
-        let e = with(|t| t.replace("start_x_m = 7.5", "start_x_m = 70.5")).unwrap_err();
-        assert!(e.to_string().contains("`flight.start_x_m` = 70.5"), "{e}");
-    }
-
-    #[test]
-    fn file_source_needs_a_path() {
-        let e = with(|t| t.replace("source = \"random-field\"", "source = \"npy\"")).unwrap_err();
-        assert!(e.to_string().contains("ground_truth.path"), "{e}");
     }
 
     #[test]

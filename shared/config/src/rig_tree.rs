@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
-use crate::check::{non_negative, positive, positive_count};
+use crate::check::{if_present, non_negative, positive, positive_count};
 
 /// Which open nodes near a new sample get a child in the RIG-tree.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -55,9 +55,10 @@ impl RigTreeConfig {
         positive("rig_tree.steer_step_m", self.steer_step_m)?;
         positive("rig_tree.near_radius_scale_m", self.near_radius_scale_m)?;
         non_negative("rig_tree.lambda_per_s", self.lambda_per_s)?;
-        if let Some(n) = self.max_evaluations {
-            positive_count("rig_tree.max_evaluations", n)?;
-        }
-        Ok(())
+        if_present(
+            "rig_tree.max_evaluations",
+            self.max_evaluations,
+            positive_count,
+        )
     }
 }

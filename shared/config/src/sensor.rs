@@ -1,6 +1,7 @@
 //! `[sensor]`: the camera's noise, field of view and resolution envelopes.
 
 use serde::{Deserialize, Serialize};
+use std::fmt;
 
 use crate::ConfigError;
 use crate::check::{at_least, positive};
@@ -78,28 +79,36 @@ impl EnvelopeConfig {
             2,
             "must be >= 2 (1 is full resolution, which needs no envelope)",
         )?;
-        if let Some(prev) = prev {
-            if self.above_altitude_m <= prev.above_altitude_m {
-                return Err(ConfigError::invalid(
-                    &format!("{key}.above_altitude_m"),
-                    self.above_altitude_m,
-                    format!(
-                        "envelopes must be listed by increasing altitude (previous: {})",
-                        prev.above_altitude_m
-                    ),
-                ));
-            }
-            if self.downsample <= prev.downsample {
-                return Err(ConfigError::invalid(
-                    &format!("{key}.downsample"),
-                    self.downsample,
-                    format!(
-                        "a higher envelope must downsample more (previous: {})",
-                        prev.downsample
-                    ),
-                ));
-            }
-        }
+        let Some(prev) = prev else { return Ok(()) };
+        increasing(
+            &format!("{key}.above_altitude_m"),
+            self.above_altitude_m,
+            prev.above_altitude_m,
+            "envelopes must be listed by increasing altitude",
+        )?;
+        increasing(
+            &format!("{key}.downsample"),
+            self.downsample,
+            prev.downsample,
+            "a higher envelope must downsample more",
+        )
+    }
+}
+
+/// `v` of `key` above the previous envelope's `before`.
+fn increasing<T: PartialOrd + fmt::Display>(
+    key: &str,
+    v: T,
+    before: T,
+    rule: &str,
+) -> Result<(), ConfigError> {
+    if v > before {
         Ok(())
+    } else {
+        Err(ConfigError::invalid(
+            key,
+            v,
+            format!("{rule} (previous: {before})"),
+        ))
     }
 }
