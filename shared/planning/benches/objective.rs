@@ -83,22 +83,17 @@ fn objective(c: &mut Criterion) {
         } else {
             GainMethod::Direct
         };
-        let f64_ev = Evaluator::new(
-            view,
-            &sensor,
-            options(&cfg, Precision::F64),
-            TrajectoryOptions::PAPER,
-            method,
-            1,
-        );
-        let f32_ev = Evaluator::new(
-            view,
-            &sensor,
-            options(&cfg, Precision::F32),
-            TrajectoryOptions::PAPER,
-            method,
-            1,
-        );
+        let evaluator = |precision| {
+            Evaluator::new(
+                view,
+                &sensor,
+                options(&cfg, precision),
+                TrajectoryOptions::PAPER,
+                method,
+                1,
+            )
+        };
+        let (f64_ev, f32_ev) = (evaluator(Precision::F64), evaluator(Precision::F32));
         let set = plans(&cfg, &f64_ev, 8);
         let sites: Vec<Vec<[f64; 3]>> = set
             .iter()

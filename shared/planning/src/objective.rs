@@ -417,7 +417,7 @@ impl<'a> Evaluator<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use terrain_config::Config;
     use terrain_mapping::prior_map;
@@ -443,7 +443,20 @@ mod tests {
         (map.grid, sensor, map.mean, cov)
     }
 
-    fn options(threshold: Option<f64>) -> ObjectiveOptions {
+    /// The paper preset's prior map, its covariance and its sensor.
+    pub(crate) fn paper_prior_map() -> (terrain_mapping::GaussianMap, Vec<f64>, SensorModel) {
+        let c = Config::paper_sim();
+        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let cov = map.covariance().to_vec();
+        (map, cov, SensorModel::from_config(&c.sensor))
+    }
+
+    fn view<'a>(grid: Grid, mean: &'a [f64], cov: &'a [f64]) -> MapView<'a> {
+        MapView { grid, mean, cov }
+    }
+
+    /// Rate objective over the paper's flight box; the planner's tests use it too.
+    pub(crate) fn options(threshold: Option<f64>) -> ObjectiveOptions {
         ObjectiveOptions {
             form: ObjectiveForm::Rate,
             lambda_per_s: 0.0,
@@ -571,11 +584,7 @@ mod tests {
             let (grid, sensor, mean, cov) = setup(threshold);
             for method in [GainMethod::Gram, GainMethod::Direct] {
                 let ev = Evaluator::new(
-                    MapView {
-                        grid,
-                        mean: &mean,
-                        cov: &cov,
-                    },
+                    view(grid, &mean, &cov),
                     &sensor,
                     options(threshold),
                     TrajectoryOptions::PAPER,
@@ -690,11 +699,7 @@ mod tests {
         for (sensor, boxed) in [(&sensor, true), (&two_factors, false)] {
             for precision in [Precision::F64, Precision::F32] {
                 let ev = Evaluator::new(
-                    MapView {
-                        grid,
-                        mean: &mean,
-                        cov: &cov,
-                    },
+                    view(grid, &mean, &cov),
                     sensor,
                     ObjectiveOptions {
                         precision,
@@ -763,11 +768,7 @@ mod tests {
         let (grid, sensor, mean, cov) = setup(Some(0.55));
         let mk = |precision| {
             Evaluator::new(
-                MapView {
-                    grid,
-                    mean: &mean,
-                    cov: &cov,
-                },
+                view(grid, &mean, &cov),
                 &sensor,
                 ObjectiveOptions {
                     precision,
@@ -792,16 +793,9 @@ mod tests {
 
     #[test]
     fn parity_single_capture_gain() {
-        let c = Config::paper_sim();
-        let mut map = prior_map(&c, Par::Seq).unwrap();
-        let cov = map.covariance().to_vec();
-        let sensor = SensorModel::from_config(&c.sensor);
+        let (map, cov, sensor) = paper_prior_map();
         let ev = Evaluator::new(
-            MapView {
-                grid: map.grid,
-                mean: &map.mean,
-                cov: &cov,
-            },
+            view(map.grid, &map.mean, &cov),
             &sensor,
             options(None),
             TrajectoryOptions::PAPER,
@@ -817,11 +811,7 @@ mod tests {
         let (grid, sensor, mean, cov) = setup(None);
         let mut opts = options(None);
         let evaluator = |opts: ObjectiveOptions| {
-            let map = MapView {
-                grid,
-                mean: &mean,
-                cov: &cov,
-            };
+            let map = view(grid, &mean, &cov);
             Evaluator::new(
                 map,
                 &sensor,

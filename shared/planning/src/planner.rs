@@ -464,27 +464,15 @@ mod tests {
     use super::*;
     use crate::lattice::build_lattice;
     use crate::objective::Bounds;
+    use crate::objective::tests::{options, paper_prior_map};
     use terrain_config::Config;
-    use terrain_config::ObjectiveForm;
     use terrain_mapping::{GaussianMap, Par, prior_map};
 
     fn settings(lattice: Vec<[f64; 3]>) -> ReplanSettings {
         ReplanSettings {
             waypoints: 5,
             lattice,
-            objective: ObjectiveOptions {
-                form: ObjectiveForm::Rate,
-                lambda_per_s: 0.0,
-                threshold: Some(0.4),
-                max_measurements: 10,
-                camera_rate_hz: 0.15,
-                bounds: Bounds {
-                    min: [-15.0, -15.0, 1.0],
-                    max: [15.0, 15.0, 26.0],
-                },
-                bounds_check_dt_s: 0.1,
-                precision: Precision::F64,
-            },
+            objective: options(Some(0.4)),
             trajectory: TrajectoryOptions::PAPER,
             lattice_uses_threshold: false,
             never_worse_than_lattice: false,
@@ -519,23 +507,23 @@ mod tests {
     const START: [f64; 3] = [7.5, 7.5, 8.66];
 
     impl Prior {
-        /// One CMA-ES replan from the paper start.
-        fn cmaes(&self, s: &ReplanSettings, seed: u64) -> Plan {
-            let view = MapView {
+        fn view(&self) -> MapView<'_> {
+            MapView {
                 grid: self.map.grid,
                 mean: &self.map.mean,
                 cov: &self.cov,
-            };
-            replan(Refiner::Cmaes, s, view, &self.sensor, START, seed).unwrap()
+            }
+        }
+
+        /// One CMA-ES replan from the paper start.
+        fn cmaes(&self, s: &ReplanSettings, seed: u64) -> Plan {
+            replan(Refiner::Cmaes, s, self.view(), &self.sensor, START, seed).unwrap()
         }
     }
 
     /// The paper prior and the test settings with the paper lattice.
     fn paper_prior() -> (Prior, ReplanSettings) {
-        let c = Config::paper_sim();
-        let mut map = prior_map(&c, Par::Seq).unwrap();
-        let cov = map.covariance().to_vec();
-        let sensor = SensorModel::from_config(&c.sensor);
+        let (map, cov, sensor) = paper_prior_map();
         let s = settings(Vec::new());
         let lattice = build_lattice(
             &map.grid,
@@ -721,10 +709,7 @@ mod tests {
 
     #[test]
     fn infeasible_lattice_falls_back_to_a_feasible_plan() {
-        let c = Config::paper_sim();
-        let mut map = prior_map(&c, Par::Seq).unwrap();
-        let cov = map.covariance().to_vec();
-        let sensor = SensorModel::from_config(&c.sensor);
+        let (map, cov, sensor) = paper_prior_map();
         // Only points at the lowest altitude: interior waypoints there make the polynomial dip
         // below the bound.
         let lattice = vec![
@@ -734,12 +719,16 @@ mod tests {
             [-10.0, 10.0, 1.0],
         ];
         let s = settings(lattice);
-        let view = MapView {
-            grid: map.grid,
-            mean: &map.mean,
-            cov: &cov,
-        };
-        let p = replan(Refiner::None, &s, view, &sensor, [0.0, 0.0, 1.0], 1).unwrap();
+        let prior = Prior { map, cov, sensor };
+        let p = replan(
+            Refiner::None,
+            &s,
+            prior.view(),
+            &prior.sensor,
+            [0.0, 0.0, 1.0],
+            1,
+        )
+        .unwrap();
         assert!(p.evaluation.feasible());
         if !p.lattice_evaluation.feasible() {
             assert!(p.fallback.is_some());

@@ -503,13 +503,22 @@ mod tests {
         }
     }
 
+    fn view(s: &Setup) -> MapView<'_> {
+        MapView {
+            grid: s.map.grid,
+            mean: &s.map.mean,
+            cov: &s.cov,
+        }
+    }
+
+    /// A plan from the start with a fresh evaluator.
+    fn plan(s: &Setup, st: &RigTreeSettings) -> RigTreePlan {
+        rig_tree_plan(&evaluator(s, st), st, s.start).unwrap()
+    }
+
     fn evaluator<'a>(s: &'a Setup, settings: &RigTreeSettings) -> Evaluator<'a> {
         Evaluator::with_start(
-            MapView {
-                grid: s.map.grid,
-                mean: &s.map.mean,
-                cov: &s.cov,
-            },
+            view(s),
             &s.sensor,
             objective(s, settings),
             trajectory_options(),
@@ -591,8 +600,7 @@ mod tests {
             budget_s: 6.0,
             ..settings(&s, RigTreeExpansion::EveryNear)
         };
-        let ev = evaluator(&s, &st);
-        let p = rig_tree_plan(&ev, &st, s.start).unwrap();
+        let p = plan(&s, &st);
         assert!(p.closed > 0, "{p:?}");
         assert!(p.fallback.is_none());
         assert!(p.trajectory.duration() <= 6.0);
@@ -603,7 +611,7 @@ mod tests {
             budget_s: 0.005,
             ..settings(&s, RigTreeExpansion::NearestOnly)
         };
-        let p = rig_tree_plan(&evaluator(&s, &st), &st, s.start).unwrap();
+        let p = plan(&s, &st);
         assert!(p.fallback.is_some());
         assert_eq!(p.waypoints, vec![s.start]);
         assert_eq!(p.evaluations, 0);
@@ -617,11 +625,7 @@ mod tests {
         let s = setup();
         let st = settings(&s, RigTreeExpansion::EveryNear);
         let ev = Evaluator::with_start(
-            MapView {
-                grid: s.map.grid,
-                mean: &s.map.mean,
-                cov: &s.cov,
-            },
+            view(&s),
             &s.sensor,
             ObjectiveOptions {
                 max_measurements: 4,
@@ -702,11 +706,7 @@ mod tests {
         let a = rig_tree_plan(&ev, &st, s.start).unwrap();
         // Whatever form the caller's options carry, the replan scores the exponential form.
         let b = rig_tree_replan(
-            MapView {
-                grid: s.map.grid,
-                mean: &s.map.mean,
-                cov: &s.cov,
-            },
+            view(&s),
             &s.sensor,
             &ObjectiveOptions {
                 form: ObjectiveForm::Rate,
@@ -731,7 +731,7 @@ mod tests {
             max_evaluations: Some(15),
             ..settings(&s, RigTreeExpansion::EveryNear)
         };
-        let p = rig_tree_plan(&evaluator(&s, &st), &st, s.start).unwrap();
+        let p = plan(&s, &st);
         assert_eq!(p.evaluations, 15);
         assert!(p.iterations < st.iterations);
     }
