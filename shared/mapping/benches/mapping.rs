@@ -8,7 +8,7 @@
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
-use terrain_config::KernelKind;
+use terrain_config::{Config, KernelKind};
 use terrain_mapping::{GaussianMap, Grid, Kernel, Measurement, Par, SensorModel, prior_covariance};
 
 fn paper_kernel() -> Kernel {
@@ -39,13 +39,7 @@ fn prior(c: &mut Criterion) {
 fn fusion(c: &mut Criterion) {
     let gr = grid(40);
     let p = prior_covariance(&gr, &paper_kernel(), 0.7f64.exp(), None, Par::Seq).unwrap();
-    let sensor = SensorModel {
-        noise_a: 0.05,
-        noise_b_per_m: 0.2,
-        fov_x_deg: 60.0,
-        fov_y_deg: 60.0,
-        envelopes: vec![(10.0, 2)],
-    };
+    let sensor = SensorModel::from_config(&Config::paper_sim().sensor);
     let mut g = c.benchmark_group("fusion_update_n1600");
     for (label, h) in [("m169_7.5m", 7.5), ("m225_8.66m", 8.66), ("m400_25m", 25.0)] {
         let batch: Vec<Measurement> = sensor

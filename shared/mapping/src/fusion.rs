@@ -486,19 +486,13 @@ mod tests {
     use crate::sensor::SensorModel;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-    use terrain_config::KernelKind;
+    use terrain_config::{Config, KernelKind};
 
     fn paper_map() -> (GaussianMap, SensorModel) {
         let grid = Grid::new(40, 40, 0.75, -14.25, -14.25);
         let k = Kernel::new(KernelKind::Matern32, 1.3f64.exp() * 0.75, 0.6f64.exp());
         let p = prior_covariance(&grid, &k, 0.7f64.exp(), None, Par::Seq).unwrap();
-        let s = SensorModel {
-            noise_a: 0.05,
-            noise_b_per_m: 0.2,
-            fov_x_deg: 60.0,
-            fov_y_deg: 60.0,
-            envelopes: vec![(10.0, 2)],
-        };
+        let s = SensorModel::from_config(&Config::paper_sim().sensor);
         (GaussianMap::new(grid, 0.5, p), s)
     }
 
@@ -559,31 +553,25 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// One capture on the paper prior (Tr(P) = 387.3199): at (7.5, 7.5) and at the coverage
+    /// start (-10, -10), both 8.66 m up.
     #[test]
-    fn parity_one_capture_at_7_5() {
-        let (mut map, s) = paper_map();
-        assert!((map.trace() - 387.3199).abs() < 1e-3);
-        let batch = capture(&map, &s, 7.5, 7.5, 8.66, 0.7);
-        assert_eq!(batch.len(), 225);
-        map.fuse(&batch).unwrap();
-        assert!(
-            (map.trace() - 331.8561).abs() < 1e-3,
-            "Tr(P) = {}",
-            map.trace()
-        );
-    }
-
-    #[test]
-    fn parity_coverage_start() {
-        let (mut map, s) = paper_map();
-        let batch = capture(&map, &s, -10.0, -10.0, 8.66, 0.3);
-        assert_eq!(batch.len(), 14 * 14);
-        map.fuse(&batch).unwrap();
-        assert!(
-            (map.trace() - 339.3582).abs() < 1e-3,
-            "Tr(P) = {}",
-            map.trace()
-        );
+    fn parity_single_captures() {
+        for (x, y, value, measurements, trace) in [
+            (7.5, 7.5, 0.7, 225, 331.8561),
+            (-10.0, -10.0, 0.3, 14 * 14, 339.3582),
+        ] {
+            let (mut map, s) = paper_map();
+            assert!((map.trace() - 387.3199).abs() < 1e-3);
+            let batch = capture(&map, &s, x, y, 8.66, value);
+            assert_eq!(batch.len(), measurements);
+            map.fuse(&batch).unwrap();
+            assert!(
+                (map.trace() - trace).abs() < 1e-3,
+                "({x}, {y}): Tr(P) = {}",
+                map.trace()
+            );
+        }
     }
 
     #[test]
