@@ -274,12 +274,17 @@ where
     let mut model_failures = 0;
     while history.len() < options.max_evaluations {
         iterations += 1;
-        let model = fit_value_model(&normalised, &history, d, options, value_theta.as_deref());
+        let seen = Observed {
+            normalised: &normalised,
+            history: &history,
+            d,
+        };
+        let model = seen.value_model(options, value_theta.as_deref());
         let next = match model {
             Some(gp) => {
                 value_theta = Some(gp.theta.clone());
                 let cost = if options.time_weighted {
-                    fit_cost_model(&normalised, &history, d, options, cost_theta.as_deref())
+                    seen.cost_model(options, cost_theta.as_deref())
                 } else {
                     CostModel::Constant
                 };
@@ -294,7 +299,7 @@ where
                     let (mean, sd) = gp.predict(u);
                     log_expected_improvement(mean, sd, best) - cost.mean_log_cost(u)
                 };
-                let centres = best_points(&normalised, &history, LOCAL_CENTRES);
+                let centres = seen.best_points(LOCAL_CENTRES);
                 let (u, value) =
                     maximise(&acquisition, d, &normalised, &centres, options, &mut rng);
                 if value > f64::NEG_INFINITY {
@@ -319,20 +324,24 @@ where
                 if e.value < bf { (i, e.value) } else { (bi, bf) }
             });
     let best_x = history[best_index].x.clone();
-    let (surrogate_x, surrogate_mean) =
-        match fit_value_model(&normalised, &history, d, options, value_theta.as_deref()) {
-            Some(gp) => {
-                let neg_mean = |u: &[f64]| -gp.predict(u).0;
-                let centres = best_points(&normalised, &history, LOCAL_CENTRES);
-                let (u, v) = maximise(&neg_mean, d, &normalised, &centres, options, &mut rng);
-                if v.is_finite() {
-                    (to_box(&u), -v)
-                } else {
-                    (best_x.clone(), best_f)
-                }
+    let seen = Observed {
+        normalised: &normalised,
+        history: &history,
+        d,
+    };
+    let (surrogate_x, surrogate_mean) = match seen.value_model(options, value_theta.as_deref()) {
+        Some(gp) => {
+            let neg_mean = |u: &[f64]| -gp.predict(u).0;
+            let centres = seen.best_points(LOCAL_CENTRES);
+            let (u, v) = maximise(&neg_mean, d, &normalised, &centres, options, &mut rng);
+            if v.is_finite() {
+                (to_box(&u), -v)
+            } else {
+                (best_x.clone(), best_f)
             }
-            None => (best_x.clone(), best_f),
-        };
+        }
+        None => (best_x.clone(), best_f),
+    };
     Ok(BayesOptResult {
         best_x,
         best_f,
@@ -364,19 +373,6 @@ fn latin_hypercube(k: usize, d: usize, rng: &mut ChaCha8Rng) -> Vec<Vec<f64>> {
 
 fn uniform(d: usize, rng: &mut ChaCha8Rng) -> Vec<f64> {
     (0..d).map(|_| rng.random_range(0.0..=1.0)).collect()
-}
-
-/// The normalised points of the `count` lowest values (finite ones only).
-fn best_points(normalised: &[Vec<f64>], history: &[Evaluation], count: usize) -> Vec<Vec<f64>> {
-    let mut order: Vec<usize> = (0..history.len())
-        .filter(|&i| history[i].value.is_finite())
-        .collect();
-    order.sort_by(|&a, &b| history[a].value.total_cmp(&history[b].value));
-    order
-        .into_iter()
-        .take(count)
-        .map(|i| normalised[i].clone())
-        .collect()
 }
 
 /// Maximises `acq` over `[0, 1]^d`: random and local candidates, then CMA-ES from the best.
@@ -467,53 +463,80 @@ impl CostModel {
     }
 }
 
-/// GP of the objective, infeasible values replaced by the worst finite one.
-fn fit_value_model(
-    normalised: &[Vec<f64>],
-    history: &[Evaluation],
+/// The evaluations so far with their points in `[0, 1]^d`, what the surrogates are fitted to.
+struct Observed<'a> {
+    normalised: &'a [Vec<f64>],
+    history: &'a [Evaluation],
     d: usize,
-    options: &BayesOptOptions,
-    warm: Option<&[f64]>,
-) -> Option<Gp> {
-    let worst = history
-        .iter()
-        .map(|e| e.value)
-        .filter(|v| v.is_finite())
-        .fold(f64::NEG_INFINITY, f64::max);
-    if worst == f64::NEG_INFINITY {
-        return None;
-    }
-    let y: Vec<f64> = history
-        .iter()
-        .map(|e| if e.value.is_finite() { e.value } else { worst })
-        .collect();
-    let u: Vec<f64> = normalised.iter().flatten().copied().collect();
-    Gp::fit(u, &y, d, options.kernel, warm, options.hyper_evaluations)
 }
 
-/// GP of `ln cost` over the feasible evaluations with a known cost.
-fn fit_cost_model(
-    normalised: &[Vec<f64>],
-    history: &[Evaluation],
-    d: usize,
-    options: &BayesOptOptions,
-    warm: Option<&[f64]>,
-) -> CostModel {
-    let mut u = Vec::new();
-    let mut y = Vec::new();
-    for (p, e) in normalised.iter().zip(history) {
-        if e.value.is_finite() && e.cost_s.is_finite() {
-            u.extend_from_slice(p);
-            y.push(e.cost_s.ln());
+impl Observed<'_> {
+    /// GP of the objective, infeasible values replaced by the worst finite one.
+    fn value_model(&self, options: &BayesOptOptions, warm: Option<&[f64]>) -> Option<Gp> {
+        let worst = self
+            .history
+            .iter()
+            .map(|e| e.value)
+            .filter(|v| v.is_finite())
+            .fold(f64::NEG_INFINITY, f64::max);
+        if worst == f64::NEG_INFINITY {
+            return None;
+        }
+        let y: Vec<f64> = self
+            .history
+            .iter()
+            .map(|e| if e.value.is_finite() { e.value } else { worst })
+            .collect();
+        let u: Vec<f64> = self.normalised.iter().flatten().copied().collect();
+        Gp::fit(
+            u,
+            &y,
+            self.d,
+            options.kernel,
+            warm,
+            options.hyper_evaluations,
+        )
+    }
+
+    /// GP of `ln cost` over the feasible evaluations with a known cost.
+    fn cost_model(&self, options: &BayesOptOptions, warm: Option<&[f64]>) -> CostModel {
+        let mut u = Vec::new();
+        let mut y = Vec::new();
+        for (p, e) in self.normalised.iter().zip(self.history) {
+            if e.value.is_finite() && e.cost_s.is_finite() {
+                u.extend_from_slice(p);
+                y.push(e.cost_s.ln());
+            }
+        }
+        // Equal costs carry no information (and unit cost is the common deterministic case).
+        if y.len() < 2 || y.iter().all(|&v| v == y[0]) {
+            return CostModel::Constant;
+        }
+        match Gp::fit(
+            u,
+            &y,
+            self.d,
+            options.kernel,
+            warm,
+            options.hyper_evaluations,
+        ) {
+            Some(gp) => CostModel::Gp(gp),
+            None => CostModel::Constant,
         }
     }
-    // Equal costs carry no information (and unit cost is the common deterministic case).
-    if y.len() < 2 || y.iter().all(|&v| v == y[0]) {
-        return CostModel::Constant;
-    }
-    match Gp::fit(u, &y, d, options.kernel, warm, options.hyper_evaluations) {
-        Some(gp) => CostModel::Gp(gp),
-        None => CostModel::Constant,
+
+    /// The normalised points of the `count` lowest values (finite ones only).
+    fn best_points(&self, count: usize) -> Vec<Vec<f64>> {
+        let history = self.history;
+        let mut order: Vec<usize> = (0..history.len())
+            .filter(|&i| history[i].value.is_finite())
+            .collect();
+        order.sort_by(|&a, &b| history[a].value.total_cmp(&history[b].value));
+        order
+            .into_iter()
+            .take(count)
+            .map(|i| self.normalised[i].clone())
+            .collect()
     }
 }
 
