@@ -28,11 +28,11 @@
 //!
 //! # Choices
 //!
-//! * **Two results.** `best_x` is the best *evaluated* point: its value is known and finite if
+//! * **Two results.** `best.x` is the best *evaluated* point: its value is known and finite if
 //!   any evaluation was. `surrogate_x` minimises the final GP mean over the box, which is what
 //!   the paper's BO returns ("the best point under the surrogate"); it is *not* evaluated, so it
 //!   costs no budget, but it may be infeasible (the caller should evaluate it and fall back to
-//!   `best_x` if it is worse or `+inf`). Its predicted mean is `surrogate_mean`.
+//!   `best.x` if it is worse or `+inf`). Its predicted mean is `surrogate_mean`.
 //! * **Non-finite values** (the objective's `+inf` for rejected trajectories, also NaN and
 //!   `-inf`) are recorded as `+inf`. For the surrogate they are replaced by the worst finite
 //!   value seen so far, which steers the search away without breaking the GP; their costs are
@@ -53,7 +53,7 @@ use std::time::Instant;
 
 use crate::cmaes::{self, CmaesOptions};
 use crate::interior_point::{self, InteriorPointOptions};
-use crate::problem::{BoundsRule, BoxProblem, OptimError, setting};
+use crate::problem::{BestPoint, BoundsRule, BoxProblem, OptimError, setting};
 use faer::linalg::solvers::{DenseSolveCore, Solve};
 use faer::{Mat, Side};
 use rand::{RngExt, SeedableRng};
@@ -178,14 +178,12 @@ pub struct Evaluation {
 /// The outcome of a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BayesOptResult {
-    /// Best evaluated point; `x0` (clamped) with `best_f = +inf` if no value was finite.
-    pub best_x: Vec<f64>,
-    /// Objective value at `best_x`.
-    pub best_f: f64,
-    /// Minimiser of the final surrogate mean over the box (not evaluated); `best_x` if no
+    /// Best evaluated point and its value.
+    pub best: BestPoint,
+    /// Minimiser of the final surrogate mean over the box (not evaluated); `best.x` if no
     /// surrogate could be fitted.
     pub surrogate_x: Vec<f64>,
-    /// Surrogate mean at `surrogate_x`, in objective units (`best_f` if no surrogate).
+    /// Surrogate mean at `surrogate_x`, in objective units (`best.f` if no surrogate).
     pub surrogate_mean: f64,
     /// Objective evaluations, `max_evaluations`.
     pub evaluations: usize,
@@ -343,8 +341,10 @@ where
         None => (best_x.clone(), best_f),
     };
     Ok(BayesOptResult {
-        best_x,
-        best_f,
+        best: BestPoint {
+            x: best_x,
+            f: best_f,
+        },
         surrogate_x,
         surrogate_mean,
         evaluations: history.len(),
@@ -440,9 +440,9 @@ where
         };
         // The options are valid by construction; an error would only lose the refinement.
         if let Ok(r) = cmaes::minimize(negated, &cma)
-            && -r.best_f > best.1
+            && -r.best.f > best.1
         {
-            best = (r.best_x, -r.best_f);
+            best = (r.best.x, -r.best.f);
         }
     }
     best
@@ -724,8 +724,8 @@ impl Gp {
             ) else {
                 continue;
             };
-            if r.best_f.is_finite() && best.as_ref().is_none_or(|b| r.best_f < b.1) {
-                best = Some((r.best_x, r.best_f));
+            if r.best.f.is_finite() && best.as_ref().is_none_or(|b| r.best.f < b.1) {
+                best = Some((r.best.x, r.best.f));
             }
         }
         let (theta, _) = best?;
@@ -994,8 +994,8 @@ mod tests {
         assert_eq!(points[0], vec![0.0, 0.0], "x0 is evaluated first");
         assert!(points.iter().all(|p| inside(p, &o)));
         // Seeds 0..6 reach within 2.2e-4 (best) and 4.1e-4 (surrogate) of the minimum.
-        assert!(r.best_f < BRANIN_MIN + 1e-3, "{}", r.best_f);
-        assert_eq!(r.best_f, branin(&r.best_x));
+        assert!(r.best.f < BRANIN_MIN + 1e-3, "{}", r.best.f);
+        assert_eq!(r.best.f, branin(&r.best.x));
         // The surrogate minimum is near one of the three global minima.
         let f_surrogate = branin(&r.surrogate_x);
         assert!(
@@ -1020,7 +1020,7 @@ mod tests {
             ..BayesOptOptions::new(vec![-2.0, 2.0], vec![-3.0; 2], vec![3.0; 2])
         };
         let r = minimize_with_cost(unit_cost(shifted_quadratic), &o).expect("valid options");
-        assert!(r.best_f < 1e-3, "{r:?}");
+        assert!(r.best.f < 1e-3, "{r:?}");
         assert!((r.surrogate_x[0] - 1.3).abs() < 0.02 && (r.surrogate_x[1] + 0.7).abs() < 0.02);
         assert!(r.history.iter().all(|e| inside(&e.x, &o)));
     }
@@ -1070,7 +1070,7 @@ mod tests {
             expensive(&weighted),
             expensive(&plain)
         );
-        assert!(weighted.best_f < 0.05, "{}", weighted.best_f);
+        assert!(weighted.best.f < 0.05, "{}", weighted.best.f);
     }
 
     #[test]
@@ -1091,7 +1091,7 @@ mod tests {
             ..BayesOptOptions::new(vec![-1.0, -1.0], vec![-3.0; 2], vec![3.0; 2])
         };
         let r = minimize_with_cost(unit_cost(f), &o).expect("valid");
-        assert!(r.best_f < 1e-2, "{r:?}");
+        assert!(r.best.f < 1e-2, "{r:?}");
         assert!(r.history.iter().all(|e| !e.value.is_nan()));
         assert_eq!(r.model_failures, 0);
 
@@ -1101,9 +1101,9 @@ mod tests {
             ..o
         };
         let r = minimize_with_cost(unit_cost(|_: &[f64]| f64::INFINITY), &o).expect("valid");
-        assert_eq!((r.evaluations, r.best_f), (8, f64::INFINITY));
-        assert_eq!(r.best_x, vec![-1.0, -1.0]);
-        assert_eq!(r.surrogate_x, r.best_x);
+        assert_eq!((r.evaluations, r.best.f), (8, f64::INFINITY));
+        assert_eq!(r.best.x, vec![-1.0, -1.0]);
+        assert_eq!(r.surrogate_x, r.best.x);
         assert!(r.history.iter().all(|e| inside(&e.x, &o)));
         assert_eq!(r.model_failures, 3);
     }
@@ -1128,7 +1128,7 @@ mod tests {
             ..BayesOptOptions::new(x0.clone(), lower, upper)
         };
         let r = minimize_with_cost(unit_cost(f), &o).expect("valid");
-        assert!(r.best_f < f(&x0));
+        assert!(r.best.f < f(&x0));
         assert!(r.history.iter().all(|e| inside(&e.x, &o)));
     }
 

@@ -40,7 +40,7 @@
 
 use std::collections::VecDeque;
 
-use crate::problem::{BoundsRule, BoxProblem, OptimError, project, setting};
+use crate::problem::{BestPoint, BoundsRule, BoxProblem, OptimError, project, setting};
 use faer::{Mat, Side};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -139,12 +139,10 @@ impl CmaesOptions {
 /// The outcome of a run (or the current state of an ask/tell loop).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CmaesResult {
-    /// Best evaluated point; always inside the bounds. If no evaluation
-    /// returned a finite value it is the first evaluated point (or the
-    /// repaired `x0` before any evaluation) and `best_f` is `+inf`.
-    pub best_x: Vec<f64>,
-    /// Objective value at `best_x` (without penalty).
-    pub best_f: f64,
+    /// Best evaluated point, always inside the bounds, and its value (without penalty). If no
+    /// evaluation returned a finite value the point is the first evaluated one (or the
+    /// repaired `x0` before any evaluation).
+    pub best: BestPoint,
     /// The last generation's point of lowest raw (unpenalised) finite value, which MATLAB
     /// `cmaes.m` returns as `xmin` (with the final mean, if that evaluates lower); the
     /// last generation's first point, and `+inf`, when none was finite or before any `tell`.
@@ -421,7 +419,7 @@ impl Cmaes {
         self.evaluations
     }
 
-    /// Best evaluated point and its value (see [`CmaesResult::best_x`]).
+    /// Best evaluated point and its value (see [`CmaesResult::best`]).
     pub fn best(&self) -> (&[f64], f64) {
         (&self.best_x, self.best_f)
     }
@@ -435,8 +433,10 @@ impl Cmaes {
     /// Snapshot of the current state.
     pub fn result(&self) -> CmaesResult {
         CmaesResult {
-            best_x: self.best_x.clone(),
-            best_f: self.best_f,
+            best: BestPoint {
+                x: self.best_x.clone(),
+                f: self.best_f,
+            },
             generation_best_x: self.generation_best_x.clone(),
             generation_best_f: self.generation_best_f,
             evaluations: self.evaluations,
@@ -913,8 +913,8 @@ mod tests {
 
     fn same_bits(a: &CmaesResult, b: &CmaesResult) -> bool {
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        bits(&a.best_x) == bits(&b.best_x)
-            && a.best_f.to_bits() == b.best_f.to_bits()
+        bits(&a.best.x) == bits(&b.best.x)
+            && a.best.f.to_bits() == b.best.f.to_bits()
             && bits(&a.generation_best_x) == bits(&b.generation_best_x)
             && bits(&a.mean) == bits(&b.mean)
             && a.sigma.to_bits() == b.sigma.to_bits()
@@ -942,7 +942,7 @@ mod tests {
                     ..opts(x0, sigma0, seed)
                 };
                 let r = minimize(f, &o).expect("valid options");
-                assert!(r.best_f < tol, "seed {seed}: {r:?}");
+                assert!(r.best.f < tol, "seed {seed}: {r:?}");
                 r
             })
             .collect()
@@ -952,7 +952,7 @@ mod tests {
     fn sphere_converges() {
         for r in converges(sphere, 5_000, 3.0, 2.0, 1e-8) {
             assert_ne!(r.stop_reason, Some(StopReason::MaxEvaluations), "{r:?}");
-            assert!(r.best_x.iter().all(|v| v.abs() < 1e-4), "{r:?}");
+            assert!(r.best.x.iter().all(|v| v.abs() < 1e-4), "{r:?}");
         }
     }
 
@@ -966,7 +966,7 @@ mod tests {
     #[test]
     fn rosenbrock_converges() {
         for r in converges(rosenbrock, 100_000, 0.0, 0.5, 1e-6) {
-            assert!(r.best_x.iter().all(|v| (v - 1.0).abs() < 1e-2), "{r:?}");
+            assert!(r.best.x.iter().all(|v| (v - 1.0).abs() < 1e-2), "{r:?}");
         }
     }
 
@@ -978,7 +978,7 @@ mod tests {
         };
         let r = minimize(sphere, &o).expect("valid options");
         assert_eq!(r.stop_reason, Some(StopReason::TargetReached));
-        assert!(r.best_f <= 1e-3 && r.best_f > 1e-8, "{r:?}");
+        assert!(r.best.f <= 1e-3 && r.best.f > 1e-8, "{r:?}");
     }
 
     /// Sphere centred outside the box in every coordinate: the optimum is
@@ -1003,11 +1003,11 @@ mod tests {
         for seed in 0..3 {
             let o = boxed(opts(0.0, 0.5, seed), -1.0, 1.0);
             let r = minimize(f, &o).expect("valid options");
-            assert_inside(&r.best_x, &o);
-            for (v, opt) in r.best_x.iter().zip(&optimum) {
+            assert_inside(&r.best.x, &o);
+            for (v, opt) in r.best.x.iter().zip(&optimum) {
                 assert!((v - opt).abs() < 1e-6, "seed {seed}: {r:?}");
             }
-            assert!(r.best_f - f_star < 1e-10, "seed {seed}: {r:?}");
+            assert!(r.best.f - f_star < 1e-10, "seed {seed}: {r:?}");
         }
     }
 
@@ -1026,8 +1026,8 @@ mod tests {
         for (seed, x0, sigma0) in [(0, 0.0, 0.5), (1, 0.9, 2.0), (2, -5.0, 3.0)] {
             let o = boxed(opts(x0, sigma0, seed), -1.0, 1.0);
             let r = minimize(f, &o).expect("valid options");
-            assert_inside(&r.best_x, &o);
-            for (i, (v, opt)) in r.best_x.iter().zip(&optimum).enumerate() {
+            assert_inside(&r.best.x, &o);
+            for (i, (v, opt)) in r.best.x.iter().zip(&optimum).enumerate() {
                 let tol = if i % 4 == 2 { 2e-6 } else { 1e-6 };
                 assert!((v - opt).abs() < tol, "seed {seed} x[{i}]: {r:?}");
             }
@@ -1046,8 +1046,8 @@ mod tests {
             ..opts(3.0, 1.0, 7)
         };
         let r = minimize(sphere, &o).expect("valid options");
-        assert_inside(&r.best_x, &o);
-        for (i, v) in r.best_x.iter().enumerate() {
+        assert_inside(&r.best.x, &o);
+        for (i, v) in r.best.x.iter().enumerate() {
             let opt = if i % 2 == 0 { 1.0 } else { 0.0 };
             assert!((v - opt).abs() < 1e-6, "x[{i}]: {r:?}");
         }
@@ -1172,7 +1172,7 @@ mod tests {
             }
         };
         let r = minimize(f, &opts(0.5, 2.0, 3)).expect("valid options");
-        assert!(r.best_f.is_finite() && r.best_f < 1e-8, "{r:?}");
+        assert!(r.best.f.is_finite() && r.best.f < 1e-8, "{r:?}");
 
         let o = boxed(
             CmaesOptions {
@@ -1185,8 +1185,8 @@ mod tests {
         );
         let r = minimize(|_: &[f64]| f64::NAN, &o).expect("valid options");
         assert_eq!(r.stop_reason, Some(StopReason::MaxIterations));
-        assert_eq!(r.best_f, f64::INFINITY);
-        assert_inside(&r.best_x, &o);
+        assert_eq!(r.best.f, f64::INFINITY);
+        assert_inside(&r.best.x, &o);
         assert!(r.sigma.is_finite() && r.mean.iter().all(|m| m.is_finite()));
     }
 
@@ -1210,7 +1210,7 @@ mod tests {
             (r.generation_best_x.as_slice(), r.generation_best_f),
             (first[2].as_slice(), 1.0)
         );
-        assert_eq!(r.best_f, 1.0);
+        assert_eq!(r.best.f, 1.0);
         assert_inside(&r.mean_in_bounds, &o);
         for (p, m) in r.mean_in_bounds.iter().zip(&r.mean) {
             assert_eq!(*p, m.clamp(-1.0, 1.0));
@@ -1224,7 +1224,7 @@ mod tests {
             (r.generation_best_x.as_slice(), r.generation_best_f),
             (second[1].as_slice(), 4.0)
         );
-        assert_eq!((r.best_x.as_slice(), r.best_f), (first[2].as_slice(), 1.0));
+        assert_eq!((r.best.x.as_slice(), r.best.f), (first[2].as_slice(), 1.0));
 
         let third = es.ask();
         es.tell(&[f64::NAN; 5]).unwrap();
@@ -1233,7 +1233,7 @@ mod tests {
             (r.generation_best_x.as_slice(), r.generation_best_f),
             (third[0].as_slice(), f64::INFINITY)
         );
-        assert_eq!(r.best_f, 1.0);
+        assert_eq!(r.best.f, 1.0);
     }
 
     #[test]

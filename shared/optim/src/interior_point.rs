@@ -55,7 +55,7 @@
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
 
-use crate::problem::{BoundsRule, BoxProblem, OptimError, setting};
+use crate::problem::{BestPoint, BoundsRule, BoxProblem, OptimError, setting};
 
 /// Armijo sufficient-decrease constant.
 const ARMIJO: f64 = 1e-4;
@@ -191,11 +191,8 @@ impl InteriorPointOptions {
 /// The outcome of a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct InteriorPointResult {
-    /// Best evaluated point (strictly inside the box). If no evaluation was finite, the clamped
-    /// start point and `best_f = +inf`.
-    pub best_x: Vec<f64>,
-    /// Objective value at `best_x`.
-    pub best_f: f64,
+    /// Best evaluated point (strictly inside the box) and its value.
+    pub best: BestPoint,
     /// Final iterate.
     pub x: Vec<f64>,
     /// Objective value at `x`.
@@ -536,8 +533,10 @@ where
     let finish = |ev: Evaluator<F>, st: &State, iterations, barrier_updates, mu, stop_reason| {
         let optimality = kkt_error(&bounds, &st.x, &st.g, &st.zl, &st.zu, 0.0);
         InteriorPointResult {
-            best_x: ev.best_x,
-            best_f: ev.best_f,
+            best: BestPoint {
+                x: ev.best_x,
+                f: ev.best_f,
+            },
             x: st.x.clone(),
             f: st.f,
             evaluations: ev.evaluations,
@@ -823,10 +822,10 @@ mod tests {
                 ),
                 "{kind:?}: {r:?}"
             );
-            for v in &r.best_x {
+            for v in &r.best.x {
                 assert!((v - 1.0).abs() < 1e-4, "{kind:?}: {r:?}");
             }
-            assert!(r.best_f < 1e-8, "{kind:?}: {r:?}");
+            assert!(r.best.f < 1e-8, "{kind:?}: {r:?}");
             assert_eq!(r.evaluations, points.len());
             assert!(points.iter().all(|p| strictly_inside(p, &o)));
             assert!(r.barrier_updates > 0 && r.mu < 1e-6, "{r:?}");
@@ -857,7 +856,7 @@ mod tests {
         let o = InteriorPointOptions::new(x0, lower, upper);
         let (r, points) = recorded(f, &o);
         assert_eq!(r.stop_reason, StopReason::Converged, "{r:?}");
-        for (v, c) in r.best_x.iter().zip(&centre) {
+        for (v, c) in r.best.x.iter().zip(&centre) {
             assert!((v - c).abs() < 1e-4, "{r:?}");
         }
         assert!(points.iter().all(|p| strictly_inside(p, &o)));
@@ -874,10 +873,10 @@ mod tests {
         let (r, points) = recorded(f, &o);
         // Optimum: x0 = 1, x1 = -1, x2 = 0.5 - 0.15 = 0.35.
         let expected = [1.0, -1.0, 0.35];
-        for (v, e) in r.best_x.iter().zip(&expected) {
+        for (v, e) in r.best.x.iter().zip(&expected) {
             assert!((v - e).abs() < 1e-5, "{r:?}");
         }
-        assert!(strictly_inside(&r.best_x, &o));
+        assert!(strictly_inside(&r.best.x, &o));
         assert!(points.iter().all(|p| strictly_inside(p, &o)));
         assert!(
             matches!(
@@ -902,7 +901,7 @@ mod tests {
             ..boxed(x0.clone(), -6.0, 6.0)
         };
         let (r, points) = recorded(f, &o);
-        assert!(r.best_f < f(&x0) - 1.0, "{r:?}");
+        assert!(r.best.f < f(&x0) - 1.0, "{r:?}");
         assert!(r.evaluations <= 400 && r.evaluations == points.len());
         assert!(points.iter().all(|p| strictly_inside(p, &o)));
     }
@@ -928,17 +927,17 @@ mod tests {
             };
             let (r, points) = recorded(f, &o);
             assert!(
-                r.best_f.is_finite() && r.best_f < 4.5 + 1e-2,
+                r.best.f.is_finite() && r.best.f < 4.5 + 1e-2,
                 "{kind:?}: {r:?}"
             );
-            assert!(r.best_x[0] + r.best_x[1] <= 1.0);
+            assert!(r.best.x[0] + r.best.x[1] <= 1.0);
             assert!(r.f.is_finite() && r.evaluations <= 500);
             assert!(points.iter().all(|p| strictly_inside(p, &o)));
         }
         // A start in the infinite region stops at once.
         let r = minimize(f, &boxed(vec![1.0, 1.0], -3.0, 3.0)).expect("valid");
         assert_eq!(r.stop_reason, StopReason::InfeasibleStart);
-        assert_eq!((r.evaluations, r.best_f), (1, f64::INFINITY));
+        assert_eq!((r.evaluations, r.best.f), (1, f64::INFINITY));
     }
 
     #[test]
@@ -960,7 +959,7 @@ mod tests {
         let (r, points) = recorded(|x: &[f64]| (x[0] - 3.0).powi(2) + x[1] * x[1], &o);
         assert_eq!(points[0], vec![2.02, -4.04]);
         assert!(points.iter().all(|p| strictly_inside(p, &o)));
-        assert!((r.best_x[0] - 3.0).abs() < 1e-4 && (r.best_x[1] + 4.0).abs() < 1e-4);
+        assert!((r.best.x[0] - 3.0).abs() < 1e-4 && (r.best.x[1] + 4.0).abs() < 1e-4);
     }
 
     #[test]
@@ -981,9 +980,9 @@ mod tests {
         let r = minimize_with_gradient(rosenbrock, grad, &o).expect("valid");
         assert_eq!(r.stop_reason, StopReason::Converged, "{r:?}");
         assert!(r.gradient_evaluations > 0);
-        assert!(r.best_x.iter().all(|v| (v - 1.0).abs() < 1e-5), "{r:?}");
+        assert!(r.best.x.iter().all(|v| (v - 1.0).abs() < 1e-5), "{r:?}");
         let fd = minimize(rosenbrock, &o).expect("valid");
-        assert!(fd.best_x.iter().all(|v| (v - 1.0).abs() < 1e-4), "{fd:?}");
+        assert!(fd.best.x.iter().all(|v| (v - 1.0).abs() < 1e-4), "{fd:?}");
         assert!(fd.evaluations > r.evaluations);
     }
 
@@ -994,9 +993,10 @@ mod tests {
         let b = minimize(rosenbrock, &o).expect("valid");
         assert_eq!(format!("{a:?}"), format!("{b:?}"));
         assert!(
-            a.best_x
+            a.best
+                .x
                 .iter()
-                .zip(&b.best_x)
+                .zip(&b.best.x)
                 .all(|(p, q)| p.to_bits() == q.to_bits())
         );
     }

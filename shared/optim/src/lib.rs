@@ -10,4 +10,4 @@ pub mod interior_point;
 pub mod parallel;
 mod problem;
 
-pub use problem::{BoundsRule, BoxProblem, OptimError, setting};
+pub use problem::{BestPoint, BoundsRule, BoxProblem, OptimError, setting};

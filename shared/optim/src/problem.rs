@@ -55,6 +55,14 @@ impl fmt::Display for BoundsRule {
     }
 }
 
+/// The best evaluated point of a run and its objective value. If no evaluation returned a
+/// finite value, `f` is `+inf` and `x` is the (clamped) start point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BestPoint {
+    pub x: Vec<f64>,
+    pub f: f64,
+}
+
 /// A start point and its box, borrowed from an optimiser's options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoxProblem<'a> {

@@ -316,7 +316,7 @@ fn refine_cmaes(
     .map_err(optimiser_error("CMA-ES"))?;
     match settings.cmaes.result {
         CmaesResult::BestEvaluated => {
-            let waypoints = sb.waypoints(&result.best_x);
+            let waypoints = sb.waypoints(&result.best.x);
             let evaluation = evaluator.evaluate(&waypoints);
             Ok((waypoints, evaluation, result.evaluations))
         }
@@ -353,7 +353,7 @@ fn refine_interior_point(
     let result =
         interior_point::minimize(|x| -evaluator.evaluate(&sb.waypoints(x)).value, &options)
             .map_err(optimiser_error("interior point"))?;
-    let waypoints = sb.waypoints(&result.best_x);
+    let waypoints = sb.waypoints(&result.best.x);
     let evaluation = evaluator.evaluate(&waypoints);
     Ok((waypoints, evaluation, result.evaluations))
 }
@@ -386,10 +386,10 @@ fn refine_bayes(
         &options,
     )
     .map_err(optimiser_error("Bayesian optimisation"))?;
-    let best = sb.waypoints(&result.best_x);
+    let best = sb.waypoints(&result.best.x);
     let best_eval = evaluator.evaluate(&best);
     let mut evaluations = result.evaluations;
-    if result.surrogate_x != result.best_x {
+    if result.surrogate_x != result.best.x {
         let candidate = sb.waypoints(&result.surrogate_x);
         let e = evaluator.evaluate(&candidate);
         evaluations += 1;
