@@ -11,10 +11,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use terrain_config::{Config, CrashPolicy};
+use terrain_mission::PlannerChoice;
 use terrain_msgs::Role;
 use terrain_node::Clock;
 use terrain_node::bus::{Bus, cleanup_domain, close_domain};
-use terrain_mission::PlannerChoice;
 
 /// What to launch.
 #[derive(Debug, Clone)]

@@ -17,8 +17,8 @@ pub mod stress;
 
 use std::ffi::OsString;
 use std::process::ExitCode;
-use terrain_msgs::Role;
 use terrain_mission::PlannerChoice;
+use terrain_msgs::Role;
 
 /// `--planner`'s parser, for the planner (which plans with it) and the recorder (which names it).
 pub fn parse_planner(s: &str) -> Result<PlannerChoice, String> {

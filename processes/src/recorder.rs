@@ -21,6 +21,7 @@ use std::time::Duration;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
+use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
     FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
     StatusEvent, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
@@ -29,7 +30,6 @@ use terrain_msgs::{
 use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
 use terrain_planning::trajectory::Trajectory;
-use terrain_mission::{PlanStep, PlannerChoice};
 // Mission records and run-directory writing, shared with `terrain-ipp sim`.
 use terrain_record::{FrameSnapshot, MissionRecord, PlanRecord, RunDir, write_outcome};
 use terrain_sim::ground_truth::GroundTruth;
