@@ -80,15 +80,21 @@ impl Default for Flight3dSpec {
 }
 
 /// Writes a 3-D view of a flight over a map layer to `path` as a PNG of `spec.size` pixels (see
-/// [`Flight3dSpec`]). `values` holds one value per grid cell in grid index order.
+/// [`Flight3dSpec`]), and its SVG twin. `values` holds one value per grid cell in grid index
+/// order.
 pub fn flight_3d_png(
     path: &Path,
     grid: &Grid,
     values: &[f64],
     spec: &Flight3dSpec,
 ) -> Result<(), FigureError> {
-    let (rgb, _) = render_rgb(spec.size, |root| draw_flight_3d(root, grid, values, spec))?;
-    write_png(path, spec.size, &rgb)
+    let (rgb, _) = render_rgb(spec.size, |root| {
+        draw_flight_3d(root, grid, values, spec, Paint::Pixels)
+    })?;
+    write_png(path, spec.size, &rgb)?;
+    write_svg(path, spec.size, |root| {
+        draw_flight_3d(root, grid, values, spec, Paint::Shapes)
+    })
 }
 
 /// The plotters coordinate of a world point: plotters' second axis is the vertical one, and its
@@ -106,6 +112,7 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
     grid: &Grid,
     values: &[f64],
     spec: &Flight3dSpec,
+    paint: Paint,
 ) -> Result<(), FigureError> {
     let mask = layer_mask(grid, values, spec.hatch.as_ref())?;
     let (lo, hi) = value_range(values, spec.range)?;
@@ -237,17 +244,17 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
         .z_formatter(&y_fmt)
         .draw()?;
 
-    // The map on the ground, pixel by pixel through the inverse of the ground plane's projection.
-    draw_ground(
-        &chart,
+    // The map on the ground.
+    let cells = CellPainter {
         grid,
         values,
-        mask.as_deref(),
-        (lo, hi),
-        spec.colormap,
-        &bx,
-        &fonts,
-    )?;
+        mask: mask.as_deref(),
+        colormap: spec.colormap,
+        range: (lo, hi),
+        hatch_period: fonts.px(11.0).max(5),
+        hatch_width: fonts.px(1.5).max(1),
+    };
+    draw_ground(&chart, &cells, &bx, paint)?;
     let ground = [
         [x0, y0, z0],
         [x1, y0, z0],
@@ -317,7 +324,7 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
 
     // Colour bar, centred vertically.
     let bar_h = (body_h * 3 / 5).max(1);
-    bar.draw(&bar_area, ((body_h - bar_h) / 2, bar_h), &fonts)?;
+    bar.draw(&bar_area, ((body_h - bar_h) / 2, bar_h), &fonts, paint)?;
     Ok(())
 }
 
@@ -350,18 +357,14 @@ pub(crate) fn min_max_i32(values: impl Iterator<Item = i32>) -> (i32, i32) {
         .unwrap_or((0, 0))
 }
 
-/// Paints the map onto the ground plane (the bottom of the box): every pixel of the projected
-/// ground is mapped back to world x, y and coloured by the cell there.
-#[allow(clippy::too_many_arguments)]
+/// Paints the map onto the ground plane (the bottom of the box). As pixels, every pixel of the
+/// projected ground is mapped back to world x, y and coloured by the cell there; as shapes, each
+/// cell (cut to the box) is one projected quadrilateral.
 pub(crate) fn draw_ground<DB: DrawingBackend>(
     chart: &Chart3d<'_, DB>,
-    grid: &Grid,
-    values: &[f64],
-    mask: Option<&[bool]>,
-    (lo, hi): (f64, f64),
-    colormap: Colormap,
+    cells: &CellPainter<'_>,
     (blo, bhi): &Box3,
-    fonts: &Fonts,
+    paint: Paint,
 ) -> Result<(), FigureError> {
     let coord = chart.as_coord_spec();
     let project = |x: f64, y: f64| {
@@ -379,6 +382,37 @@ pub(crate) fn draw_ground<DB: DrawingBackend>(
     if !det.is_finite() || det.abs() < 1e-3 {
         return Ok(()); // Seen edge-on: the ground is a line, nothing to paint.
     }
+    let grid = cells.grid;
+    let (gx0, gx1, gy0, gy1) = grid.extent();
+    if paint == Paint::Shapes {
+        // Hatch lines in metres, about as far apart on screen as the pixel pattern's.
+        let period = f64::from(cells.hatch_period) / a.0.hypot(a.1).max(1e-9);
+        let line = HATCH_LINE.mix(0.6).stroke_width(cells.hatch_width as u32);
+        let res = grid.resolution_m;
+        for row in 0..grid.rows {
+            let y0 = (gy0 + row as f64 * res).max(blo[1]);
+            let y1 = (gy0 + (row + 1) as f64 * res).min(bhi[1]).min(gy1);
+            for col in 0..grid.cols {
+                let x0 = (gx0 + col as f64 * res).max(blo[0]);
+                let x1 = (gx0 + (col + 1) as f64 * res).min(bhi[0]).min(gx1);
+                if !(x0 < x1 && y0 < y1) {
+                    continue;
+                }
+                let index = row * grid.cols + col;
+                let corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
+                let quad = corners.map(|(x, y)| plot3([x, y, blo[2]]));
+                let area = chart.plotting_area();
+                area.draw(&Polygon::new(quad.to_vec(), cells.colour(index).filled()))?;
+                if cells.hatched(index) {
+                    for (p, q) in hatch_segments([(x0, y0), (x1, y1)], period, 0.0) {
+                        let ends = vec![plot3([p.0, p.1, blo[2]]), plot3([q.0, q.1, blo[2]])];
+                        area.draw(&PathElement::new(ends, line))?;
+                    }
+                }
+            }
+        }
+        return Ok(());
+    }
     let far = project(bhi[0], bhi[1]);
     let xs = [o.0, ex.0, ey.0, far.0];
     let ys = [o.1, ex.1, ey.1, far.1];
@@ -389,9 +423,6 @@ pub(crate) fn draw_ground<DB: DrawingBackend>(
     let u1 = (xs.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() as i32).min(pxr.end);
     let v0 = (ys.iter().copied().fold(f64::INFINITY, f64::min).floor() as i32).max(pyr.start);
     let v1 = (ys.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() as i32).min(pyr.end);
-    let (gx0, gx1, gy0, gy1) = grid.extent();
-    let hatch_period = fonts.px(11.0).max(5);
-    let hatch_width = fonts.px(1.5).max(1);
     for v in v0..v1 {
         for u in u0..u1 {
             let (du, dv) = (f64::from(u) + 0.5 - o.0, f64::from(v) + 0.5 - o.1);
@@ -406,19 +437,7 @@ pub(crate) fn draw_ground<DB: DrawingBackend>(
             }
             let row = cell_index(y - gy0, grid.resolution_m, grid.rows);
             let col = cell_index(x - gx0, grid.resolution_m, grid.cols);
-            let index = row * grid.cols + col;
-            let value = values[index];
-            let mut colour = if value.is_finite() {
-                colormap.colour((value - lo) / (hi - lo))
-            } else {
-                MISSING
-            };
-            if mask.is_some_and(|m| m[index]) {
-                colour = blend(colour, WHITE, 0.4);
-                if (u + v).rem_euclid(hatch_period) < hatch_width {
-                    colour = blend(colour, HATCH_LINE, 0.6);
-                }
-            }
+            let colour = cells.pixel(row * grid.cols + col, (u, v));
             plot.draw_pixel((u - base_x, v - base_y), &colour)?;
         }
     }

@@ -9,6 +9,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     grid: &Grid,
     values: &[f64],
     spec: &MapSpec,
+    paint: Paint,
 ) -> Result<PlotRect, FigureError> {
     let mask = layer_mask(grid, values, spec.hatch.as_ref())?;
     let (lo, hi) = value_range(values, spec.range)?;
@@ -72,33 +73,21 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
         .y_labels(7)
         .draw()?;
 
-    // Heat map, one pixel at a time: pixel row 0 is the top of the plot, i.e. the highest y.
     let plot = chart.plotting_area().strip_coord_spec();
     let (px_range, py_range) = plot.get_pixel_range();
     let (pw, ph) = (px_range.len().max(1), py_range.len().max(1));
-    let hatch_period = fonts.px(11.0).max(5) as usize;
-    let hatch_width = fonts.px(1.5).max(1) as usize;
-    for py in 0..ph {
-        let y = y_max - (py as f64 + 0.5) / ph as f64 * extent_h;
-        let row = cell_index(y - y_min, grid.resolution_m, grid.rows);
-        for px in 0..pw {
-            let x = x_min + (px as f64 + 0.5) / pw as f64 * extent_w;
-            let col = cell_index(x - x_min, grid.resolution_m, grid.cols);
-            let index = row * grid.cols + col;
-            let v = values[index];
-            let mut colour = if v.is_finite() {
-                spec.colormap.colour((v - lo) / (hi - lo))
-            } else {
-                MISSING
-            };
-            if mask.as_ref().is_some_and(|m| m[index]) {
-                colour = blend(colour, WHITE, 0.4);
-                if (px + py) % hatch_period < hatch_width {
-                    colour = blend(colour, HATCH_LINE, 0.6);
-                }
-            }
-            plot.draw_pixel((px as i32, py as i32), &colour)?;
-        }
+    let cells = CellPainter {
+        grid,
+        values,
+        mask: mask.as_deref(),
+        colormap: spec.colormap,
+        range: (lo, hi),
+        hatch_period: fonts.px(11.0).max(5),
+        hatch_width: fonts.px(1.5).max(1),
+    };
+    match paint {
+        Paint::Pixels => cells.pixels(&plot, (pw, ph))?,
+        Paint::Shapes => cells.rectangles(&plot, (pw, ph))?,
     }
     plot.draw(&Rectangle::new(
         [(0, 0), (pw as i32 - 1, ph as i32 - 1)],
@@ -142,7 +131,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let top = py_range.start - bar_y0;
     layout
         .bar
-        .draw(&layout.bar_area, (top, ph as i32), &fonts)?;
+        .draw(&layout.bar_area, (top, ph as i32), &fonts, paint)?;
 
     Ok(PlotRect {
         x: px_range,
@@ -190,6 +179,139 @@ impl<'a, DB: DrawingBackend> FigureBody<'a, DB> {
             bar,
         })
     }
+}
+
+/// The colours of a map layer's cells, and how to paint them into a plot area.
+pub(crate) struct CellPainter<'a> {
+    pub(crate) grid: &'a Grid,
+    pub(crate) values: &'a [f64],
+    /// Cells to hatch, as [`layer_mask`] returns.
+    pub(crate) mask: Option<&'a [bool]>,
+    pub(crate) colormap: Colormap,
+    pub(crate) range: (f64, f64),
+    /// Hatching: a band `hatch_width` pixels wide every `hatch_period` pixels along x + y.
+    pub(crate) hatch_period: i32,
+    pub(crate) hatch_width: i32,
+}
+
+impl CellPainter<'_> {
+    /// The colour of cell `index`, lightened if it is hatched (without the hatch lines).
+    pub(crate) fn colour(&self, index: usize) -> RGBColor {
+        let (lo, hi) = self.range;
+        let v = self.values[index];
+        let colour = if v.is_finite() {
+            self.colormap.colour((v - lo) / (hi - lo))
+        } else {
+            MISSING
+        };
+        if self.hatched(index) {
+            blend(colour, WHITE, 0.4)
+        } else {
+            colour
+        }
+    }
+
+    /// Whether cell `index` is hatched.
+    pub(crate) fn hatched(&self, index: usize) -> bool {
+        self.mask.is_some_and(|m| m[index])
+    }
+
+    /// The colour of a pixel showing cell `index` at pixel (u, v), hatch lines included.
+    pub(crate) fn pixel(&self, index: usize, (u, v): (i32, i32)) -> RGBColor {
+        let colour = self.colour(index);
+        if self.hatched(index) && (u + v).rem_euclid(self.hatch_period) < self.hatch_width {
+            blend(colour, HATCH_LINE, 0.6)
+        } else {
+            colour
+        }
+    }
+
+    /// Heat map of `size` pixels filling `plot`, one pixel at a time: pixel row 0 is the top of
+    /// the plot, i.e. the highest y.
+    fn pixels<DB: DrawingBackend>(
+        &self,
+        plot: &DrawingArea<DB, Shift>,
+        (pw, ph): (usize, usize),
+    ) -> Result<(), FigureError> {
+        let grid = self.grid;
+        let (x_min, x_max, y_min, y_max) = grid.extent();
+        let (extent_w, extent_h) = (x_max - x_min, y_max - y_min);
+        for py in 0..ph {
+            let y = y_max - (py as f64 + 0.5) / ph as f64 * extent_h;
+            let row = cell_index(y - y_min, grid.resolution_m, grid.rows);
+            for px in 0..pw {
+                let x = x_min + (px as f64 + 0.5) / pw as f64 * extent_w;
+                let col = cell_index(x - x_min, grid.resolution_m, grid.cols);
+                let pixel = (px as i32, py as i32);
+                plot.draw_pixel(pixel, &self.pixel(row * grid.cols + col, pixel))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The same heat map as one filled rectangle per cell, each covering the pixels whose
+    /// centres [`CellPainter::pixels`] gives that cell, with hatch lines over hatched cells.
+    fn rectangles<DB: DrawingBackend>(
+        &self,
+        plot: &DrawingArea<DB, Shift>,
+        (pw, ph): (usize, usize),
+    ) -> Result<(), FigureError> {
+        let grid = self.grid;
+        let (x_min, x_max, y_min, y_max) = grid.extent();
+        let (extent_w, extent_h) = (x_max - x_min, y_max - y_min);
+        // First pixel whose centre is at least `d` metres into an axis `extent` long.
+        let edge = |d: f64, extent: f64, n: usize| {
+            ((d / extent * n as f64 - 0.5).ceil()).clamp(0.0, n as f64) as i32
+        };
+        let res = grid.resolution_m;
+        let line = HATCH_LINE.mix(0.6).stroke_width(self.hatch_width as u32);
+        for row in 0..grid.rows {
+            let top = edge(extent_h - (row + 1) as f64 * res, extent_h, ph);
+            let bottom = edge(extent_h - row as f64 * res, extent_h, ph);
+            for col in 0..grid.cols {
+                let left = edge(col as f64 * res, extent_w, pw);
+                let right = edge((col + 1) as f64 * res, extent_w, pw);
+                if left >= right || top >= bottom {
+                    continue;
+                }
+                let index = row * grid.cols + col;
+                let corners = [(left, top), (right, bottom)];
+                plot.draw(&Rectangle::new(corners, self.colour(index).filled()))?;
+                if self.hatched(index) {
+                    // Centred on the pixel bands `CellPainter::pixel` darkens.
+                    let band_centre = f64::from(self.hatch_width + 1) / 2.0;
+                    let rect = [
+                        (f64::from(left), f64::from(top)),
+                        (f64::from(right), f64::from(bottom)),
+                    ];
+                    let period = f64::from(self.hatch_period);
+                    for (a, b) in hatch_segments(rect, period, band_centre) {
+                        let ends = [a, b].map(|(x, y)| (x.round() as i32, y.round() as i32));
+                        plot.draw(&PathElement::new(ends.to_vec(), line))?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The hatch lines `x + y = offset + k period` (any integer k) crossing the rectangle `corners`
+/// ((x0, y0), (x1, y1) with x0 <= x1 and y0 <= y1), as segments.
+pub(crate) fn hatch_segments(
+    [(x0, y0), (x1, y1)]: [(f64, f64); 2],
+    period: f64,
+    offset: f64,
+) -> Vec<((f64, f64), (f64, f64))> {
+    let first = ((x0 + y0 - offset) / period).ceil() * period + offset;
+    (0..)
+        .map(|k| first + f64::from(k) * period)
+        .take_while(|&c| c <= x1 + y1)
+        .filter_map(|c| {
+            let (start, end) = ((c - y1).max(x0), (c - y0).min(x1));
+            (start < end).then_some(((start, c - start), (end, c - end)))
+        })
+        .collect()
 }
 
 /// Index of the cell containing offset `d` metres from the grid edge, clamped to `0..n`.
@@ -267,17 +389,30 @@ impl<'a> ColourBar<'a> {
         area: &DrawingArea<DB, Shift>,
         (top, height): (i32, i32),
         fonts: &Fonts,
+        paint: Paint,
     ) -> Result<(), FigureError> {
         let (lo, hi) = self.range;
         let bar = &self.geometry;
         let x0 = bar.gap;
         let x1 = bar.gap + bar.width;
         let height = height.max(1);
-        for i in 0..height {
-            let t = 1.0 - (f64::from(i) + 0.5) / f64::from(height);
-            let colour = self.colormap.colour(t);
-            for x in x0..x1 {
-                area.draw_pixel((x, top + i), &colour)?;
+        match paint {
+            Paint::Pixels => {
+                for i in 0..height {
+                    let t = 1.0 - (f64::from(i) + 0.5) / f64::from(height);
+                    let colour = self.colormap.colour(t);
+                    for x in x0..x1 {
+                        area.draw_pixel((x, top + i), &colour)?;
+                    }
+                }
+            }
+            Paint::Shapes => {
+                for i in 0..BAR_STEPS {
+                    let t = 1.0 - (f64::from(i) + 0.5) / f64::from(BAR_STEPS);
+                    let (a, b) = (height * i / BAR_STEPS, height * (i + 1) / BAR_STEPS);
+                    let corners = [(x0, top + a), (x1, top + b)];
+                    area.draw(&Rectangle::new(corners, self.colormap.colour(t).filled()))?;
+                }
             }
         }
         area.draw(&Rectangle::new(

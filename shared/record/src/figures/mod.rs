@@ -1,10 +1,12 @@
-//! Figures for the experiments, written as 8-bit RGB PNG files: heat maps of one map layer (mean,
+//! Figures for the experiments, written as 8-bit RGB PNG files with an SVG twin: heat maps of one map layer (mean,
 //! variance, ground truth), metric curves against mission time, grids of panels combining both
 //! (the paper's Fig. 6 style "map at start / middle / end"), and 3-D views of a flight over a map
 //! ([`flight_3d_png`], the top row of Fig. 6).
 //!
 //! Everything is drawn with plotters into an in-memory RGB buffer (`BitMapBackend::with_buffer`)
-//! and encoded with the `png` crate, so no C library and no `image` crate are involved. Text uses
+//! and encoded with the `png` crate, so no C library and no `image` crate are involved. The same
+//! drawing code then writes the SVG (same name, `.svg`), painting each map cell and colour-bar
+//! step as one filled shape where the PNG paints pixels (see [`Paint`]). Text uses
 //! DejaVu Sans, embedded in the binary from `assets/DejaVuSans.ttf` (Bitstream Vera licence in
 //! `assets/DejaVuSans-LICENSE.txt`) and registered with plotters once, as `"sans-serif"`.
 //!
@@ -416,6 +418,19 @@ pub enum Panel<'a> {
     Blank,
 }
 
+/// How map cells and colour bars are painted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Paint {
+    /// Pixel by pixel, for the PNG: every pixel takes the colour of the cell under its centre.
+    Pixels,
+    /// One filled shape per map cell and per colour-bar step, for the SVG: a pixel-by-pixel
+    /// vector image would hold one element per pixel.
+    Shapes,
+}
+
+/// Number of bands the colour bar is drawn with in [`Paint::Shapes`].
+pub(crate) const BAR_STEPS: i32 = 40;
+
 /// Pixel rectangle of a plot area in image coordinates: columns `x`, rows `y` (half-open).
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct PlotRect {
@@ -427,15 +442,20 @@ struct PlotRect {
 ///
 /// `values` holds one value per grid cell in grid index order (`row * cols + col`); the map is
 /// drawn north up with world-metre axes, a colour bar labelled `spec.colorbar_label`, and the
-/// overlays of `spec` (capture points, flown path, hatching).
+/// overlays of `spec` (capture points, flown path, hatching). The SVG twin goes next to it.
 pub fn map_png(
     path: &Path,
     grid: &Grid,
     values: &[f64],
     spec: &MapSpec,
 ) -> Result<(), FigureError> {
-    let (rgb, _) = render_rgb(spec.size, |root| draw_map(root, grid, values, spec))?;
-    write_png(path, spec.size, &rgb)
+    let (rgb, _) = render_rgb(spec.size, |root| {
+        draw_map(root, grid, values, spec, Paint::Pixels)
+    })?;
+    write_png(path, spec.size, &rgb)?;
+    write_svg(path, spec.size, |root| {
+        draw_map(root, grid, values, spec, Paint::Shapes).map(|_| ())
+    })
 }
 
 /// Writes a line plot of `series` (metric against mission time, altitude against time, ...) to
@@ -451,7 +471,7 @@ pub fn line_plot_png(
 }
 
 /// Writes a grid of panels to one PNG: `cols` panels per row (fewer if there are fewer panels),
-/// as many rows as needed, each panel `panel_size` pixels, filled row by row.
+/// as many rows as needed, each panel `panel_size` pixels, filled row by row; and its SVG twin.
 pub fn panels_png(
     path: &Path,
     cols: usize,
@@ -459,13 +479,13 @@ pub fn panels_png(
     panels: &[Panel<'_>],
 ) -> Result<(), FigureError> {
     let (size, rows, cols) = panels_layout(cols, panel_size, panels.len())?;
-    let (rgb, _) = render_rgb(size, |root| draw_panels(root, (rows, cols), panels))?;
+    let (rgb, _) = render_rgb(size, |root| {
+        draw_panels(root, (rows, cols), panels, Paint::Pixels)
+    })?;
     write_png(path, size, &rgb)?;
-    // Heat maps are drawn pixel by pixel: as vectors they would be one element per pixel.
-    if panels.iter().all(|p| !matches!(p, Panel::Map { .. })) {
-        write_svg(path, size, |root| draw_panels(root, (rows, cols), panels))?;
-    }
-    Ok(())
+    write_svg(path, size, |root| {
+        draw_panels(root, (rows, cols), panels, Paint::Shapes)
+    })
 }
 
 /// Draws `panels` row by row into a `(rows, cols)` grid of `root`.
@@ -473,11 +493,12 @@ fn draw_panels<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     (rows, cols): (usize, usize),
     panels: &[Panel<'_>],
+    paint: Paint,
 ) -> Result<(), FigureError> {
     for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
         match *panel {
             Panel::Map { grid, values, spec } => {
-                draw_map(area, grid, values, spec)?;
+                draw_map(area, grid, values, spec, paint)?;
             }
             Panel::Line { spec, series } => draw_line_plot(area, spec, series)?,
             Panel::Blank => {}

@@ -102,7 +102,10 @@ fn maps_are_north_up_and_east_right() {
     let by_row: Vec<f64> = (0..grid.cells())
         .map(|i| grid.row_col(i).0 as f64)
         .collect();
-    let (rgb, rect) = render_rgb(spec.size, |root| draw_map(root, &grid, &by_row, &spec)).unwrap();
+    let (rgb, rect) = render_rgb(spec.size, |root| {
+        draw_map(root, &grid, &by_row, &spec, Paint::Pixels)
+    })
+    .unwrap();
     let image = Image {
         width: spec.size.0,
         height: spec.size.1,
@@ -124,7 +127,10 @@ fn maps_are_north_up_and_east_right() {
     let by_col: Vec<f64> = (0..grid.cells())
         .map(|i| grid.row_col(i).1 as f64)
         .collect();
-    let (rgb, rect) = render_rgb(spec.size, |root| draw_map(root, &grid, &by_col, &spec)).unwrap();
+    let (rgb, rect) = render_rgb(spec.size, |root| {
+        draw_map(root, &grid, &by_col, &spec, Paint::Pixels)
+    })
+    .unwrap();
     let image = Image {
         width: spec.size.0,
         height: spec.size.1,
@@ -163,8 +169,14 @@ fn hatching_changes_only_masked_cells() {
         }),
         ..MapSpec::default()
     };
-    let (a, rect) = render_rgb(plain.size, |r| draw_map(r, &grid, &values, &plain)).unwrap();
-    let (b, _) = render_rgb(hatched.size, |r| draw_map(r, &grid, &values, &hatched)).unwrap();
+    let (a, rect) = render_rgb(plain.size, |r| {
+        draw_map(r, &grid, &values, &plain, Paint::Pixels)
+    })
+    .unwrap();
+    let (b, _) = render_rgb(hatched.size, |r| {
+        draw_map(r, &grid, &values, &hatched, Paint::Pixels)
+    })
+    .unwrap();
     let differs = |x: i32, y: i32| {
         let i = (y as usize * plain.size.0 as usize + x as usize) * 3;
         a[i..i + 3] != b[i..i + 3]
@@ -215,10 +227,33 @@ fn line_plot_png_writes_valid_pngs() {
     }
 }
 
-/// A grid of line panels also has its SVG; one with a heat map (drawn pixel by pixel) has none.
+/// The SVG twin of `png`: checked to be one whole `<svg>` element, and returned.
+fn read_svg(png: &Path) -> String {
+    let svg = std::fs::read_to_string(png.with_extension("svg")).unwrap();
+    let body = svg.trim();
+    assert!(
+        body.starts_with("<svg"),
+        "{} starts {:?}",
+        png.display(),
+        &body[..20]
+    );
+    assert!(body.ends_with("</svg>"), "{} is cut short", png.display());
+    svg
+}
+
+/// How many times `<tag` opens an element with a fill colour (not `fill="none"`) in `svg`.
+fn filled(svg: &str, tag: &str) -> usize {
+    svg.split(&format!("<{tag} "))
+        .skip(1)
+        .filter(|e| !e[..e.find('>').unwrap_or(e.len())].contains("fill=\"none\""))
+        .count()
+}
+
+/// Every figure has an SVG twin; heat maps paint each cell as one rectangle (or, in 3-D, one
+/// polygon) and the colour bar in `BAR_STEPS` bands.
 #[test]
-fn line_panels_have_an_svg_twin() {
-    let dir = TempDir::new("svg-panels");
+fn every_figure_has_an_svg_twin() {
+    let dir = TempDir::new("svg");
     let series = sample_series();
     let spec = LinePlotSpec::default();
     let lines = [
@@ -230,19 +265,84 @@ fn line_panels_have_an_svg_twin() {
     ];
     let path = dir.file("lines.png");
     panels_png(&path, 2, (400, 300), &lines).unwrap();
-    let svg = std::fs::read_to_string(path.with_extension("svg")).unwrap();
+    let svg = read_svg(&path);
     assert!(svg.contains("width=\"800\"") && svg.contains("<polyline"));
-    let grid = paper_grid();
-    let mean = field(&grid);
-    let map_spec = sample_map_spec(&mean);
-    let with_map = [Panel::Map {
-        grid: &grid,
-        values: &mean,
-        spec: &map_spec,
-    }];
+
+    // Two backgrounds (the image and the figure body), the cells and the colour bar.
+    let grid = Grid::new(3, 4, 1.0, 0.0, 0.0);
+    let values: Vec<f64> = (0..grid.cells()).map(|i| i as f64).collect();
+    let mut map_spec = sample_map_spec(&values);
+    map_spec.path.clear();
+    map_spec.points.clear();
+    let cells_and_bar = grid.cells() + BAR_STEPS as usize;
     let path = dir.file("map.png");
-    panels_png(&path, 1, (400, 300), &with_map).unwrap();
-    assert!(!path.with_extension("svg").exists());
+    map_png(&path, &grid, &values, &map_spec).unwrap();
+    assert_eq!(filled(&read_svg(&path), "rect"), 2 + cells_and_bar);
+    // Hatched cells (values below 0.4 of 0..11: cell 0) get hatch lines; the others none.
+    let hatch_line = "opacity=\"0.6\" stroke=\"#282828\"";
+    assert!(read_svg(&path).matches(hatch_line).count() >= 1);
+    let unhatched = MapSpec {
+        hatch: None,
+        ..map_spec.clone()
+    };
+    let one = Grid::new(1, 1, 1.0, 0.0, 0.0);
+    let path = dir.file("one.png");
+    map_png(&path, &one, &[0.5], &unhatched).unwrap();
+    assert_eq!(filled(&read_svg(&path), "rect"), 2 + 1 + BAR_STEPS as usize);
+    let path = dir.file("plain.png");
+    map_png(&path, &grid, &values, &unhatched).unwrap();
+    assert_eq!(read_svg(&path).matches(hatch_line).count(), 0);
+
+    let with_map = [
+        Panel::Map {
+            grid: &grid,
+            values: &values,
+            spec: &map_spec,
+        },
+        Panel::Map {
+            grid: &grid,
+            values: &values,
+            spec: &map_spec,
+        },
+    ];
+    let path = dir.file("panels.png");
+    panels_png(&path, 2, (400, 300), &with_map).unwrap();
+    assert_eq!(
+        filled(&read_svg(&path), "rect"),
+        1 + 2 * (1 + cells_and_bar)
+    );
+
+    let flight = Flight3dSpec {
+        colormap: Colormap::Greens,
+        ..Flight3dSpec::default()
+    };
+    let path = dir.file("flight.png");
+    flight_3d_png(&path, &grid, &values, &flight).unwrap();
+    let svg = read_svg(&path);
+    assert_eq!(filled(&svg, "polygon"), grid.cells() + 3);
+    assert_eq!(filled(&svg, "rect"), 2 + BAR_STEPS as usize);
+}
+
+/// The SVG of the paper's map stays a reasonable size in 2-D and 3-D.
+#[test]
+fn paper_map_svgs_are_small() {
+    let dir = TempDir::new("svg-size");
+    let grid = paper_grid();
+    let values = field(&grid);
+    let path = dir.file("map.png");
+    map_png(&path, &grid, &values, &sample_map_spec(&values)).unwrap();
+    let flight = dir.file("flight.png");
+    flight_3d_png(&flight, &grid, &values, &Flight3dSpec::default()).unwrap();
+    for file in [path, flight] {
+        let svg = read_svg(&file);
+        assert!(filled(&svg, "rect") + filled(&svg, "polygon") >= grid.cells());
+        assert!(
+            svg.len() < 5_000_000,
+            "{}: {} bytes",
+            file.display(),
+            svg.len()
+        );
+    }
 }
 
 /// Panels tile into one image of cols x rows panel sizes; unused cells stay white.
@@ -415,13 +515,13 @@ fn tiny_and_odd_sizes_do_not_panic() {
         (2000, 60),
     ] {
         // Errors are fine here, panics are not.
-        let _ = render_rgb(size, |r| draw_map(r, &grid, &values, &map));
+        let _ = render_rgb(size, |r| draw_map(r, &grid, &values, &map, Paint::Pixels));
         let _ = render_rgb(size, |r| draw_line_plot(r, &line, &series));
     }
     let wide = Grid::new(2, 400, 0.5, 0.0, 0.0);
     let stripes: Vec<f64> = (0..wide.cells()).map(|i| (i % 7) as f64).collect();
     render_rgb((800, 700), |r| {
-        draw_map(r, &wide, &stripes, &MapSpec::default())
+        draw_map(r, &wide, &stripes, &MapSpec::default(), Paint::Pixels)
     })
     .unwrap();
     let huge = LinePlotSpec {
@@ -439,7 +539,16 @@ fn tiny_and_odd_sizes_do_not_panic() {
     let _ = render_rgb((900, 500), |r| draw_line_plot(r, &linear, &flat_far));
     let extreme = vec![-1e308, 1e308, 0.0, 1.0];
     let small = Grid::new(2, 2, 1.0, 0.0, 0.0);
-    assert!(render_rgb((800, 700), |r| draw_map(r, &small, &extreme, &map)).is_err());
+    assert!(
+        render_rgb((800, 700), |r| draw_map(
+            r,
+            &small,
+            &extreme,
+            &map,
+            Paint::Pixels
+        ))
+        .is_err()
+    );
 }
 
 /// Empty grids, reversed ranges, zero sizes, empty series, zero columns, bad paths are errors.
@@ -639,7 +748,9 @@ fn flight_3d_png_draws_and_survives_odd_input() {
     for (yaw, pitch) in [(0.0, 0.0), (0.0, std::f64::consts::FRAC_PI_2), (-2.5, -0.4)] {
         odd.yaw = yaw;
         odd.pitch = pitch;
-        let _ = render_rgb((1000, 800), |r| draw_flight_3d(r, &grid, &values, &odd));
+        let _ = render_rgb((1000, 800), |r| {
+            draw_flight_3d(r, &grid, &values, &odd, Paint::Pixels)
+        });
     }
     let mut gappy = spec.clone();
     gappy.path = vec![
@@ -650,11 +761,19 @@ fn flight_3d_png_draws_and_survives_odd_input() {
     ];
     gappy.points = vec![[f64::INFINITY, 0.0, 1.0], [100.0, 0.0, 1.0]];
     gappy.z_range = None;
-    render_rgb((1000, 800), |r| draw_flight_3d(r, &grid, &values, &gappy)).unwrap();
+    render_rgb((1000, 800), |r| {
+        draw_flight_3d(r, &grid, &values, &gappy, Paint::Pixels)
+    })
+    .unwrap();
     let bare = Flight3dSpec::default();
-    render_rgb((1000, 800), |r| draw_flight_3d(r, &grid, &values, &bare)).unwrap();
+    render_rgb((1000, 800), |r| {
+        draw_flight_3d(r, &grid, &values, &bare, Paint::Pixels)
+    })
+    .unwrap();
     for size in [(32, 32), (64, 300), (2000, 60)] {
-        let _ = render_rgb(size, |r| draw_flight_3d(r, &grid, &values, &spec));
+        let _ = render_rgb(size, |r| {
+            draw_flight_3d(r, &grid, &values, &spec, Paint::Pixels)
+        });
     }
     let reversed = Flight3dSpec {
         bounds: Some((5.0, -5.0, 0.0, 1.0)),
@@ -662,7 +781,11 @@ fn flight_3d_png_draws_and_survives_odd_input() {
     };
     assert!(matches!(
         render_rgb((1000, 800), |r| draw_flight_3d(
-            r, &grid, &values, &reversed
+            r,
+            &grid,
+            &values,
+            &reversed,
+            Paint::Pixels
         )),
         Err(FigureError::InvalidRange { .. })
     ));
@@ -700,7 +823,10 @@ fn flight_3d_ground_is_not_mirrored() {
     let by_row: Vec<f64> = (0..grid.cells())
         .map(|i| grid.row_col(i).0 as f64)
         .collect();
-    let (rgb, _) = render_rgb(spec.size, |r| draw_flight_3d(r, &grid, &by_row, &spec)).unwrap();
+    let (rgb, _) = render_rgb(spec.size, |r| {
+        draw_flight_3d(r, &grid, &by_row, &spec, Paint::Pixels)
+    })
+    .unwrap();
     let (north, south) = (centroid(&rgb, high), centroid(&rgb, low));
     assert!(
         north.1 + 100.0 < south.1,
@@ -709,7 +835,10 @@ fn flight_3d_ground_is_not_mirrored() {
     let by_col: Vec<f64> = (0..grid.cells())
         .map(|i| grid.row_col(i).1 as f64)
         .collect();
-    let (rgb, _) = render_rgb(spec.size, |r| draw_flight_3d(r, &grid, &by_col, &spec)).unwrap();
+    let (rgb, _) = render_rgb(spec.size, |r| {
+        draw_flight_3d(r, &grid, &by_col, &spec, Paint::Pixels)
+    })
+    .unwrap();
     let (east, west) = (centroid(&rgb, high), centroid(&rgb, low));
     assert!(
         east.0 > west.0 + 100.0,
