@@ -289,14 +289,7 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
     }
     for piece in pieces {
         let line: Vec<_> = piece.into_iter().map(plot3).collect();
-        chart.draw_series(std::iter::once(PathElement::new(
-            line.clone(),
-            WHITE.stroke_width(fonts.px(5.0) as u32),
-        )))?;
-        chart.draw_series(std::iter::once(PathElement::new(
-            line,
-            PATH_COLOUR.stroke_width(fonts.px(2.0) as u32),
-        )))?;
+        draw_flown_path(chart.plotting_area(), line, &fonts)?;
     }
     let half = fonts.px(4.5);
     for p in &marked {

@@ -97,14 +97,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     // Overlays in world coordinates, clipped to the map.
     let bounds = (x_min, x_max, y_min, y_max);
     for piece in clip_polyline(&spec.path, bounds) {
-        chart.draw_series(std::iter::once(PathElement::new(
-            piece.clone(),
-            WHITE.stroke_width(fonts.px(5.0) as u32),
-        )))?;
-        chart.draw_series(std::iter::once(PathElement::new(
-            piece,
-            PATH_COLOUR.stroke_width(fonts.px(2.0) as u32),
-        )))?;
+        draw_flown_path(chart.plotting_area(), piece, &fonts)?;
     }
     let radius = fonts.px(4.5);
     let inside = spec.points.iter().copied().filter(|&(x, y)| {
@@ -312,6 +305,22 @@ pub(crate) fn hatch_segments(
             (start < end).then_some(((start, c - start), (end, c - end)))
         })
         .collect()
+}
+
+/// One piece of the flown path: a dark line over a white halo, in `area`'s coordinates.
+pub(crate) fn draw_flown_path<DB: DrawingBackend, CT: CoordTranslate>(
+    area: &DrawingArea<DB, CT>,
+    piece: Vec<CT::From>,
+    fonts: &Fonts,
+) -> Result<(), FigureError>
+where
+    CT::From: Clone,
+{
+    let halo = PathElement::new(piece.clone(), WHITE.stroke_width(fonts.px(5.0) as u32));
+    area.draw(&halo)?;
+    let line = PathElement::new(piece, PATH_COLOUR.stroke_width(fonts.px(2.0) as u32));
+    area.draw(&line)?;
+    Ok(())
 }
 
 /// Index of the cell containing offset `d` metres from the grid edge, clamped to `0..n`.
