@@ -245,15 +245,14 @@ pub(crate) fn draw_flight_3d<DB: DrawingBackend>(
         .draw()?;
 
     // The map on the ground.
-    let cells = CellPainter {
+    let cells = CellPainter::new(
         grid,
         values,
-        mask: mask.as_deref(),
-        colormap: spec.colormap,
-        range: (lo, hi),
-        hatch_period: fonts.px(11.0).max(5),
-        hatch_width: fonts.px(1.5).max(1),
-    };
+        mask.as_deref(),
+        spec.colormap,
+        (lo, hi),
+        &fonts,
+    );
     draw_ground(&chart, &cells, &bx, paint)?;
     let ground = [
         [x0, y0, z0],

@@ -76,15 +76,14 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
     let plot = chart.plotting_area().strip_coord_spec();
     let (px_range, py_range) = plot.get_pixel_range();
     let (pw, ph) = (px_range.len().max(1), py_range.len().max(1));
-    let cells = CellPainter {
+    let cells = CellPainter::new(
         grid,
         values,
-        mask: mask.as_deref(),
-        colormap: spec.colormap,
-        range: (lo, hi),
-        hatch_period: fonts.px(11.0).max(5),
-        hatch_width: fonts.px(1.5).max(1),
-    };
+        mask.as_deref(),
+        spec.colormap,
+        (lo, hi),
+        &fonts,
+    );
     match paint {
         Paint::Pixels => cells.pixels(&plot, (pw, ph))?,
         Paint::Shapes => cells.rectangles(&plot, (pw, ph))?,
@@ -187,7 +186,27 @@ pub(crate) struct CellPainter<'a> {
     pub(crate) hatch_width: i32,
 }
 
-impl CellPainter<'_> {
+impl<'a> CellPainter<'a> {
+    /// The painter of a layer with the hatch pattern scaled like `fonts`.
+    pub(crate) fn new(
+        grid: &'a Grid,
+        values: &'a [f64],
+        mask: Option<&'a [bool]>,
+        colormap: Colormap,
+        range: (f64, f64),
+        fonts: &Fonts,
+    ) -> Self {
+        Self {
+            grid,
+            values,
+            mask,
+            colormap,
+            range,
+            hatch_period: fonts.px(11.0).max(5),
+            hatch_width: fonts.px(1.5).max(1),
+        }
+    }
+
     /// The colour of cell `index`, lightened if it is hatched (without the hatch lines).
     pub(crate) fn colour(&self, index: usize) -> RGBColor {
         let (lo, hi) = self.range;
