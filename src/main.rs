@@ -38,6 +38,39 @@ impl ConfigArg {
     }
 }
 
+/// What `sim` and `mission` both take: the config, the planner, the seed and the budget.
+#[derive(Args, Debug, Clone)]
+struct FlightArgs {
+    #[command(flatten)]
+    config: ConfigArg,
+    /// Planner: cmaes (lattice search refined by CMA-ES, the paper's method), lattice (search
+    /// only), ip (lattice refined by interior point), bo (lattice refined by Bayesian
+    /// optimisation), rig-tree (receding-horizon RIG-tree) or coverage (the lawnmower).
+    #[arg(long, default_value = "cmaes")]
+    planner: String,
+    /// Seed of the ground truth, the camera noise and the planner.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Override the flight-time budget (seconds).
+    #[arg(long, allow_negative_numbers = true)]
+    budget_s: Option<f64>,
+}
+
+impl FlightArgs {
+    /// The planner and the config with the budget override applied (not yet validated).
+    fn resolve(&self) -> Result<(terrain_mission::PlannerChoice, Config)> {
+        let planner: terrain_mission::PlannerChoice = self
+            .planner
+            .parse()
+            .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
+        let mut cfg = self.config.load()?;
+        if let Some(b) = self.budget_s {
+            cfg.flight.budget_s = b;
+        }
+        Ok((planner, cfg))
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Validate a config file and print it fully resolved.
@@ -62,18 +95,7 @@ enum Command {
     /// Fly a simulated mission in one process: replan, fly, capture, fuse until the budget is spent.
     Sim {
         #[command(flatten)]
-        config: ConfigArg,
-        /// Planner: cmaes (lattice search refined by CMA-ES, the paper's method), lattice (search
-        /// only), ip (lattice refined by interior point), bo (lattice refined by Bayesian
-        /// optimisation), rig-tree (receding-horizon RIG-tree) or coverage (the lawnmower).
-        #[arg(long, default_value = "cmaes")]
-        planner: String,
-        /// Seed of the ground truth, the camera noise and the planner.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Override the flight-time budget (seconds).
-        #[arg(long, allow_negative_numbers = true)]
-        budget_s: Option<f64>,
+        flight: FlightArgs,
         /// Override the start position `x,y,altitude` (metres).
         #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
         start: Option<Vec<f64>>,
@@ -88,7 +110,7 @@ enum Command {
     /// executor and recorder as separate OS processes over iceoryx2 shared memory.
     Mission {
         #[command(flatten)]
-        config: ConfigArg,
+        flight: FlightArgs,
         /// lockstep: deterministic, the same results as `sim`; realtime: wall clock times
         /// --speed, planning time charged to the budget.
         #[arg(long, value_enum, default_value = "lockstep")]
@@ -96,15 +118,6 @@ enum Command {
         /// Realtime speed factor (mission seconds per wall second).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
-        /// Planner: cmaes, lattice, ip, bo, rig-tree or coverage (as for `sim`).
-        #[arg(long, default_value = "cmaes")]
-        planner: String,
-        /// Seed of the ground truth, the camera noise and the planner.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Override the flight-time budget (seconds).
-        #[arg(long, allow_negative_numbers = true)]
-        budget_s: Option<f64>,
         /// Run directory to write. Default: runs/mission-<planner>-<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -239,21 +252,13 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim {
-            config,
-            planner,
-            seed,
-            budget_s,
+            flight,
             start,
             threads,
             out,
         } => {
-            let planner: terrain_mission::PlannerChoice = planner
-                .parse()
-                .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
-            let mut cfg = config.load()?;
-            if let Some(b) = budget_s {
-                cfg.flight.budget_s = b;
-            }
+            let seed = flight.seed;
+            let (planner, mut cfg) = flight.resolve()?;
             if let Some(s) = start {
                 if s.len() != 3 {
                     anyhow::bail!(
@@ -279,23 +284,15 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Mission {
-            config,
+            flight,
             clock,
             speed,
-            planner,
-            seed,
-            budget_s,
             out,
         } => {
-            let planner: terrain_mission::PlannerChoice = planner
-                .parse()
-                .map_err(|e: String| anyhow::anyhow!("--planner: {e}"))?;
+            let seed = flight.seed;
+            let (planner, cfg) = flight.resolve()?;
             if !(speed.is_finite() && speed > 0.0) {
                 bail!("--speed = {speed}: must be finite and > 0");
-            }
-            let mut cfg = config.load()?;
-            if let Some(b) = budget_s {
-                cfg.flight.budget_s = b;
             }
             cfg.validate()?;
             let out = out.unwrap_or_else(|| {

@@ -62,9 +62,3 @@ pub fn worst_difference(a: &[f64], b: &[f64]) -> f64 {
         .map(|(p, q)| (p - q).abs())
         .fold(0.0, f64::max)
 }
-
-/// Asserts that `o` is a failed run whose stderr contains `want`.
-pub fn assert_fails_with(o: &Output, want: &str) {
-    assert!(!o.status.success(), "succeeded: {}", stderr(o));
-    assert!(stderr(o).contains(want), "{}", stderr(o));
-}

@@ -84,10 +84,7 @@ pub(crate) fn draw_map<DB: DrawingBackend>(
         (lo, hi),
         &fonts,
     );
-    match paint {
-        Paint::Pixels => cells.pixels(&plot, (pw, ph))?,
-        Paint::Shapes => cells.rectangles(&plot, (pw, ph))?,
-    }
+    cells.draw(&plot, (pw, ph), paint)?;
     plot.draw(&Rectangle::new(
         [(0, 0), (pw as i32 - 1, ph as i32 - 1)],
         BLACK.stroke_width(1),
@@ -238,39 +235,32 @@ impl<'a> CellPainter<'a> {
         }
     }
 
-    /// Heat map of `size` pixels filling `plot`, one pixel at a time: pixel row 0 is the top of
-    /// the plot, i.e. the highest y.
-    fn pixels<DB: DrawingBackend>(
+    /// The heat map filling `plot` (`size` pixels): pixel row 0 is the top of the plot, i.e. the
+    /// highest y. `Paint::Pixels` colours one pixel at a time; `Paint::Shapes` draws one filled
+    /// rectangle per cell, covering the pixels whose centres the pixel mode gives that cell, with
+    /// hatch lines over hatched cells.
+    pub(crate) fn draw<DB: DrawingBackend>(
         &self,
         plot: &DrawingArea<DB, Shift>,
         (pw, ph): (usize, usize),
+        paint: Paint,
     ) -> Result<(), FigureError> {
         let grid = self.grid;
-        let (x_min, x_max, y_min, y_max) = grid.extent();
-        let (extent_w, extent_h) = (x_max - x_min, y_max - y_min);
-        for py in 0..ph {
-            let y = y_max - (py as f64 + 0.5) / ph as f64 * extent_h;
-            let row = cell_index(y - y_min, grid.resolution_m, grid.rows);
-            for px in 0..pw {
-                let x = x_min + (px as f64 + 0.5) / pw as f64 * extent_w;
-                let col = cell_index(x - x_min, grid.resolution_m, grid.cols);
-                let pixel = (px as i32, py as i32);
-                plot.draw_pixel(pixel, &self.pixel(row * grid.cols + col, pixel))?;
+        let (extent_w, extent_h) = span_m(grid);
+        if paint == Paint::Pixels {
+            let (x_min, _, y_min, y_max) = grid.extent();
+            for py in 0..ph {
+                let y = y_max - (py as f64 + 0.5) / ph as f64 * extent_h;
+                let row = cell_index(y - y_min, grid.resolution_m, grid.rows);
+                for px in 0..pw {
+                    let x = x_min + (px as f64 + 0.5) / pw as f64 * extent_w;
+                    let col = cell_index(x - x_min, grid.resolution_m, grid.cols);
+                    let pixel = (px as i32, py as i32);
+                    plot.draw_pixel(pixel, &self.pixel(row * grid.cols + col, pixel))?;
+                }
             }
+            return Ok(());
         }
-        Ok(())
-    }
-
-    /// The same heat map as one filled rectangle per cell, each covering the pixels whose
-    /// centres [`CellPainter::pixels`] gives that cell, with hatch lines over hatched cells.
-    fn rectangles<DB: DrawingBackend>(
-        &self,
-        plot: &DrawingArea<DB, Shift>,
-        (pw, ph): (usize, usize),
-    ) -> Result<(), FigureError> {
-        let grid = self.grid;
-        let (x_min, x_max, y_min, y_max) = grid.extent();
-        let (extent_w, extent_h) = (x_max - x_min, y_max - y_min);
         // First pixel whose centre is at least `d` metres into an axis `extent` long.
         let edge = |d: f64, extent: f64, n: usize| {
             ((d / extent * n as f64 - 0.5).ceil()).clamp(0.0, n as f64) as i32
@@ -563,4 +553,10 @@ pub(crate) fn compact(v: f64) -> String {
     } else {
         format!("{r:e}")
     }
+}
+
+/// The map's width and height in metres.
+fn span_m(grid: &Grid) -> (f64, f64) {
+    let (x_min, x_max, y_min, y_max) = grid.extent();
+    (x_max - x_min, y_max - y_min)
 }
