@@ -13,6 +13,7 @@ mod check;
 mod cmaes;
 mod coverage;
 mod error;
+mod executor;
 mod flight;
 mod gp;
 mod grid;
@@ -31,6 +32,7 @@ pub use bo::{BoConfig, BoCost};
 pub use cmaes::{CmaesConfig, CmaesResult};
 pub use coverage::{CoverageConfig, CoverageLayout};
 pub use error::ConfigError;
+pub use executor::{CameraTrigger, ExecutorConfig, ExecutorKind, GeodeticOrigin, MavlinkConfig};
 pub use flight::FlightConfig;
 pub use gp::{GpConfig, KernelKind};
 pub use grid::GridConfig;
@@ -72,6 +74,12 @@ pub struct Config {
     /// The multi-process pipeline (`terrain-ipp mission`); all keys optional.
     #[serde(default)]
     pub pipeline: PipelineConfig,
+    /// What flies the plans; absent: the simulated executor.
+    #[serde(default)]
+    pub executor: ExecutorConfig,
+    /// The autopilot link of the MAVLink executor; all keys optional.
+    #[serde(default)]
+    pub mavlink: MavlinkConfig,
 }
 
 impl Default for Config {
@@ -131,6 +139,7 @@ impl Config {
     /// Every section's own rules, then the rules that tie sections together.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.pipeline.validate()?;
+        self.mavlink.validate()?;
         self.grid.validate()?;
         self.gp.validate()?;
         if let Some(r) = self.gp.training_resolution_m {

@@ -23,6 +23,8 @@
 //! | `plan` | [`PlanHeader`] + `[f64]` (waypoints, lattice waypoints, segment durations, coefficients) | planner -> executor, recorder |
 //! | `ack` | [`AckEvent`] | fusion -> ingest |
 //! | `status` | [`StatusEvent`] | executor (mission events), every process (STARTED), recorder (FINISHED) -> everyone |
+//! | `tracking` | [`TrackingSample`] | executor -> recorder |
+//! | `executor_report` | [`ExecutorReport`] | executor -> recorder |
 //!
 //! # Quality of service
 //!
@@ -72,7 +74,7 @@ pub use decode::*;
 pub use payload::*;
 
 /// Bumped whenever a payload's layout or meaning changes; part of every service name.
-pub const CONTRACT_VERSION: u32 = 3;
+pub const CONTRACT_VERSION: u32 = 4;
 
 /// First part of every service name.
 pub const SERVICE_PREFIX: &str = "terrain-ipp";
@@ -88,10 +90,12 @@ pub enum Service {
     Plan,
     Ack,
     Status,
+    Tracking,
+    ExecutorReport,
 }
 
 impl Service {
-    pub const ALL: [Service; 8] = [
+    pub const ALL: [Service; 10] = [
         Service::Capture,
         Service::Measurements,
         Service::Frames,
@@ -100,6 +104,8 @@ impl Service {
         Service::Plan,
         Service::Ack,
         Service::Status,
+        Service::Tracking,
+        Service::ExecutorReport,
     ];
 
     /// The last part of the service name.
@@ -113,6 +119,8 @@ impl Service {
             Service::Plan => "plan",
             Service::Ack => "ack",
             Service::Status => "status",
+            Service::Tracking => "tracking",
+            Service::ExecutorReport => "executor_report",
         }
     }
 

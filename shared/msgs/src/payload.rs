@@ -276,6 +276,108 @@ pub mod status {
     pub const STARTED: u32 = 4;
     /// The recorder wrote the run directory: everyone may exit.
     pub const FINISHED: u32 = 5;
+    /// A plan was too fast for the vehicle's limits and is flown slowed down: `plan`, `value` =
+    /// the factor its segment times were multiplied by (> 1).
+    pub const PLAN_SLOWED: u32 = 6;
+    /// A plan leaves the flight bounds and is not flown: `plan`, `t_s` = mission time, `value`
+    /// = the plan's time at which it first leaves them.
+    pub const PLAN_REFUSED: u32 = 7;
+    /// The mission paused: `t_s` = mission time, `value` = the [`ending`](crate::ending) code
+    /// of the cause (the pilot took the vehicle, or the link was lost).
+    pub const PAUSED: u32 = 8;
+    /// The mission resumed after a pause: `t_s` = mission time, `value` = seconds paused.
+    pub const RESUMED: u32 = 9;
+}
+
+/// Why a mission ended: [`status::DONE`]'s `value` and [`ExecutorReport::ended`].
+pub mod ending {
+    /// The flight-time budget is spent (or the last plan flown).
+    pub const BUDGET: u32 = 0;
+    /// The pilot took the vehicle and did not give it back within `mavlink.resume_s`.
+    pub const PILOT: u32 = 1;
+    /// The link stayed lost longer than `mavlink.reconnect_s`.
+    pub const LINK_LOST: u32 = 2;
+    /// SIGINT or SIGTERM reached the executor.
+    pub const INTERRUPTED: u32 = 3;
+
+    /// The name written to `summary.json`.
+    pub fn name(code: u32) -> Option<&'static str> {
+        match code {
+            BUDGET => Some("budget"),
+            PILOT => Some("pilot"),
+            LINK_LOST => Some("link-lost"),
+            INTERRUPTED => Some("interrupted"),
+            _ => None,
+        }
+    }
+}
+
+/// Where the vehicle was meant to be and where it said it was, at one setpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::TrackingSample")]
+pub struct TrackingSample {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// Sample number, 0, 1, ... (a resend carries the same one).
+    pub sample: u64,
+    pub plan: u64,
+    /// Mission time (s).
+    pub t_s: f64,
+    /// x, y, altitude of the setpoint (m, map frame).
+    pub planned: [f64; 3],
+    /// x, y, altitude the vehicle reported at `t_s` (m, map frame).
+    pub reported: [f64; 3],
+}
+
+/// Which executor flew: [`ExecutorReport::kind`].
+pub mod executor_kind {
+    pub const SIM: u32 = 0;
+    pub const MAVLINK: u32 = 1;
+}
+
+/// The executor's account of the flight, sent before [`status::DONE`] (and again to a restarted
+/// recorder). The link counters are zero for the simulated executor.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::ExecutorReport")]
+pub struct ExecutorReport {
+    pub contract: u32,
+    /// [`executor_kind`].
+    pub kind: u32,
+    /// [`ending`].
+    pub ended: u32,
+    pub _reserved: u32,
+    /// Mission time at the end (s).
+    pub t_s: f64,
+    /// Wall clock (UNIX ns) at mission time 0; 0 in simulated time.
+    pub origin_unix_ns: u64,
+    /// Tracking samples sent.
+    pub tracking_samples: u64,
+    /// Setpoints streamed (hold and plan).
+    pub setpoints_sent: u64,
+    /// Heartbeats heard from the autopilot.
+    pub heartbeats: u64,
+    /// Well-formed MAVLink frames received (any sender).
+    pub frames_received: u64,
+    /// Bytes that were not part of any frame.
+    pub garbage_bytes: u64,
+    /// Frames whose checksum was wrong.
+    pub crc_errors: u64,
+    /// Frames of messages outside the common and ardupilotmega dialects.
+    pub unknown_messages: u64,
+    /// Frames of known messages whose payload could not be decoded.
+    pub malformed: u64,
+    /// Position or attitude reports with a non-finite field.
+    pub non_finite: u64,
+    /// Frames from another system (or a non-autopilot component), ignored.
+    pub foreign: u64,
+    /// Times the link was lost.
+    pub link_losses: u64,
+    /// Times the pilot took the vehicle away.
+    pub pilot_takeovers: u64,
+    /// Camera trigger commands sent.
+    pub camera_triggers: u64,
 }
 
 /// A mission event, or a process announcing itself; see [`status`] for what each field means

@@ -19,8 +19,8 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::fmt::Debug;
 use std::time::Duration;
 use terrain_msgs::{
-    AckEvent, BatchHeader, CaptureEvent, FrameHeader, PlanHeader, PlanRequest, Service,
-    SnapshotHeader, StatusEvent, WireMeasurement,
+    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, PlanHeader, PlanRequest,
+    Service, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
 };
 
 pub type Svc = ipc::Service;
@@ -221,6 +221,14 @@ impl Bus {
 
     pub fn status(&self) -> Result<PortFactory<Svc, StatusEvent, ()>, BusError> {
         stream!(self, StatusEvent, (), Service::Status)
+    }
+
+    pub fn tracking(&self) -> Result<PortFactory<Svc, TrackingSample, ()>, BusError> {
+        stream!(self, TrackingSample, (), Service::Tracking)
+    }
+
+    pub fn executor_reports(&self) -> Result<PortFactory<Svc, ExecutorReport, ()>, BusError> {
+        stream!(self, ExecutorReport, (), Service::ExecutorReport)
     }
 
     pub fn snapshots(&self) -> Result<PortFactory<Svc, [f64], SnapshotHeader>, BusError> {
