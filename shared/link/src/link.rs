@@ -120,9 +120,12 @@ fn resolve(url: &LinkUrl, address: &str) -> Result<Vec<SocketAddr>, LinkError> {
     Ok(addrs)
 }
 
-fn connect(peer: &[SocketAddr]) -> Option<TcpStream> {
+/// One connection attempt per address, each waiting at most `wait` (at least a few
+/// milliseconds: a shorter wait would fail even on loopback).
+fn connect(peer: &[SocketAddr], wait: Duration) -> Option<TcpStream> {
+    let wait = wait.clamp(Duration::from_millis(5), RETRY);
     peer.iter().find_map(|addr| {
-        let stream = TcpStream::connect_timeout(addr, RETRY).ok()?;
+        let stream = TcpStream::connect_timeout(addr, wait).ok()?;
         // Setpoints are small and periodic: send each at once.
         stream.set_nodelay(true).ok()?;
         stream.set_write_timeout(Some(WRITE_TIMEOUT)).ok()?;
@@ -166,7 +169,7 @@ impl Link {
             }
             LinkUrl::TcpOut { peer } => {
                 let peer = resolve(url, peer)?;
-                let stream = connect(&peer);
+                let stream = connect(&peer, RETRY);
                 Transport::TcpOut {
                     peer,
                     stream,
@@ -206,6 +209,19 @@ impl Link {
 
     pub fn url(&self) -> &LinkUrl {
         &self.url
+    }
+
+    /// The local socket address (the port chosen for a `:0` bind); `None` on serial links
+    /// and on TCP out while not connected.
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            Transport::UdpIn { socket, .. } | Transport::UdpOut { socket, .. } => {
+                socket.local_addr().ok()
+            }
+            Transport::TcpOut { stream, .. } => stream.as_ref()?.local_addr().ok(),
+            Transport::TcpIn { listener, .. } => listener.local_addr().ok(),
+            Transport::Serial { .. } => None,
+        }
     }
 
     /// What the link has seen and sent so far.
@@ -334,7 +350,7 @@ impl Link {
                 None => {
                     let now = Instant::now();
                     if now >= *next_attempt {
-                        *stream = connect(peer);
+                        *stream = connect(peer, wait);
                         *next_attempt = Instant::now() + RETRY;
                     } else {
                         thread::sleep(wait.min(*next_attempt - now));

@@ -51,20 +51,19 @@ impl FromStr for LinkUrl {
         };
         match scheme {
             "udpin" => Ok(LinkUrl::UdpIn {
-                bind: host_port(rest).map_err(fail)?,
+                bind: host_port(rest, true).map_err(fail)?,
             }),
             "udpout" => Ok(LinkUrl::UdpOut {
-                peer: host_port(rest).map_err(fail)?,
+                peer: host_port(rest, false).map_err(fail)?,
             }),
             "tcpout" => Ok(LinkUrl::TcpOut {
-                peer: host_port(rest).map_err(fail)?,
+                peer: host_port(rest, false).map_err(fail)?,
             }),
             "tcpin" => Ok(LinkUrl::TcpIn {
-                bind: host_port(rest).map_err(fail)?,
+                bind: host_port(rest, true).map_err(fail)?,
             }),
             "serial" => {
-                // The device may itself contain ':' (e.g. Windows "COM3" does not, but
-                // by-id paths can), so the baud is whatever follows the last ':'.
+                // Device paths may contain ':', so the baud follows the last one.
                 let Some((device, baud)) = rest.rsplit_once(':') else {
                     return Err(fail("expected serial:DEVICE:BAUD".to_string()));
                 };
@@ -87,8 +86,9 @@ impl FromStr for LinkUrl {
     }
 }
 
-/// Checks `HOST:PORT` (IPv6 hosts in brackets) and returns it unchanged.
-fn host_port(text: &str) -> Result<String, String> {
+/// Checks `HOST:PORT` (IPv6 hosts in brackets) and returns it unchanged. Port 0 ("any free
+/// port", see `Link::local_addr`) only makes sense to listen on.
+fn host_port(text: &str, listen: bool) -> Result<String, String> {
     let Some((host, port)) = text.rsplit_once(':') else {
         return Err(format!("expected HOST:PORT, got {text:?}"));
     };
@@ -99,8 +99,9 @@ fn host_port(text: &str) -> Result<String, String> {
         return Err(format!("IPv6 host {host:?} must be in brackets"));
     }
     match port.parse::<u16>() {
-        Ok(0) | Err(_) => Err(format!("bad port {port:?} (expected 1-65535)")),
+        Ok(0) if !listen => Err(format!("bad port {port:?} (expected 1-65535)")),
         Ok(_) => Ok(text.to_string()),
+        Err(_) => Err(format!("bad port {port:?} (expected 1-65535)")),
     }
 }
 
@@ -184,6 +185,9 @@ mod tests {
             e.contains("udpin:0.0.0.0:99999") && e.contains("bad port"),
             "{e}"
         );
+        let e = error("udpout:127.0.0.1:0");
+        assert!(e.contains("bad port \"0\""), "{e}");
+        assert!("udpin:127.0.0.1:0".parse::<LinkUrl>().is_ok());
         let e = error("udpout:127.0.0.1:x");
         assert!(e.contains("bad port \"x\""), "{e}");
         let e = error("tcpout::5760");
