@@ -72,13 +72,17 @@ enum Candidate {
     /// A complete frame with an id this dialect does not know: its checksum cannot be checked.
     Unknown { total: usize },
     /// A complete frame with a valid checksum.
-    Valid {
-        total: usize,
-        version: MavlinkVersion,
-        id: u32,
-        header_len: usize,
-        payload_len: usize,
-    },
+    Valid(Layout),
+}
+
+/// Where the parts of a frame are.
+#[derive(Debug, PartialEq, Eq)]
+struct Layout {
+    total: usize,
+    version: MavlinkVersion,
+    id: u32,
+    header_len: usize,
+    payload_len: usize,
 }
 
 fn is_known(id: u32) -> bool {
@@ -126,13 +130,13 @@ fn inspect(bytes: &[u8]) -> Candidate {
     if mavlink::calculate_crc(&bytes[1..crc_end], Message::extra_crc(id)) != sent {
         return Candidate::BadCrc;
     }
-    Candidate::Valid {
+    Candidate::Valid(Layout {
         total,
         version,
         id,
         header_len,
         payload_len,
-    }
+    })
 }
 
 fn is_marker(byte: u8) -> bool {
@@ -155,7 +159,7 @@ fn look_inside(window: &[u8], span: usize) -> Inside {
             continue;
         }
         match inspect(&window[p..]) {
-            Candidate::Valid { .. } => return Inside::ValidFrame,
+            Candidate::Valid(_) => return Inside::ValidFrame,
             Candidate::Incomplete => incomplete = true,
             _ => {}
         }
@@ -275,21 +279,15 @@ impl Iterator for Framer {
                         self.consume(total);
                     }
                 },
-                Candidate::Valid {
-                    total,
-                    version,
-                    id,
-                    header_len,
-                    payload_len,
-                } => {
-                    let frame = &window[..total];
-                    let payload = &frame[header_len..header_len + payload_len];
-                    let (sequence, system_id, component_id) = match version {
-                        MavlinkVersion::V1 => (frame[2], frame[3], frame[4]),
-                        MavlinkVersion::V2 => (frame[4], frame[5], frame[6]),
+                Candidate::Valid(frame) => {
+                    let bytes = &window[..frame.total];
+                    let payload = &bytes[frame.header_len..frame.header_len + frame.payload_len];
+                    let (sequence, system_id, component_id) = match frame.version {
+                        MavlinkVersion::V1 => (bytes[2], bytes[3], bytes[4]),
+                        MavlinkVersion::V2 => (bytes[4], bytes[5], bytes[6]),
                     };
-                    let parsed = Message::parse(version, id, payload);
-                    self.consume(total);
+                    let parsed = Message::parse(frame.version, frame.id, payload);
+                    self.consume(frame.total);
                     match parsed {
                         Ok(message) => {
                             self.counters.frames += 1;

@@ -1,8 +1,9 @@
 //! The link to the autopilot over std sockets or a serial port.
 //!
 //! A peer going away is not an error: TCP out re-connects, TCP in waits for the next client,
-//! a lost serial port is re-opened, UDP simply waits for datagrams. `recv` returns `Ok(None)`
-//! meanwhile, and sends are dropped while there is nobody to send to.
+//! a lost serial port is re-opened, UDP simply waits for datagrams. All of that happens inside
+//! `recv`, which returns `Ok(None)` meanwhile; sends are dropped while there is nobody to send
+//! to.
 
 use std::collections::VecDeque;
 use std::io::{self, ErrorKind, Read, Write};
@@ -348,13 +349,7 @@ impl Link {
             } => match stream {
                 Some(s) => stream_read(s, buf, wait),
                 None => {
-                    let now = Instant::now();
-                    if now >= *next_attempt {
-                        *stream = connect(peer, wait);
-                        *next_attempt = Instant::now() + RETRY;
-                    } else {
-                        thread::sleep(wait.min(*next_attempt - now));
-                    }
+                    retry(stream, next_attempt, wait, || connect(peer, wait));
                     ReadOutcome::Nothing
                 }
             },
@@ -405,13 +400,7 @@ impl Link {
                     Err(_) => ReadOutcome::Lost,
                 },
                 None => {
-                    let now = Instant::now();
-                    if now >= *next_attempt {
-                        *port = open_serial(device, *baud).ok();
-                        *next_attempt = Instant::now() + RETRY;
-                    } else {
-                        thread::sleep(wait.min(*next_attempt - now));
-                    }
+                    retry(port, next_attempt, wait, || open_serial(device, *baud).ok());
                     ReadOutcome::Nothing
                 }
             },
@@ -464,6 +453,22 @@ impl Link {
 
     fn drain(&mut self) {
         self.pending.extend(self.framer.by_ref());
+    }
+}
+
+/// Re-opens `slot` if the next attempt is due, otherwise sleeps toward it (at most `wait`).
+fn retry<T>(
+    slot: &mut Option<T>,
+    next_attempt: &mut Instant,
+    wait: Duration,
+    attempt: impl FnOnce() -> Option<T>,
+) {
+    let now = Instant::now();
+    if now >= *next_attempt {
+        *slot = attempt();
+        *next_attempt = Instant::now() + RETRY;
+    } else {
+        thread::sleep(wait.min(*next_attempt - now));
     }
 }
 
