@@ -85,6 +85,20 @@ fn udpin_and_udpout_exchange_both_ways() {
 }
 
 #[test]
+fn udpin_answers_the_last_sender() {
+    let mut server = open("udpin:127.0.0.1:0", 1, 1);
+    let peer = format!("udpout:127.0.0.1:{}", port(&server));
+    let (mut a, mut b) = (open(&peer, 50, 1), open(&peer, 60, 1));
+    a.send(&attitude(1)).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(wait_for(&mut server, |_| true).header.system_id, 50);
+    b.send(&attitude(2)).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(wait_for(&mut server, |_| true).header.system_id, 60);
+    server.send(&attitude(3)).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(wait_for(&mut b, |_| true).message, attitude(3));
+    assert!(a.recv(STEP).unwrap_or_else(|e| panic!("{e}")).is_none());
+}
+
+#[test]
 fn sequence_numbers_wrap() {
     let mut server = open("udpin:127.0.0.1:0", 1, 1);
     let mut client = open(&format!("udpout:127.0.0.1:{}", port(&server)), 2, 1);
@@ -306,5 +320,13 @@ fn serial_link_over_a_pseudo_terminal() {
     };
     assert_eq!(got.message, onboard_heartbeat());
     assert_eq!(got.header.component_id, 191);
+
+    // The device goes away (a USB adapter unplugged): not an error, the link keeps trying.
     drop(slave);
+    drop(master);
+    for _ in 0..5 {
+        assert!(link.recv(STEP).unwrap_or_else(|e| panic!("{e}")).is_none());
+        link.send(&onboard_heartbeat())
+            .unwrap_or_else(|e| panic!("{e}"));
+    }
 }
