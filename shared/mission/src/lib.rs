@@ -1,10 +1,11 @@
 //! Mission policy: which planner flies, its settings from the config, one plan step, the budget
-//! cut, the flown path's sampling, the coverage plan and the time averages. The in-process
-//! mission (`terrain-ipp sim`), the planner process and the executor all call these, so each
-//! rule is written once.
+//! cut, the flown path's sampling, the coverage plan, the time averages and whether the vehicle
+//! can fly a plan. The in-process mission (`terrain-ipp sim`), the planner process and the
+//! executor all call these, so each rule is written once.
 
 pub mod average;
 pub mod coverage;
+pub mod feasibility;
 pub mod flight;
 pub mod planner_choice;
 pub mod settings;

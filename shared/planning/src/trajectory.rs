@@ -702,6 +702,26 @@ impl Trajectory {
         })
     }
 
+    /// The same path flown `factor` times slower: every segment lasts `factor` times longer, so
+    /// the position at `factor * t` is the original's at `t`, velocities are divided by
+    /// `factor` and accelerations by `factor^2`. The coefficients are in normalised time and stay
+    /// as they are. A factor that is not finite and positive, or that would make a duration
+    /// infinite, gives an unchanged copy.
+    pub fn time_scaled(&self, factor: f64) -> Trajectory {
+        let scaled = self.duration * factor;
+        if !(factor.is_finite() && factor > 0.0 && scaled.is_finite()) {
+            return self.clone();
+        }
+        Trajectory {
+            coeffs: self.coeffs,
+            derivative: self.derivative,
+            durations: self.durations.iter().map(|d| d * factor).collect(),
+            starts: self.starts.iter().map(|s| s * factor).collect(),
+            duration: scaled,
+            poly: self.poly.clone(),
+        }
+    }
+
     /// Total duration (seconds).
     pub fn duration(&self) -> f64 {
         self.duration
@@ -1461,6 +1481,42 @@ mod tests {
         // An error leaves the solver usable.
         assert!(solver.with_times(&ZIGZAG, &[1.0]).is_err());
         assert!(solver.through(&ZIGZAG).is_ok());
+    }
+
+    #[test]
+    fn time_scaling_slows_the_same_path() {
+        let traj = Trajectory::through(&ZIGZAG, &TrajectoryOptions::PAPER).unwrap();
+        for k in [1.0, 1.5, 2.0, 3.7] {
+            let slow = traj.time_scaled(k);
+            assert!((slow.duration() - k * traj.duration()).abs() < 1e-9 * traj.duration());
+            for (a, b) in slow
+                .segment_durations()
+                .iter()
+                .zip(traj.segment_durations())
+            {
+                assert!((a - k * b).abs() < 1e-12 * b);
+            }
+            for i in 0..=50 {
+                let t = traj.duration() * i as f64 / 50.0;
+                let p = max_diff(&slow.position(k * t), &traj.position(t));
+                assert!(p < 1e-9, "k = {k}, t = {t}: position off by {p}");
+                let v = traj.velocity(t).map(|x| x / k);
+                assert!(
+                    max_diff(&slow.velocity(k * t), &v) < 1e-9,
+                    "k = {k}, t = {t}"
+                );
+                let a = traj.acceleration(t).map(|x| x / (k * k));
+                assert!(
+                    max_diff(&slow.acceleration(k * t), &a) < 1e-9,
+                    "k = {k}, t = {t}"
+                );
+            }
+        }
+        // The original moves: a scaling that did nothing to velocities would fail above.
+        assert!(max_abs(&traj.velocity(0.5 * traj.duration())) > 0.1);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY, 1e308] {
+            assert_eq!(traj.time_scaled(bad), traj, "factor {bad}");
+        }
     }
 
     proptest! {
