@@ -12,7 +12,7 @@ use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
 use terrain_record::summary::SimExtra;
 use terrain_record::{
-    FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RunDir, write_outcome,
+    ExecutorRecord, FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RunDir, write_outcome,
 };
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
@@ -116,6 +116,8 @@ pub fn fly(
             step,
             measurement_times_s: times,
             flown_s: end.flown_s,
+            time_scale: 1.0,
+            refused: false,
         };
         progress(&format!(
             "plan {index}: {} waypoints, {:.1} s ({:.1} s flown), {} evaluations in {replan_s:.2} s{}",
@@ -137,7 +139,9 @@ pub fn fly(
             break;
         }
     }
-    Ok(record.finish(map, time.min(budget)))
+    let end_s = time.min(budget);
+    record.executor(ExecutorRecord::simulated(end_s));
+    Ok(record.finish(map, end_s))
 }
 
 /// What `sim` reports.

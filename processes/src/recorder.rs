@@ -4,10 +4,11 @@
 //!
 //! Supervised (`--state-dir`), everything it receives goes to a journal first; a restarted
 //! recorder replays it and announces itself, and fusion (frame reports), the planner (plans) and
-//! the executor (status history) resend what it may have missed. Frames are kept by number, so
-//! a resend is recorded once.
+//! the executor (status history, tracking samples, its report) resend what it may have missed.
+//! Frames and tracking samples are kept by number, so a resend is recorded once.
 //!
-//! Subscribes `frames`, `snapshot`, `plan`, `status`; publishes `status`.
+//! Subscribes `frames`, `snapshot`, `plan`, `status`, `tracking`, `executor_report`; publishes
+//! `status`.
 
 use crate::convert::{measurement, shape};
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
@@ -16,20 +17,23 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Duration;
-use terrain_config::Config;
+use terrain_config::{Config, ExecutorKind};
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
 use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
-    FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
-    StatusEvent, decode_frame, decode_plan, decode_snapshot, measurement_f64s,
-    measurement_from_f64s, status,
+    ExecutorReport, FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role,
+    SnapshotHeader, StatusEvent, TrackingSample, check_contract, decode_frame, decode_plan,
+    decode_snapshot, executor_kind, measurement_f64s, measurement_from_f64s, status,
 };
 use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
 use terrain_planning::trajectory::Trajectory;
 // Mission records and run-directory writing, shared with `terrain-ipp sim`.
-use terrain_record::{FrameSnapshot, MissionRecord, PlanRecord, RunDir, write_outcome};
+use terrain_record::{
+    ExecutorRecord, FlightReport, FrameSnapshot, MissionRecord, Pause, PlanRecord, RunDir,
+    write_outcome,
+};
 use terrain_sim::ground_truth::GroundTruth;
 
 #[derive(Debug, Parser)]
@@ -37,11 +41,11 @@ use terrain_sim::ground_truth::GroundTruth;
     name = "terrain-recorder",
     about = "Pipeline process: records the mission and writes its run directory",
     long_about = "Subscribes `frames`, `snapshot`, \
-                  `plan` and `status`; publishes \
+                  `plan`, `status`, `tracking` and `executor_report`; publishes \
                   `status` (STARTED, FINISHED). After the executor's DONE and the \
                   snapshot that includes the last frame, writes --out like `terrain-ipp sim` \
                   (map, metrics after each frame, measurements, plans, flown trajectory, \
-                  figures, summary). With --state-dir it survives a crash."
+                  tracking, figures, summary). With --state-dir it survives a crash."
 )]
 pub struct RecorderArgs {
     #[command(flatten)]
@@ -57,6 +61,10 @@ pub struct RecorderArgs {
 terrain_node::process_args!(RecorderArgs, "recorder", run);
 
 pub const JOURNAL_KIND: &[u8; 4] = b"RJRN";
+
+/// How long after DONE the executor's report is waited for (it is sent before DONE, on another
+/// service).
+const REPORT_GRACE: Duration = Duration::from_secs(2);
 
 /// A frame report as the recorder journals and keeps it (the measurements apart: they are
 /// journaled as plain numbers and kept decoded).
@@ -89,6 +97,26 @@ pub enum Received {
         t_s: f64,
         value: f64,
     },
+    Tracking {
+        sample: u64,
+        plan: u64,
+        t_s: f64,
+        planned: [f64; 3],
+        reported: [f64; 3],
+    },
+    Report(FlightReport),
+}
+
+impl Received {
+    fn tracking(s: &TrackingSample) -> Self {
+        Received::Tracking {
+            sample: s.sample,
+            plan: s.plan,
+            t_s: s.t_s,
+            planned: s.planned,
+            reported: s.reported,
+        }
+    }
 }
 
 struct Flown {
@@ -113,8 +141,20 @@ struct Record {
     prior_build_s: f64,
     /// The newest valid snapshot, held in shared memory (copied once, at the end).
     final_map: Option<SnapshotSample>,
-    done: Option<(f64, u64)>,
+    /// DONE: mission time, frames in all, the ending code.
+    done: Option<(f64, u64, f64)>,
     refused: u64,
+    /// Tracking samples by number.
+    tracking: BTreeMap<u64, TrackingSample>,
+    /// The executor's newest report.
+    report: Option<FlightReport>,
+    /// Slow-down factor by plan.
+    slowed: BTreeMap<u64, f64>,
+    /// Mission time of the refusal by plan.
+    plans_refused: BTreeMap<u64, f64>,
+    /// PAUSED (mission time, cause) and RESUMED (mission time, seconds paused), each once.
+    paused: Vec<(f64, u32)>,
+    resumed: Vec<(f64, f64)>,
 }
 
 impl Record {
@@ -183,17 +223,81 @@ impl Record {
                     )
                     .is_none(),
                 status::HOVER => self.hover_s.insert(*plan, *value).is_none(),
-                status::DONE => self.done.replace((*t_s, *frames)).is_none(),
+                status::DONE => self.done.replace((*t_s, *frames, *value)).is_none(),
+                status::PLAN_SLOWED => self.slowed.insert(*plan, *value) != Some(*value),
+                status::PLAN_REFUSED => self.plans_refused.insert(*plan, *t_s).is_none(),
+                status::PAUSED => push_new(&mut self.paused, (*t_s, ending_code(*value))),
+                status::RESUMED => push_new(&mut self.resumed, (*t_s, *value)),
                 _ => false,
             },
+            Received::Tracking {
+                sample,
+                plan,
+                t_s,
+                planned,
+                reported,
+            } => {
+                if self.tracking.contains_key(sample) {
+                    return false;
+                }
+                let s = TrackingSample {
+                    sample: *sample,
+                    plan: *plan,
+                    t_s: *t_s,
+                    planned: *planned,
+                    reported: *reported,
+                    ..TrackingSample::default()
+                };
+                self.tracking.insert(*sample, s);
+                true
+            }
+            Received::Report(r) => self.report.replace(*r) != Some(*r),
         }
+    }
+
+    /// Every tracking sample the executor's report counts is on record (or there is no report).
+    fn tracking_complete(&self) -> bool {
+        self.report
+            .is_none_or(|r| self.tracking.len() as u64 >= r.link.tracking_samples)
+    }
+
+    /// The pauses, each PAUSED paired with the RESUMED that follows it (none: it never resumed).
+    fn pauses(&self) -> Vec<Pause> {
+        // At equal times a pause comes before its resumption.
+        let mut events: Vec<(f64, Option<u32>, f64)> = self
+            .paused
+            .iter()
+            .map(|&(t, cause)| (t, Some(cause), 0.0))
+            .chain(self.resumed.iter().map(|&(t, d)| (t, None, d)))
+            .collect();
+        events.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.is_some().cmp(&a.1.is_some())));
+        let mut out: Vec<Pause> = Vec::new();
+        for (t_s, cause, paused_s) in events {
+            match cause {
+                Some(cause) => out.push(Pause {
+                    t_s,
+                    cause,
+                    paused_s: None,
+                }),
+                None => {
+                    if let Some(p) = out.last_mut().filter(|p| p.paused_s.is_none()) {
+                        p.paused_s = Some(paused_s);
+                    }
+                }
+            }
+        }
+        out
     }
 
     /// Plans the executor reports flown but not on record. A restarted recorder can hear the
     /// executor's whole status history, DONE last, before the planner's resend of the plans
     /// arrives on its own service; finishing then would cut the trajectory short.
     fn plans_missing(&self) -> Vec<u64> {
-        keys_missing(&self.flown, &self.plans)
+        let mut missing = keys_missing(&self.flown, &self.plans);
+        missing.extend(keys_missing(&self.plans_refused, &self.plans));
+        missing.sort_unstable();
+        missing.dedup();
+        missing
     }
 
     /// The lowest frame not on record: where a restarted recorder asks fusion to replay from.
@@ -206,6 +310,25 @@ impl Record {
             k += 1;
         }
         k
+    }
+}
+
+/// Pushes `item` unless it is there already (a resend); true if pushed.
+fn push_new<T: PartialEq>(items: &mut Vec<T>, item: T) -> bool {
+    let new = !items.contains(&item);
+    if new {
+        items.push(item);
+    }
+    new
+}
+
+/// An [`ending`](terrain_msgs::ending) code carried in a status event's `value`; codes that are
+/// not whole numbers in range become `u32::MAX` (written as `unknown`).
+fn ending_code(value: f64) -> u32 {
+    if value.fract() == 0.0 && (0.0..=f64::from(u32::MAX)).contains(&value) {
+        value as u32
+    } else {
+        u32::MAX
     }
 }
 
@@ -230,6 +353,8 @@ struct Recorder<'a> {
     frames: Sub<[f64], FrameHeader>,
     snapshots: Sub<[f64], SnapshotHeader>,
     plans: Sub<[f64], PlanHeader>,
+    tracking: Sub<TrackingSample>,
+    reports: Sub<ExecutorReport>,
     r: Record,
     journal: Option<LogWriter>,
     waited_final: Duration,
@@ -250,6 +375,8 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         frames: subscriber(&bus.frames()?, "frames")?,
         snapshots: subscriber(&bus.snapshots()?, "snapshot")?,
         plans: subscriber(&bus.plans()?, "plan")?,
+        tracking: subscriber(&bus.tracking()?, "tracking")?,
+        reports: subscriber(&bus.executor_reports()?, "executor_report")?,
         r: Record::default(),
         journal: None,
         waited_final: Duration::ZERO,
@@ -348,16 +475,46 @@ impl Recorder<'_> {
                 }
             }
         }
+        while let Some(s) = self.tracking.receive()? {
+            match check_contract("tracking", s.contract) {
+                Ok(()) => self.keep(Received::tracking(&s))?,
+                Err(e) => {
+                    self.r.refused += 1;
+                    tracing::error!("recorder: refused tracking sample: {e}");
+                }
+            }
+        }
+        while let Some(s) = self.reports.receive()? {
+            match check_contract("executor_report", s.contract) {
+                Ok(()) => self.keep(Received::Report(FlightReport::from(&*s)))?,
+                Err(e) => {
+                    self.r.refused += 1;
+                    tracing::error!("recorder: refused executor report: {e}");
+                }
+            }
+        }
         Ok(())
     }
 
-    /// Everything is in: DONE, the snapshot with the last frame, every frame and flown plan.
+    /// Everything is in: DONE, the snapshot with the last frame, every frame and flown plan,
+    /// and the executor's report with every tracking sample it counts. The report and the
+    /// samples are waited for a while only (an executor that sends none still finishes).
     fn complete(&self) -> bool {
         let closing = self.r.final_map.as_ref().map(|s| *s.user_header());
-        matches!((self.r.done, closing), (Some((_, frames_total)), Some(h))
+        let patience = self.waited_final >= REPORT_GRACE;
+        let executor_in = (self.r.report.is_some() || patience)
+            && (self.r.tracking_complete() || self.waited_final >= self.tracking_grace());
+        matches!((self.r.done, closing), (Some((_, frames_total, _)), Some(h))
             if h.next_frame >= frames_total
                 && self.r.frames.len() as u64 >= h.frames_fused
-                && self.r.plans_missing().is_empty())
+                && self.r.plans_missing().is_empty()
+                && executor_in)
+    }
+
+    /// How long after DONE missing tracking samples are waited for: half the time the final
+    /// snapshot is.
+    fn tracking_grace(&self) -> Duration {
+        Duration::from_secs_f64(self.config.pipeline.startup_timeout_s / 2.0)
     }
 }
 
@@ -370,7 +527,16 @@ impl Process for Recorder<'_> {
             tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
             node.announce(from)?;
         }
-        if matches!(s.kind, status::PLAN_FLOWN | status::HOVER | status::DONE) {
+        if matches!(
+            s.kind,
+            status::PLAN_FLOWN
+                | status::HOVER
+                | status::DONE
+                | status::PLAN_SLOWED
+                | status::PLAN_REFUSED
+                | status::PAUSED
+                | status::RESUMED
+        ) {
             self.keep(Received::Status {
                 kind: s.kind,
                 plan: s.plan,
@@ -430,7 +596,7 @@ fn finish(
     truth: GroundTruth,
     grid: Grid,
 ) -> anyhow::Result<Outcome> {
-    let (mission_time_s, _) = r.done.expect("finish after DONE");
+    let (mission_time_s, _, ended) = r.done.expect("finish after DONE");
     let snapshot = r.final_map.take().expect("finish with the final map");
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
@@ -485,19 +651,30 @@ fn finish(
     }
     let mut planning_s = Vec::new();
     for (index, (h, parts)) in &r.plans {
-        let Some(f) = r.flown.get(index) else {
-            continue;
+        // Flown (from its start, for so long), or refused (at that time, not flown).
+        let (t_start_s, flown_s, refused) = match (r.flown.get(index), r.plans_refused.get(index)) {
+            (Some(f), _) => (f.t_start_s, f.flown_s, false),
+            (None, Some(&t)) => (t, 0.0, true),
+            (None, None) => continue,
         };
+        let time_scale = r
+            .slowed
+            .get(index)
+            .copied()
+            .filter(|k| k.is_finite() && *k > 1.0)
+            .unwrap_or(1.0);
+        // What the executor flew: the plan slowed down as it announced.
         let trajectory = Trajectory::from_parts(
             h.coeffs as usize,
             h.derivative as usize,
             parts.durations_s.clone(),
             parts.coefficients.clone(),
-        )?;
+        )?
+        .time_scaled(time_scale);
         if h.coeffs as usize != opts_coeffs {
             tracing::warn!("recorder: plan {index} uses {} coefficients", h.coeffs);
         }
-        let end = f.t_start_s + f.flown_s;
+        let end = t_start_s + flown_s;
         let times: Vec<f64> = frame_plans
             .iter()
             .filter(|(p, _)| p == index)
@@ -506,7 +683,7 @@ fn finish(
         planning_s.push(h.planning_s);
         let plan = PlanRecord {
             index: *index as usize,
-            t_start_s: f.t_start_s,
+            t_start_s,
             step: PlanStep {
                 waypoints: parts.waypoints.clone(),
                 lattice_waypoints: parts.lattice_waypoints.clone(),
@@ -523,10 +700,13 @@ fn finish(
                 last: h.last != 0,
             },
             measurement_times_s: times,
-            flown_s: f.flown_s,
+            flown_s,
+            time_scale,
+            refused,
         };
         record.plan(plan, end);
     }
+    record.executor(executor_record(config, &r, mission_time_s, ended));
     let mut outcome = record.finish(map, mission_time_s);
     let extra = serde_json::json!({
         "clock": args.common.clock.name(),
@@ -567,9 +747,231 @@ fn finish(
     }
 }
 
+/// What the executor reported; without its report (an executor that sent none), the kind from
+/// the config, the ending from DONE and no counters.
+fn executor_record(config: &Config, r: &Record, t_end_s: f64, ended: f64) -> ExecutorRecord {
+    let report = r.report.unwrap_or_else(|| {
+        tracing::warn!("recorder: no report from the executor; its counters are not recorded");
+        FlightReport {
+            kind: match config.executor.kind {
+                ExecutorKind::Sim => executor_kind::SIM,
+                ExecutorKind::Mavlink => executor_kind::MAVLINK,
+            },
+            ended: ending_code(ended),
+            t_s: t_end_s,
+            ..FlightReport::default()
+        }
+    });
+    if !r.tracking_complete() {
+        tracing::warn!(
+            "recorder: {} of the executor's {} tracking samples arrived",
+            r.tracking.len(),
+            report.link.tracking_samples
+        );
+    }
+    ExecutorRecord {
+        report,
+        tracking: r.tracking.values().copied().collect(),
+        pauses: r.pauses(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn status(kind: u32, plan: u64, t_s: f64, value: f64) -> Received {
+        Received::Status {
+            kind,
+            plan,
+            frames: 0,
+            t_s,
+            value,
+        }
+    }
+
+    fn sample(sample: u64, t_s: f64) -> Received {
+        Received::Tracking {
+            sample,
+            plan: 0,
+            t_s,
+            planned: [t_s, 0.0, 5.0],
+            reported: [t_s, 0.5, 5.0],
+        }
+    }
+
+    fn report(tracking_samples: u64) -> Received {
+        Received::Report(FlightReport {
+            kind: executor_kind::MAVLINK,
+            ended: terrain_msgs::ending::PILOT,
+            t_s: 30.0,
+            origin_unix_ns: 7,
+            link: terrain_record::summary::LinkSummary {
+                tracking_samples,
+                crc_errors: 3,
+                ..Default::default()
+            },
+        })
+    }
+
+    /// What the executor sends over a mission with a slowed plan, a refused plan, two pauses (one
+    /// resumed) and five tracking samples.
+    fn executor_history() -> Vec<Received> {
+        let mut items: Vec<Received> = (0..5).map(|k| sample(k, k as f64 * 0.05)).collect();
+        items.extend([
+            status(status::PLAN_SLOWED, 0, 0.0, 1.25),
+            status(status::PLAN_FLOWN, 0, 0.0, 10.0),
+            status(status::PLAN_REFUSED, 1, 10.0, 4.5),
+            status(
+                status::PAUSED,
+                0,
+                12.0,
+                f64::from(terrain_msgs::ending::PILOT),
+            ),
+            status(status::RESUMED, 0, 15.0, 3.0),
+            status(
+                status::PAUSED,
+                0,
+                20.0,
+                f64::from(terrain_msgs::ending::LINK_LOST),
+            ),
+            report(5),
+            status(
+                status::DONE,
+                0,
+                30.0,
+                f64::from(terrain_msgs::ending::LINK_LOST),
+            ),
+        ]);
+        items
+    }
+
+    #[test]
+    fn resent_tracking_samples_reports_and_events_are_kept_once() {
+        let mut r = Record::default();
+        for item in executor_history() {
+            assert!(r.take(&item, &[], 0.5), "{item:?}");
+        }
+        // The executor resends everything to a restarted recorder: nothing is new.
+        for item in executor_history() {
+            assert!(!r.take(&item, &[], 0.5), "{item:?}");
+        }
+        assert_eq!(r.tracking.len(), 5);
+        assert_eq!(r.slowed, [(0, 1.25)].into());
+        assert_eq!(r.plans_refused, [(1, 10.0)].into());
+        assert_eq!(r.paused.len(), 2);
+        assert_eq!(r.resumed.len(), 1);
+        // A newer report replaces the old one.
+        assert!(r.take(&report(6), &[], 0.5));
+        assert_eq!(r.report.unwrap().link.tracking_samples, 6);
+        // A different factor for the same plan is news too.
+        assert!(r.take(&status(status::PLAN_SLOWED, 0, 0.0, 1.5), &[], 0.5));
+        assert_eq!(r.slowed[&0], 1.5);
+    }
+
+    #[test]
+    fn tracking_is_complete_once_every_counted_sample_is_in() {
+        let mut r = Record::default();
+        assert!(r.tracking_complete(), "no report: nothing to wait for");
+        r.take(&report(3), &[], 0.5);
+        assert!(!r.tracking_complete());
+        for k in 0..3 {
+            r.take(&sample(k, k as f64), &[], 0.5);
+        }
+        assert!(r.tracking_complete());
+    }
+
+    #[test]
+    fn each_pause_is_paired_with_the_resumption_after_it() {
+        let mut r = Record::default();
+        for item in executor_history() {
+            r.take(&item, &[], 0.5);
+        }
+        // Resumed at the very time it paused (mission time frozen while paused).
+        r.take(&status(status::PAUSED, 0, 25.0, 1.0), &[], 0.5);
+        r.take(&status(status::RESUMED, 0, 25.0, 4.0), &[], 0.5);
+        let pauses = r.pauses();
+        let expected = [
+            (12.0, terrain_msgs::ending::PILOT, Some(3.0)),
+            (20.0, terrain_msgs::ending::LINK_LOST, None),
+            (25.0, terrain_msgs::ending::PILOT, Some(4.0)),
+        ];
+        assert_eq!(pauses.len(), expected.len());
+        for (p, (t_s, cause, paused_s)) in pauses.iter().zip(expected) {
+            assert_eq!((p.t_s, p.cause, p.paused_s), (t_s, cause, paused_s));
+        }
+        // A resumption without a pause is ignored.
+        let mut lone = Record::default();
+        lone.take(&status(status::RESUMED, 0, 5.0, 1.0), &[], 0.5);
+        assert!(lone.pauses().is_empty());
+    }
+
+    #[test]
+    fn refused_plans_are_waited_for_like_flown_ones() {
+        let mut r = Record::default();
+        for item in executor_history() {
+            r.take(&item, &[], 0.5);
+        }
+        assert_eq!(r.plans_missing(), vec![0, 1]);
+    }
+
+    #[test]
+    fn the_executor_record_comes_from_the_report_or_from_done() {
+        let config = Config::paper_sim();
+        let mut r = Record::default();
+        for item in executor_history() {
+            r.take(&item, &[], 0.5);
+        }
+        let e = executor_record(&config, &r, 30.0, 2.0);
+        assert_eq!(e.report.kind, executor_kind::MAVLINK);
+        assert_eq!(e.report.ended, terrain_msgs::ending::PILOT);
+        assert_eq!(e.report.link.crc_errors, 3);
+        assert_eq!(e.tracking.len(), 5);
+        assert!(e.tracking.windows(2).all(|w| w[0].sample < w[1].sample));
+        assert_eq!(e.pauses.len(), 2);
+        // No report: the configured kind, DONE's ending, no counters.
+        r.report = None;
+        let e = executor_record(&config, &r, 30.0, 2.0);
+        assert_eq!(e.report.kind, executor_kind::SIM);
+        assert_eq!(e.report.ended, terrain_msgs::ending::LINK_LOST);
+        assert_eq!(e.report.t_s, 30.0);
+        assert_eq!(e.report.link.tracking_samples, 0);
+        assert_eq!(ending_code(2.5), u32::MAX);
+        assert_eq!(ending_code(-1.0), u32::MAX);
+        assert_eq!(ending_code(f64::NAN), u32::MAX);
+        assert_eq!(ending_code(3.0), 3);
+    }
+
+    #[test]
+    fn a_restarted_recorder_restores_the_executor_side_from_its_journal() {
+        let dir = std::env::temp_dir().join(format!("tipp-recorder-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("journal.bin");
+        let (mut w, c) = LogWriter::open::<Received>(&path, JOURNAL_KIND, false).unwrap();
+        assert!(c.records.is_empty());
+        let mut before = Record::default();
+        for item in executor_history() {
+            if before.take(&item, &[], 0.5) {
+                w.append(&item).unwrap();
+            }
+        }
+        drop(w);
+        let (_, c) = LogWriter::open::<Received>(&path, JOURNAL_KIND, false).unwrap();
+        let mut after = Record::default();
+        for item in &c.records {
+            after.take(item, &[], 0.5);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        assert_eq!(after.tracking, before.tracking);
+        assert_eq!(after.report, before.report);
+        assert_eq!(after.slowed, before.slowed);
+        assert_eq!(after.plans_refused, before.plans_refused);
+        assert_eq!(after.paused, before.paused);
+        assert_eq!(after.resumed, before.resumed);
+        assert_eq!(after.tracking.len(), 5);
+        assert!(after.report.is_some());
+    }
 
     #[test]
     fn flown_plans_not_on_record_are_missing() {

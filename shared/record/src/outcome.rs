@@ -1,24 +1,31 @@
 //! What a mission produced, and the one builder that both the in-process mission and the
 //! recorder process fill.
 
+use crate::executor::ExecutorRecord;
 use crate::rundir::RunLog;
 use terrain_mapping::metrics::MapMetrics;
 use terrain_mapping::{GaussianMap, Measurement};
 use terrain_mission::{PathSampler, PlanStep, PlannerChoice};
 use terrain_sim::ground_truth::GroundTruth;
 
-/// One executed plan.
+/// One executed (or refused) plan.
 #[derive(Debug, Clone)]
 pub struct PlanRecord {
     pub index: usize,
-    /// Mission time at which the plan starts.
+    /// Mission time at which the plan starts (or was refused).
     pub t_start_s: f64,
-    /// The plan and how it was found.
+    /// The plan and how it was found; its trajectory is the one flown (slowed down by
+    /// `time_scale`).
     pub step: PlanStep,
     /// Mission times of the captures taken along it.
     pub measurement_times_s: Vec<f64>,
     /// How long it was flown (shorter than its duration when the budget cut it).
     pub flown_s: f64,
+    /// The factor its segment times were multiplied by to stay within the vehicle's limits;
+    /// 1 when flown as planned.
+    pub time_scale: f64,
+    /// It leaves the flight bounds and was not flown.
+    pub refused: bool,
 }
 
 /// The map after one fused frame, for figures of the map's evolution.
@@ -44,6 +51,8 @@ pub struct MissionOutcome {
     pub prior_build_s: f64,
     pub fusion_s: Vec<f64>,
     pub mission_time_s: f64,
+    /// What the executor reported; `None` writes no `executor` section.
+    pub executor: Option<ExecutorRecord>,
 }
 
 /// Collects a mission frame by frame and plan by plan into a [`MissionOutcome`].
@@ -58,6 +67,7 @@ pub struct MissionRecord {
     plans: Vec<PlanRecord>,
     frames: Vec<FrameSnapshot>,
     fusion_s: Vec<f64>,
+    executor: Option<ExecutorRecord>,
 }
 
 impl MissionRecord {
@@ -79,6 +89,7 @@ impl MissionRecord {
             plans: Vec::new(),
             frames: Vec::new(),
             fusion_s: Vec::new(),
+            executor: None,
         }
     }
 
@@ -100,11 +111,19 @@ impl MissionRecord {
         self.frames.push(snapshot);
     }
 
-    /// Records a flown plan; the flown path is sampled along it up to mission time `end_s`.
+    /// Records a flown plan; the flown path is sampled along it up to mission time `end_s`. A
+    /// refused plan adds nothing to the path.
     pub fn plan(&mut self, record: PlanRecord, end_s: f64) {
-        self.path
-            .extend(&record.step.trajectory, record.t_start_s, end_s);
+        if !record.refused {
+            self.path
+                .extend(&record.step.trajectory, record.t_start_s, end_s);
+        }
         self.plans.push(record);
+    }
+
+    /// Records what the executor reported: its kind, the ending, counters, tracking, pauses.
+    pub fn executor(&mut self, record: ExecutorRecord) {
+        self.executor = Some(record);
     }
 
     pub fn plans(&self) -> &[PlanRecord] {
@@ -126,6 +145,7 @@ impl MissionRecord {
             prior_build_s: self.prior_build_s,
             fusion_s: self.fusion_s,
             mission_time_s,
+            executor: self.executor,
         }
     }
 }

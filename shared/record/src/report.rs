@@ -1,7 +1,8 @@
 //! Figures of a run directory: ground truth, map mean and map variance with the captures, and
 //! for simulated missions the flown path in 3-D, the altitude profile, the metric curves and the
-//! map's evolution (the paper's Fig. 5 and Fig. 6).
+//! map's evolution (the paper's Fig. 5 and Fig. 6); with tracking samples, the tracking.
 
+use crate::executor::tracking_error;
 use crate::figures::{
     Colormap, FigureError, Flight3dSpec, Hatch, Legend, LinePlotSpec, MapSpec, Panel, Series,
     flight_3d_png, line_plot_png, map_png, panels_png,
@@ -11,6 +12,7 @@ use crate::rundir::{RunDir, RunLog};
 use terrain_config::Config;
 use terrain_mapping::metrics::MapMetrics;
 use terrain_mapping::{GaussianMap, Grid};
+use terrain_msgs::TrackingSample;
 
 /// Writes `ground_truth.png`, `map_mean.png` and `map_variance.png` (capture positions marked,
 /// cells below mu_th hatched on the mean).
@@ -95,6 +97,65 @@ pub fn mission_figures(
     metrics_figure(run, config, outcome, t_end)?;
     map_evolution(run, config, outcome, t_end)?;
     Ok(())
+}
+
+/// `tracking.png`: the planned and the reported path seen from above (left), and the distance
+/// between them against mission time (right). Samples with a non-finite position are gaps.
+pub fn tracking_figure(run: &RunDir, samples: &[TrackingSample]) -> Result<(), FigureError> {
+    let xy = |pick: fn(&TrackingSample) -> [f64; 3]| -> Vec<(f64, f64)> {
+        samples
+            .iter()
+            .map(|s| {
+                let p = pick(s);
+                (p[0], p[1])
+            })
+            .collect()
+    };
+    let paths = [
+        Series::new("planned (setpoints)", 0, xy(|s| s.planned)),
+        Series::new("reported by the vehicle", 1, xy(|s| s.reported)),
+    ];
+    let path_spec = LinePlotSpec {
+        title: "Tracking: planned and reported path".into(),
+        x_label: "x [m]".into(),
+        y_label: "y [m]".into(),
+        legend: Legend::UpperRight,
+        ..LinePlotSpec::default()
+    };
+    let errors = [Series::new(
+        "error",
+        3,
+        samples.iter().map(|s| (s.t_s, tracking_error(s))).collect(),
+    )];
+    let worst = errors[0]
+        .points
+        .iter()
+        .map(|p| p.1)
+        .filter(|e| e.is_finite())
+        .fold(0.0, f64::max);
+    let error_spec = LinePlotSpec {
+        title: format!("Tracking error (max {worst:.2} m)"),
+        y_label: "distance setpoint to reported [m]".into(),
+        legend: Legend::Hidden,
+        // A single sample would be invisible as a line.
+        points: if samples.len() < 2 {
+            errors[0].points.clone()
+        } else {
+            Vec::new()
+        },
+        ..LinePlotSpec::default()
+    };
+    let panels = [
+        Panel::Line {
+            spec: &path_spec,
+            series: &paths,
+        },
+        Panel::Line {
+            spec: &error_spec,
+            series: &errors,
+        },
+    ];
+    panels_png(&run.file("tracking.png"), 2, (720, 560), &panels)
 }
 
 /// When the mission ended: the reported mission time, or later if the path or captures go on.

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Deserializer, Serialize};
 use terrain_mapping::Grid;
 use terrain_mapping::metrics::MapMetrics;
+use terrain_msgs::ExecutorReport;
 
 fn nan_for_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
@@ -96,8 +97,94 @@ pub struct MissionSummary<E> {
     #[serde(with = "MetricsDef")]
     pub time_averaged: MapMetrics,
     pub timings: MissionTimings,
+    /// Which executor flew and how; absent in run directories from before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub executor: Option<ExecutorSummary>,
     #[serde(flatten)]
     pub extra: E,
+}
+
+/// The executor's counters, each by its [`ExecutorReport`] field name (zero for the simulated
+/// executor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkSummary {
+    pub tracking_samples: u64,
+    pub setpoints_sent: u64,
+    pub heartbeats: u64,
+    pub frames_received: u64,
+    pub garbage_bytes: u64,
+    pub crc_errors: u64,
+    pub unknown_messages: u64,
+    pub malformed: u64,
+    pub non_finite: u64,
+    pub foreign: u64,
+    pub link_losses: u64,
+    pub pilot_takeovers: u64,
+    pub camera_triggers: u64,
+}
+
+impl From<&ExecutorReport> for LinkSummary {
+    fn from(r: &ExecutorReport) -> Self {
+        Self {
+            tracking_samples: r.tracking_samples,
+            setpoints_sent: r.setpoints_sent,
+            heartbeats: r.heartbeats,
+            frames_received: r.frames_received,
+            garbage_bytes: r.garbage_bytes,
+            crc_errors: r.crc_errors,
+            unknown_messages: r.unknown_messages,
+            malformed: r.malformed,
+            non_finite: r.non_finite,
+            foreign: r.foreign,
+            link_losses: r.link_losses,
+            pilot_takeovers: r.pilot_takeovers,
+            camera_triggers: r.camera_triggers,
+        }
+    }
+}
+
+/// The tracking error (setpoint to reported position) over all samples.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackingSummary {
+    pub samples: usize,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub error_p50_m: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub error_p95_m: f64,
+    #[serde(deserialize_with = "nan_for_null")]
+    pub error_max_m: f64,
+}
+
+/// One pause of the mission.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PauseSummary {
+    pub t_s: f64,
+    /// `pilot` or `link-lost`.
+    pub cause: String,
+    /// How long it lasted; `null` when the mission ended paused.
+    pub paused_s: Option<f64>,
+}
+
+/// `executor`: which executor flew, how the mission ended and what the link saw.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExecutorSummary {
+    /// `sim` or `mavlink`.
+    pub kind: String,
+    /// `budget`, `pilot`, `link-lost` or `interrupted`.
+    pub ended: String,
+    /// Mission time at the end.
+    pub t_end_s: f64,
+    /// Wall clock (UNIX ns) at mission time 0; 0 in simulated time.
+    pub origin_unix_ns: u64,
+    pub link: LinkSummary,
+    /// Absent without tracking samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<TrackingSummary>,
+    /// Plans flown slower than planned to stay within the speed and acceleration limits.
+    pub plans_slowed: usize,
+    /// Plans not flown because they leave the flight bounds.
+    pub plans_refused: usize,
+    pub pauses: Vec<PauseSummary>,
 }
 
 /// The top-level key `sim` adds.
@@ -174,6 +261,46 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("wmll"), "{e}");
+    }
+
+    #[test]
+    fn every_link_counter_is_written_by_its_field_name() {
+        let r = ExecutorReport {
+            tracking_samples: 1,
+            setpoints_sent: 2,
+            heartbeats: 3,
+            frames_received: 4,
+            garbage_bytes: 5,
+            crc_errors: 6,
+            unknown_messages: 7,
+            malformed: 8,
+            non_finite: 9,
+            foreign: 10,
+            link_losses: 11,
+            pilot_takeovers: 12,
+            camera_triggers: 13,
+            ..ExecutorReport::default()
+        };
+        let value = serde_json::to_value(LinkSummary::from(&r)).unwrap();
+        let names = [
+            "tracking_samples",
+            "setpoints_sent",
+            "heartbeats",
+            "frames_received",
+            "garbage_bytes",
+            "crc_errors",
+            "unknown_messages",
+            "malformed",
+            "non_finite",
+            "foreign",
+            "link_losses",
+            "pilot_takeovers",
+            "camera_triggers",
+        ];
+        assert_eq!(value.as_object().unwrap().len(), names.len());
+        for (k, name) in names.iter().enumerate() {
+            assert_eq!(value[name], k as u64 + 1, "{name}");
+        }
     }
 
     #[test]
