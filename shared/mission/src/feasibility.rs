@@ -228,36 +228,31 @@ mod tests {
         assert!(f.flyable());
     }
 
-    #[test]
-    fn a_plan_twice_too_fast_is_slowed_by_two_and_then_feasible() {
+    /// Limits at `speed` and `accel` times the plan's maxima: the check must slow it by
+    /// `expected`, after which the slowed plan is within both limits.
+    fn assert_slowed_by(speed: f64, accel: f64, expected: f64) {
         let t = plan(&[2.0, 3.0, 2.5]);
         let (v, a) = dense_max(&t);
-        // Speed-limited: acceleration would allow a factor of 1.
-        let l = limits(v / 2.0, a * 10.0);
+        let l = limits(v * speed, a * accel);
         let f = check(&t, &l);
-        assert!((f.time_scale - 2.0).abs() < 1e-4, "{}", f.time_scale);
-        assert!(f.time_scale > 2.0);
+        assert!((f.time_scale - expected).abs() < 1e-4, "{}", f.time_scale);
+        assert!(f.time_scale > expected);
         let slowed = t.time_scaled(f.time_scale);
         assert_eq!(check(&slowed, &l).time_scale, 1.0);
-        let (v2, _) = dense_max(&slowed);
+        let (v2, a2) = dense_max(&slowed);
         assert!(v2 <= l.max_speed_mps, "{v2} > {}", l.max_speed_mps);
+        assert!(a2 <= l.max_accel_mps2, "{a2} > {}", l.max_accel_mps2);
+    }
+
+    #[test]
+    fn a_plan_twice_too_fast_is_slowed_by_two_and_then_feasible() {
+        // Speed-limited: acceleration would allow a factor of 1.
+        assert_slowed_by(0.5, 10.0, 2.0);
     }
 
     #[test]
     fn an_acceleration_limit_slows_by_the_square_root() {
-        let t = plan(&[2.0, 3.0, 2.5]);
-        let (v, a) = dense_max(&t);
-        let l = limits(v * 10.0, a / 3.0);
-        let f = check(&t, &l);
-        assert!(
-            (f.time_scale - 3f64.sqrt()).abs() < 1e-4,
-            "{}",
-            f.time_scale
-        );
-        let slowed = t.time_scaled(f.time_scale);
-        assert_eq!(check(&slowed, &l).time_scale, 1.0);
-        let (_, a2) = dense_max(&slowed);
-        assert!(a2 <= l.max_accel_mps2, "{a2} > {}", l.max_accel_mps2);
+        assert_slowed_by(10.0, 1.0 / 3.0, 3f64.sqrt());
     }
 
     #[test]
