@@ -181,6 +181,12 @@ enum Command {
         #[arg(long, value_enum)]
         noise: Option<NoiseModel>,
     },
+    /// A simulated vehicle that speaks MAVLink like a PX4 or ArduPilot autopilot: a point mass
+    /// with the autopilot's mode logic, for flying `mission --executor mavlink` without a drone.
+    VehicleSim {
+        #[command(flatten)]
+        args: terrain_vehicle_sim::VehicleSimArgs,
+    },
     /// Fit GP hyperparameters to example maps by maximising the log marginal likelihood.
     TrainGp {
         /// Cell size of the maps, metres.
@@ -312,6 +318,7 @@ fn run(cli: Cli) -> Result<()> {
             print_mission_report(&report.out)?;
             Ok(())
         }
+        Command::VehicleSim { args } => terrain_vehicle_sim::run(&args),
         Command::TrainGp {
             resolution_m,
             kernel,

@@ -1,13 +1,13 @@
 //! Raw frames the simulator writes itself: the heartbeat of its other components, and the bad
 //! input of a `garbage` event that a ground side must count and ignore.
 
-use mavlink::MavHeader;
-use mavlink::dialects::ardupilotmega::{
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use terrain_link::dialect::{
     HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState,
     MavType,
 };
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use terrain_link::mavlink::{self, MavHeader};
 
 /// The component id of the simulated gimbal (MAV_COMP_ID_GIMBAL).
 pub const GIMBAL_COMPONENT: u8 = 154;

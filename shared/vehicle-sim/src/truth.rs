@@ -47,8 +47,9 @@ impl TruthLog {
     }
 
     pub fn write(&mut self, r: &Row<'_>) -> Result<(), TruthError> {
-        let [x, y, a] = r.pos_map;
-        let [vx, vy, vz] = r.vel_map;
+        // `+ 0.0` turns -0.0 into 0.0, which reads better in a CSV.
+        let [x, y, a] = r.pos_map.map(|v| v + 0.0);
+        let [vx, vy, vz] = r.vel_map.map(|v| v + 0.0);
         writeln!(
             self.out,
             "{},{},{x:.4},{y:.4},{a:.4},{vx:.4},{vy:.4},{vz:.4},{},{}",
@@ -79,7 +80,7 @@ mod tests {
             unix_ns: 1_700_000_000_000_000_000,
             time_boot_ms: 1234,
             pos_map: [1.0, -2.5, 5.0],
-            vel_map: [0.25, 0.0, -1.0],
+            vel_map: [0.25, -0.0, -1.0],
             mode: "OFFBOARD",
             armed: true,
         })

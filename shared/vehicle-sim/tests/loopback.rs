@@ -1,0 +1,515 @@
+//! The simulator against a real companion-side link on loopback UDP: the library's `run_until`
+//! in a thread, a `terrain_link::Link` on `udpin:` as the ground side.
+
+use std::net::UdpSocket;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use terrain_link::dialect::{MavCmd, MavResult};
+use terrain_link::{Autopilot, Link, LinkUrl, Message, position_target};
+use terrain_vehicle_sim::{SimSummary, VehicleSimArgs, run_until};
+
+const SYS: u8 = 1;
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+fn unix_ns() -> u128 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_nanos()
+}
+
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> Self {
+        let d = std::env::temp_dir().join(format!("vsim-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The simulator in a thread, stopped by the test (or by --exit-after as a safety net).
+struct Sim {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<anyhow::Result<SimSummary>>>,
+}
+
+impl Sim {
+    fn start(port: u16, extra: &[&str]) -> Sim {
+        let url = format!("udpout:127.0.0.1:{port}");
+        let mut argv = vec!["--connect", &url, "--exit-after", "30"];
+        argv.extend_from_slice(extra);
+        let args = VehicleSimArgs::parse_from(argv).expect("valid arguments");
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
+        let thread = std::thread::spawn(move || run_until(&args, &flag));
+        Sim {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn finish(mut self) -> SimSummary {
+        self.stop.store(true, Ordering::Relaxed);
+        let t = self.thread.take().unwrap();
+        t.join()
+            .expect("the simulator panicked")
+            .expect("the simulator failed")
+    }
+}
+
+impl Drop for Sim {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// What the ground side heard, stamped with its own unix clock.
+#[derive(Default)]
+struct Heard {
+    /// (unix_ns, custom_mode) of the autopilot's heartbeats.
+    modes: Vec<(u128, u32)>,
+    /// (time_boot_ms, north, east, down) of LOCAL_POSITION_NED.
+    positions: Vec<(u32, f32, f32, f32)>,
+    acks: Vec<(MavCmd, MavResult)>,
+    /// Arrival times of every frame from the simulator's system.
+    arrivals: Vec<u128>,
+    other_system_heartbeats: usize,
+    /// Heartbeats by component id of the vehicle's own system, other than the autopilot.
+    component_heartbeats: Vec<u8>,
+    non_finite_positions: usize,
+}
+
+struct Ground {
+    link: Link,
+    heard: Heard,
+    first_sent: Option<u128>,
+    last_sent: Option<u128>,
+}
+
+impl Ground {
+    fn open(port: u16) -> Ground {
+        let url: LinkUrl = format!("udpin:127.0.0.1:{port}").parse().unwrap();
+        Ground {
+            link: Link::open(&url, SYS, 191).unwrap(),
+            heard: Heard::default(),
+            first_sent: None,
+            last_sent: None,
+        }
+    }
+
+    fn take(&mut self, r: terrain_link::Received) {
+        let (sys, comp) = (r.header.system_id, r.header.component_id);
+        if sys == u32::from(SYS) {
+            self.heard.arrivals.push(unix_ns());
+        }
+        match r.message {
+            Message::HEARTBEAT(_) if sys != u32::from(SYS) => {
+                self.heard.other_system_heartbeats += 1;
+            }
+            Message::HEARTBEAT(h) if comp == 1 => self.heard.modes.push((unix_ns(), h.custom_mode)),
+            Message::HEARTBEAT(_) => self.heard.component_heartbeats.push(comp),
+            Message::LOCAL_POSITION_NED(p) => {
+                if [p.x, p.y, p.z].iter().all(|v| v.is_finite()) {
+                    self.heard.positions.push((p.time_boot_ms, p.x, p.y, p.z));
+                } else {
+                    self.heard.non_finite_positions += 1;
+                }
+            }
+            Message::COMMAND_ACK(a) => self.heard.acks.push((a.command, a.result)),
+            _ => {}
+        }
+    }
+
+    /// Listens for `for_s` seconds, sending the setpoint `sp` (NED) at 20 Hz when given.
+    fn pump(&mut self, for_s: f64, sp: Option<[f32; 3]>) {
+        let end = Instant::now() + Duration::from_secs_f64(for_s);
+        let mut next_sp = Instant::now();
+        while Instant::now() < end {
+            if let Some(p) = sp
+                && Instant::now() >= next_sp
+            {
+                self.send(&position_target(SYS, 1, 0, p, [0.0; 3], [0.0; 3]));
+                let now = unix_ns();
+                self.first_sent.get_or_insert(now);
+                self.last_sent = Some(now);
+                next_sp += Duration::from_millis(50);
+            }
+            if let Some(r) = self.link.recv(Duration::from_millis(5)).unwrap() {
+                self.take(r);
+            }
+        }
+    }
+
+    fn send(&mut self, m: &Message) {
+        self.link.send(m).unwrap();
+    }
+
+    /// Waits for the first heartbeat (the simulator is up, and udpin knows where it is).
+    fn wait_for_vehicle(&mut self) {
+        let end = Instant::now() + Duration::from_secs(10);
+        while self.heard.modes.is_empty() {
+            assert!(Instant::now() < end, "no heartbeat from the simulator");
+            if let Some(r) = self.link.recv(Duration::from_millis(20)).unwrap() {
+                self.take(r);
+            }
+        }
+    }
+
+    fn last_mode(&self) -> u32 {
+        self.heard.modes.last().unwrap().1
+    }
+}
+
+/// A parsed truth-log row.
+struct Row {
+    unix_ns: u128,
+    time_boot_ms: u32,
+    pos: [f64; 3],
+    mode: String,
+    armed: bool,
+}
+
+fn read_log(path: &std::path::Path) -> Vec<Row> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("unix_ns,time_boot_ms,x_m,y_m,altitude_m,vx_mps,vy_mps,vz_mps,mode,armed")
+    );
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            assert_eq!(f.len(), 10, "{l}");
+            Row {
+                unix_ns: f[0].parse().unwrap(),
+                time_boot_ms: f[1].parse().unwrap(),
+                pos: [f[2], f[3], f[4]].map(|v| v.parse().unwrap()),
+                mode: f[8].to_string(),
+                armed: f[9] == "1",
+            }
+        })
+        .collect()
+}
+
+/// The modes of the log in order, repeats collapsed.
+fn mode_sequence(rows: &[Row]) -> Vec<&str> {
+    let mut seq: Vec<&str> = Vec::new();
+    for r in rows {
+        if seq.last() != Some(&r.mode.as_str()) {
+            seq.push(&r.mode);
+        }
+    }
+    seq
+}
+
+fn first_row<'a>(rows: &'a [Row], mode: &str, after_ns: u128) -> &'a Row {
+    rows.iter()
+        .find(|r| r.mode == mode && r.unix_ns >= after_ns)
+        .unwrap_or_else(|| panic!("no {mode} row"))
+}
+
+#[test]
+fn px4_engages_over_a_stream_flies_to_it_and_holds_when_it_stops() {
+    let dir = TempDir::new("px4");
+    let log = dir.0.join("truth.csv");
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(
+        port,
+        &[
+            "--pilot-engage-after",
+            "0.5",
+            "--log",
+            log.to_str().unwrap(),
+        ],
+    );
+    ground.wait_for_vehicle();
+    let hold = Autopilot::Px4.hold_mode();
+    assert_eq!(ground.last_mode(), hold);
+    // Start (0, 0, 5) in the map is NED (0, 0, -5); fly 3 m north.
+    ground.pump(2.5, Some([3.0, 0.0, -5.0]));
+    let stream_start = ground.first_sent.unwrap();
+    let stream_end = ground.last_sent.unwrap();
+    ground.pump(1.5, None);
+    let summary = sim.finish();
+
+    assert!(
+        ground
+            .heard
+            .modes
+            .iter()
+            .any(|&(_, m)| m == Autopilot::Px4.commanded_mode()),
+        "no OFFBOARD heartbeat"
+    );
+    assert_eq!(ground.last_mode(), hold, "still commanded without a stream");
+    let rows = read_log(&log);
+    assert_eq!(
+        mode_sequence(&rows),
+        ["AUTO.LOITER", "OFFBOARD", "AUTO.LOITER"]
+    );
+    // Engaged no earlier than --pilot-engage-after past the first setpoint, left no earlier
+    // than 0.5 s past the last (the clocks are one machine's; 20 ms for the step).
+    let engaged = first_row(&rows, "OFFBOARD", 0);
+    assert!(engaged.unix_ns + 20_000_000 >= stream_start + 500_000_000);
+    let fell = first_row(&rows, "AUTO.LOITER", engaged.unix_ns);
+    assert!(fell.unix_ns + 20_000_000 >= stream_end + 500_000_000);
+    // It flew toward the setpoint while commanded, then held (no further motion north).
+    assert!(fell.pos[1] > 2.0, "reached only y = {}", fell.pos[1]);
+    let last = rows.last().unwrap();
+    assert!((last.pos[1] - fell.pos[1]).abs() < 0.6);
+    assert!((last.pos[2] - 5.0).abs() < 0.05 && last.armed);
+    // One row per 10 ms step, in order; the reports agree with the truth.
+    assert!(rows.len() >= 300, "{} rows", rows.len());
+    assert!(
+        rows.windows(2)
+            .all(|w| w[1].time_boot_ms == w[0].time_boot_ms + 10)
+    );
+    assert!(!ground.heard.positions.is_empty());
+    for &(ms, n, e, d) in &ground.heard.positions {
+        let r = rows
+            .iter()
+            .min_by_key(|r| r.time_boot_ms.abs_diff(ms))
+            .unwrap();
+        let err = ((r.pos[1] - f64::from(n)).powi(2)
+            + (r.pos[0] - f64::from(e)).powi(2)
+            + (r.pos[2] + f64::from(d)).powi(2))
+        .sqrt();
+        assert!(err < 0.1, "report at {ms} ms is {err} m off the truth");
+    }
+    assert_eq!(summary.truth_rows as usize, rows.len());
+    assert!(summary.setpoints > 30 && summary.bad_setpoints == 0);
+    assert!(
+        ground.heard.component_heartbeats.contains(&154),
+        "no gimbal heartbeat"
+    );
+}
+
+#[test]
+fn ardupilot_enters_guided_by_command_and_holds_the_last_setpoint() {
+    let dir = TempDir::new("apm");
+    let log = dir.0.join("truth.csv");
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(
+        port,
+        &[
+            "--autopilot",
+            "ardupilot",
+            "--pilot-engage",
+            "never",
+            "--start",
+            "10,-5,8",
+            "--log",
+            log.to_str().unwrap(),
+        ],
+    );
+    ground.wait_for_vehicle();
+    let ap = Autopilot::ArduPilot;
+    assert_eq!(ground.last_mode(), ap.hold_mode());
+    // Setpoints alone never engage without the pilot.
+    ground.pump(0.5, Some([-5.0, 10.0, -8.0]));
+    ground.send(&ap.set_mode_command(SYS, 1, ap.commanded_mode()));
+    ground.send(&terrain_link::command_long(
+        SYS,
+        1,
+        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ));
+    ground.send(&terrain_link::command_long(
+        SYS,
+        1,
+        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ));
+    ground.send(&terrain_link::command_long(
+        SYS,
+        1,
+        MavCmd::MAV_CMD_DO_FLIGHTTERMINATION,
+        [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ));
+    // North 2 m and east 3 m of the start: map (13, -3, 8).
+    ground.pump(1.0, Some([-3.0, 13.0, -8.0]));
+    ground.pump(2.0, None);
+    let summary = sim.finish();
+
+    assert_eq!(
+        ground.heard.acks,
+        [
+            (MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED),
+            (
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                MavResult::MAV_RESULT_ACCEPTED
+            ),
+            (
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                MavResult::MAV_RESULT_DENIED
+            ),
+            (
+                MavCmd::MAV_CMD_DO_FLIGHTTERMINATION,
+                MavResult::MAV_RESULT_UNSUPPORTED
+            ),
+        ]
+    );
+    assert_eq!(ground.last_mode(), ap.commanded_mode(), "GUIDED was left");
+    let rows = read_log(&log);
+    assert_eq!(mode_sequence(&rows), ["LOITER", "GUIDED"]);
+    let last = rows.last().unwrap();
+    let off = ((last.pos[0] - 13.0).powi(2) + (last.pos[1] + 3.0).powi(2)).sqrt();
+    assert!(
+        off < 0.3,
+        "holding {:?}, {off} m from the last setpoint",
+        last.pos
+    );
+    assert!((last.pos[2] - 8.0).abs() < 0.05);
+    assert_eq!(summary.commands, 4);
+    assert_eq!(summary.final_mode, "GUIDED");
+}
+
+#[test]
+fn mode_away_event_holds_despite_setpoints_then_returns() {
+    let dir = TempDir::new("away");
+    let log = dir.0.join("truth.csv");
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(
+        port,
+        &[
+            "--pilot-engage-after",
+            "0.2",
+            "--event",
+            "0.5:mode-away:1",
+            "--log",
+            log.to_str().unwrap(),
+        ],
+    );
+    ground.wait_for_vehicle();
+    ground.pump(3.0, Some([0.0, 0.0, -6.0]));
+    let summary = sim.finish();
+    let rows = read_log(&log);
+    assert_eq!(
+        mode_sequence(&rows),
+        ["AUTO.LOITER", "OFFBOARD", "AUTO.LOITER", "OFFBOARD"]
+    );
+    // The away spell lasts its 1 s of simulated time and starts 0.5 s after engagement.
+    let engaged = first_row(&rows, "OFFBOARD", 0);
+    let away = first_row(&rows, "AUTO.LOITER", engaged.unix_ns);
+    let back = first_row(&rows, "OFFBOARD", away.unix_ns);
+    assert!(away.time_boot_ms >= engaged.time_boot_ms + 490);
+    assert!(back.time_boot_ms >= away.time_boot_ms + 990);
+    assert_eq!(summary.mode_changes, 3);
+}
+
+#[test]
+fn drop_event_silences_the_link_both_ways() {
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(
+        port,
+        &["--pilot-engage-after", "0.2", "--event", "0.3:drop:1.5"],
+    );
+    ground.wait_for_vehicle();
+    ground.pump(3.5, Some([0.0, 0.0, -5.0]));
+    let summary = sim.finish();
+    let gap_ns = ground
+        .heard
+        .arrivals
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .max()
+        .unwrap();
+    assert!(gap_ns >= 1_300_000_000, "longest silence {gap_ns} ns");
+    // (A gap lies between two arrivals: frames came again after the silence.)
+    // The setpoints were dropped too, so PX4 fell to its hold and stays there.
+    assert!(summary.incoming.dropped > 10 && summary.outgoing.dropped > 10);
+    assert_eq!(summary.final_mode, "AUTO.LOITER");
+    assert_eq!(ground.last_mode(), Autopilot::Px4.hold_mode());
+}
+
+#[test]
+fn garbage_both_ways_is_counted_and_nothing_breaks() {
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(
+        port,
+        &["--pilot-engage-after", "0.1", "--event", "0.2:garbage"],
+    );
+    ground.wait_for_vehicle();
+    // The ground side's own garbage: bytes, a NaN setpoint, one for another system.
+    ground
+        .link
+        .send_raw(&[0xFD, 0x09, 0x00, 0x55, 0xAA, 1, 2, 3])
+        .unwrap();
+    ground.send(&position_target(
+        SYS,
+        1,
+        0,
+        [f32::NAN, 0.0, -5.0],
+        [0.0; 3],
+        [0.0; 3],
+    ));
+    ground.send(&position_target(
+        SYS + 1,
+        1,
+        0,
+        [1.0, 0.0, -5.0],
+        [0.0; 3],
+        [0.0; 3],
+    ));
+    ground.pump(2.5, Some([1.0, 1.0, -5.0]));
+    let summary = sim.finish();
+    let c = ground.link.counters();
+    assert!(c.garbage_bytes > 0, "{c:?}");
+    assert!(c.crc_errors >= 1 && c.unknown_messages >= 1, "{c:?}");
+    assert!(ground.heard.other_system_heartbeats >= 1);
+    assert!(ground.heard.component_heartbeats.contains(&100));
+    assert!(ground.heard.non_finite_positions >= 1);
+    // The decoys did not look like the autopilot leaving OFFBOARD.
+    assert!(
+        ground
+            .heard
+            .modes
+            .iter()
+            .all(|&(_, m)| m == Autopilot::Px4.commanded_mode() || m == Autopilot::Px4.hold_mode())
+    );
+    // The simulator counted the ground's garbage and kept flying the stream.
+    assert!(summary.link.garbage_bytes > 0 || summary.link.crc_errors > 0);
+    assert_eq!(summary.bad_setpoints, 1);
+    assert_eq!(summary.other_target, 1);
+    assert!(summary.setpoints > 10);
+    assert_eq!(summary.final_mode, "OFFBOARD");
+}
+
+#[test]
+fn packet_loss_thins_both_directions_but_the_stream_still_engages() {
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let sim = Sim::start(port, &["--pilot-engage-after", "0.2", "--loss", "0.3"]);
+    ground.wait_for_vehicle();
+    ground.pump(2.0, Some([2.0, 0.0, -5.0]));
+    let summary = sim.finish();
+    assert!(
+        summary.outgoing.lost > 0 && summary.incoming.lost > 0,
+        "{summary:?}"
+    );
+    assert!(summary.outgoing.delivered > summary.outgoing.lost);
+    assert!(ground.heard.positions.len() > 20);
+    assert!(summary.engaged_at_s.is_some());
+    assert_eq!(summary.final_mode, "OFFBOARD");
+}
