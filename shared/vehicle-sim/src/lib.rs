@@ -164,26 +164,22 @@ impl VehicleSimArgs {
             }
             Ok(())
         };
+        let non_negative = |name: &str, v: f64| -> Result<()> {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} = {v}: must be finite and >= 0");
+            }
+            Ok(())
+        };
         positive("--max-speed-mps", self.max_speed_mps)?;
         positive("--max-accel-mps2", self.max_accel_mps2)?;
         if !(30.0..=50.0).contains(&self.rate_hz) {
             bail!("--rate-hz = {}: must be within 30-50", self.rate_hz);
         }
-        if !(self.pilot_engage_after.is_finite() && self.pilot_engage_after >= 0.0) {
-            bail!(
-                "--pilot-engage-after = {}: must be finite and >= 0",
-                self.pilot_engage_after
-            );
-        }
+        non_negative("--pilot-engage-after", self.pilot_engage_after)?;
         if !(0.0..=1.0).contains(&self.loss) {
             bail!("--loss = {}: must be within 0-1", self.loss);
         }
-        if !(self.latency_ms.is_finite() && self.latency_ms >= 0.0) {
-            bail!(
-                "--latency-ms = {}: must be finite and >= 0",
-                self.latency_ms
-            );
-        }
+        non_negative("--latency-ms", self.latency_ms)?;
         if let Some(s) = self.exit_after {
             positive("--exit-after", s)?;
         }

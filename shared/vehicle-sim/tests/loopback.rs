@@ -177,6 +177,32 @@ impl Ground {
     }
 }
 
+/// A flight: the ground side on udpin:, the simulator sending to it with a truth log, up and
+/// heard from.
+struct Flight {
+    _dir: TempDir,
+    log: PathBuf,
+    ground: Ground,
+    sim: Sim,
+}
+
+fn fly(name: &str, extra: &[&str]) -> Flight {
+    let dir = TempDir::new(name);
+    let log = dir.0.join("truth.csv");
+    let port = free_port();
+    let mut ground = Ground::open(port);
+    let mut argv = vec!["--log", log.to_str().unwrap()];
+    argv.extend_from_slice(extra);
+    let sim = Sim::start(port, &argv);
+    ground.wait_for_vehicle();
+    Flight {
+        _dir: dir,
+        log,
+        ground,
+        sim,
+    }
+}
+
 /// A parsed truth-log row.
 struct Row {
     unix_ns: u128,
@@ -227,39 +253,30 @@ fn first_row<'a>(rows: &'a [Row], mode: &str, after_ns: u128) -> &'a Row {
 
 #[test]
 fn px4_engages_over_a_stream_flies_to_it_and_holds_when_it_stops() {
-    let dir = TempDir::new("px4");
-    let log = dir.0.join("truth.csv");
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(
-        port,
-        &[
-            "--pilot-engage-after",
-            "0.5",
-            "--log",
-            log.to_str().unwrap(),
-        ],
-    );
-    ground.wait_for_vehicle();
+    let mut f = fly("px4", &["--pilot-engage-after", "0.5"]);
     let hold = Autopilot::Px4.hold_mode();
-    assert_eq!(ground.last_mode(), hold);
+    assert_eq!(f.ground.last_mode(), hold);
     // Start (0, 0, 5) in the map is NED (0, 0, -5); fly 3 m north.
-    ground.pump(2.5, Some([3.0, 0.0, -5.0]));
-    let stream_start = ground.first_sent.unwrap();
-    let stream_end = ground.last_sent.unwrap();
-    ground.pump(1.5, None);
-    let summary = sim.finish();
+    f.ground.pump(2.5, Some([3.0, 0.0, -5.0]));
+    let stream_start = f.ground.first_sent.unwrap();
+    let stream_end = f.ground.last_sent.unwrap();
+    f.ground.pump(1.5, None);
+    let summary = f.sim.finish();
 
     assert!(
-        ground
+        f.ground
             .heard
             .modes
             .iter()
             .any(|&(_, m)| m == Autopilot::Px4.commanded_mode()),
         "no OFFBOARD heartbeat"
     );
-    assert_eq!(ground.last_mode(), hold, "still commanded without a stream");
-    let rows = read_log(&log);
+    assert_eq!(
+        f.ground.last_mode(),
+        hold,
+        "still commanded without a stream"
+    );
+    let rows = read_log(&f.log);
     assert_eq!(
         mode_sequence(&rows),
         ["AUTO.LOITER", "OFFBOARD", "AUTO.LOITER"]
@@ -281,8 +298,8 @@ fn px4_engages_over_a_stream_flies_to_it_and_holds_when_it_stops() {
         rows.windows(2)
             .all(|w| w[1].time_boot_ms == w[0].time_boot_ms + 10)
     );
-    assert!(!ground.heard.positions.is_empty());
-    for &(ms, n, e, d) in &ground.heard.positions {
+    assert!(!f.ground.heard.positions.is_empty());
+    for &(ms, n, e, d) in &f.ground.heard.positions {
         let r = rows
             .iter()
             .min_by_key(|r| r.time_boot_ms.abs_diff(ms))
@@ -296,19 +313,15 @@ fn px4_engages_over_a_stream_flies_to_it_and_holds_when_it_stops() {
     assert_eq!(summary.truth_rows as usize, rows.len());
     assert!(summary.setpoints > 30 && summary.bad_setpoints == 0);
     assert!(
-        ground.heard.component_heartbeats.contains(&154),
+        f.ground.heard.component_heartbeats.contains(&154),
         "no gimbal heartbeat"
     );
 }
 
 #[test]
 fn ardupilot_enters_guided_by_command_and_holds_the_last_setpoint() {
-    let dir = TempDir::new("apm");
-    let log = dir.0.join("truth.csv");
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(
-        port,
+    let mut f = fly(
+        "apm",
         &[
             "--autopilot",
             "ardupilot",
@@ -316,41 +329,39 @@ fn ardupilot_enters_guided_by_command_and_holds_the_last_setpoint() {
             "never",
             "--start",
             "10,-5,8",
-            "--log",
-            log.to_str().unwrap(),
         ],
     );
-    ground.wait_for_vehicle();
     let ap = Autopilot::ArduPilot;
-    assert_eq!(ground.last_mode(), ap.hold_mode());
+    assert_eq!(f.ground.last_mode(), ap.hold_mode());
     // Setpoints alone never engage without the pilot.
-    ground.pump(0.5, Some([-5.0, 10.0, -8.0]));
-    ground.send(&ap.set_mode_command(SYS, 1, ap.commanded_mode()));
-    ground.send(&terrain_link::command_long(
+    f.ground.pump(0.5, Some([-5.0, 10.0, -8.0]));
+    f.ground
+        .send(&ap.set_mode_command(SYS, 1, ap.commanded_mode()));
+    f.ground.send(&terrain_link::command_long(
         SYS,
         1,
         MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
         [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     ));
-    ground.send(&terrain_link::command_long(
+    f.ground.send(&terrain_link::command_long(
         SYS,
         1,
         MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     ));
-    ground.send(&terrain_link::command_long(
+    f.ground.send(&terrain_link::command_long(
         SYS,
         1,
         MavCmd::MAV_CMD_DO_FLIGHTTERMINATION,
         [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     ));
     // North 2 m and east 3 m of the start: map (13, -3, 8).
-    ground.pump(1.0, Some([-3.0, 13.0, -8.0]));
-    ground.pump(2.0, None);
-    let summary = sim.finish();
+    f.ground.pump(1.0, Some([-3.0, 13.0, -8.0]));
+    f.ground.pump(2.0, None);
+    let summary = f.sim.finish();
 
     assert_eq!(
-        ground.heard.acks,
+        f.ground.heard.acks,
         [
             (MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED),
             (
@@ -367,8 +378,8 @@ fn ardupilot_enters_guided_by_command_and_holds_the_last_setpoint() {
             ),
         ]
     );
-    assert_eq!(ground.last_mode(), ap.commanded_mode(), "GUIDED was left");
-    let rows = read_log(&log);
+    assert_eq!(f.ground.last_mode(), ap.commanded_mode(), "GUIDED was left");
+    let rows = read_log(&f.log);
     assert_eq!(mode_sequence(&rows), ["LOITER", "GUIDED"]);
     let last = rows.last().unwrap();
     let off = ((last.pos[0] - 13.0).powi(2) + (last.pos[1] + 3.0).powi(2)).sqrt();
@@ -384,25 +395,13 @@ fn ardupilot_enters_guided_by_command_and_holds_the_last_setpoint() {
 
 #[test]
 fn mode_away_event_holds_despite_setpoints_then_returns() {
-    let dir = TempDir::new("away");
-    let log = dir.0.join("truth.csv");
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(
-        port,
-        &[
-            "--pilot-engage-after",
-            "0.2",
-            "--event",
-            "0.5:mode-away:1",
-            "--log",
-            log.to_str().unwrap(),
-        ],
+    let mut f = fly(
+        "away",
+        &["--pilot-engage-after", "0.2", "--event", "0.5:mode-away:1"],
     );
-    ground.wait_for_vehicle();
-    ground.pump(3.0, Some([0.0, 0.0, -6.0]));
-    let summary = sim.finish();
-    let rows = read_log(&log);
+    f.ground.pump(3.0, Some([0.0, 0.0, -6.0]));
+    let summary = f.sim.finish();
+    let rows = read_log(&f.log);
     assert_eq!(
         mode_sequence(&rows),
         ["AUTO.LOITER", "OFFBOARD", "AUTO.LOITER", "OFFBOARD"]
@@ -418,16 +417,14 @@ fn mode_away_event_holds_despite_setpoints_then_returns() {
 
 #[test]
 fn drop_event_silences_the_link_both_ways() {
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(
-        port,
+    let mut f = fly(
+        "drop",
         &["--pilot-engage-after", "0.2", "--event", "0.3:drop:1.5"],
     );
-    ground.wait_for_vehicle();
-    ground.pump(3.5, Some([0.0, 0.0, -5.0]));
-    let summary = sim.finish();
-    let gap_ns = ground
+    f.ground.pump(3.5, Some([0.0, 0.0, -5.0]));
+    let summary = f.sim.finish();
+    let gap_ns = f
+        .ground
         .heard
         .arrivals
         .windows(2)
@@ -439,24 +436,26 @@ fn drop_event_silences_the_link_both_ways() {
     // The setpoints were dropped too, so PX4 fell to its hold and stays there.
     assert!(summary.incoming.dropped > 10 && summary.outgoing.dropped > 10);
     assert_eq!(summary.final_mode, "AUTO.LOITER");
-    assert_eq!(ground.last_mode(), Autopilot::Px4.hold_mode());
+    assert_eq!(f.ground.last_mode(), Autopilot::Px4.hold_mode());
+    let rows = read_log(&f.log);
+    assert_eq!(
+        mode_sequence(&rows),
+        ["AUTO.LOITER", "OFFBOARD", "AUTO.LOITER"]
+    );
 }
 
 #[test]
 fn garbage_both_ways_is_counted_and_nothing_breaks() {
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(
-        port,
+    let mut f = fly(
+        "garbage",
         &["--pilot-engage-after", "0.1", "--event", "0.2:garbage"],
     );
-    ground.wait_for_vehicle();
     // The ground side's own garbage: bytes, a NaN setpoint, one for another system.
-    ground
+    f.ground
         .link
         .send_raw(&[0xFD, 0x09, 0x00, 0x55, 0xAA, 1, 2, 3])
         .unwrap();
-    ground.send(&position_target(
+    f.ground.send(&position_target(
         SYS,
         1,
         0,
@@ -464,7 +463,7 @@ fn garbage_both_ways_is_counted_and_nothing_breaks() {
         [0.0; 3],
         [0.0; 3],
     ));
-    ground.send(&position_target(
+    f.ground.send(&position_target(
         SYS + 1,
         1,
         0,
@@ -472,17 +471,17 @@ fn garbage_both_ways_is_counted_and_nothing_breaks() {
         [0.0; 3],
         [0.0; 3],
     ));
-    ground.pump(2.5, Some([1.0, 1.0, -5.0]));
-    let summary = sim.finish();
-    let c = ground.link.counters();
+    f.ground.pump(2.5, Some([1.0, 1.0, -5.0]));
+    let summary = f.sim.finish();
+    let c = f.ground.link.counters();
     assert!(c.garbage_bytes > 0, "{c:?}");
     assert!(c.crc_errors >= 1 && c.unknown_messages >= 1, "{c:?}");
-    assert!(ground.heard.other_system_heartbeats >= 1);
-    assert!(ground.heard.component_heartbeats.contains(&100));
-    assert!(ground.heard.non_finite_positions >= 1);
+    assert!(f.ground.heard.other_system_heartbeats >= 1);
+    assert!(f.ground.heard.component_heartbeats.contains(&100));
+    assert!(f.ground.heard.non_finite_positions >= 1);
     // The decoys did not look like the autopilot leaving OFFBOARD.
     assert!(
-        ground
+        f.ground
             .heard
             .modes
             .iter()
@@ -494,22 +493,23 @@ fn garbage_both_ways_is_counted_and_nothing_breaks() {
     assert_eq!(summary.other_target, 1);
     assert!(summary.setpoints > 10);
     assert_eq!(summary.final_mode, "OFFBOARD");
+    assert_eq!(
+        mode_sequence(&read_log(&f.log)),
+        ["AUTO.LOITER", "OFFBOARD"]
+    );
 }
 
 #[test]
 fn packet_loss_thins_both_directions_but_the_stream_still_engages() {
-    let port = free_port();
-    let mut ground = Ground::open(port);
-    let sim = Sim::start(port, &["--pilot-engage-after", "0.2", "--loss", "0.3"]);
-    ground.wait_for_vehicle();
-    ground.pump(2.0, Some([2.0, 0.0, -5.0]));
-    let summary = sim.finish();
+    let mut f = fly("packet", &["--pilot-engage-after", "0.2", "--loss", "0.3"]);
+    f.ground.pump(2.0, Some([2.0, 0.0, -5.0]));
+    let summary = f.sim.finish();
     assert!(
         summary.outgoing.lost > 0 && summary.incoming.lost > 0,
         "{summary:?}"
     );
     assert!(summary.outgoing.delivered > summary.outgoing.lost);
-    assert!(ground.heard.positions.len() > 20);
+    assert!(f.ground.heard.positions.len() > 20);
     assert!(summary.engaged_at_s.is_some());
     assert_eq!(summary.final_mode, "OFFBOARD");
 }
