@@ -1,8 +1,9 @@
 //! The link to the autopilot over std sockets or a serial port.
 //!
 //! A peer going away is not an error: TCP out re-connects, TCP in waits for the next client,
-//! a lost serial port is re-opened, UDP simply waits for datagrams. `recv` returns `Ok(None)`
-//! meanwhile, and sends are dropped while there is nobody to send to.
+//! a lost serial port is re-opened, UDP simply waits for datagrams. All of that happens inside
+//! `recv`, which returns `Ok(None)` meanwhile; sends are dropped while there is nobody to send
+//! to.
 
 use std::collections::VecDeque;
 use std::io::{self, ErrorKind, Read, Write};
@@ -120,9 +121,12 @@ fn resolve(url: &LinkUrl, address: &str) -> Result<Vec<SocketAddr>, LinkError> {
     Ok(addrs)
 }
 
-fn connect(peer: &[SocketAddr]) -> Option<TcpStream> {
+/// One connection attempt per address, each waiting at most `wait` (at least a few
+/// milliseconds: a shorter wait would fail even on loopback).
+fn connect(peer: &[SocketAddr], wait: Duration) -> Option<TcpStream> {
+    let wait = wait.clamp(Duration::from_millis(5), RETRY);
     peer.iter().find_map(|addr| {
-        let stream = TcpStream::connect_timeout(addr, RETRY).ok()?;
+        let stream = TcpStream::connect_timeout(addr, wait).ok()?;
         // Setpoints are small and periodic: send each at once.
         stream.set_nodelay(true).ok()?;
         stream.set_write_timeout(Some(WRITE_TIMEOUT)).ok()?;
@@ -166,7 +170,7 @@ impl Link {
             }
             LinkUrl::TcpOut { peer } => {
                 let peer = resolve(url, peer)?;
-                let stream = connect(&peer);
+                let stream = connect(&peer, RETRY);
                 Transport::TcpOut {
                     peer,
                     stream,
@@ -206,6 +210,19 @@ impl Link {
 
     pub fn url(&self) -> &LinkUrl {
         &self.url
+    }
+
+    /// The local socket address (the port chosen for a `:0` bind); `None` on serial links
+    /// and on TCP out while not connected.
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            Transport::UdpIn { socket, .. } | Transport::UdpOut { socket, .. } => {
+                socket.local_addr().ok()
+            }
+            Transport::TcpOut { stream, .. } => stream.as_ref()?.local_addr().ok(),
+            Transport::TcpIn { listener, .. } => listener.local_addr().ok(),
+            Transport::Serial { .. } => None,
+        }
     }
 
     /// What the link has seen and sent so far.
@@ -332,13 +349,7 @@ impl Link {
             } => match stream {
                 Some(s) => stream_read(s, buf, wait),
                 None => {
-                    let now = Instant::now();
-                    if now >= *next_attempt {
-                        *stream = connect(peer);
-                        *next_attempt = Instant::now() + RETRY;
-                    } else {
-                        thread::sleep(wait.min(*next_attempt - now));
-                    }
+                    retry(stream, next_attempt, wait, || connect(peer, wait));
                     ReadOutcome::Nothing
                 }
             },
@@ -389,13 +400,7 @@ impl Link {
                     Err(_) => ReadOutcome::Lost,
                 },
                 None => {
-                    let now = Instant::now();
-                    if now >= *next_attempt {
-                        *port = open_serial(device, *baud).ok();
-                        *next_attempt = Instant::now() + RETRY;
-                    } else {
-                        thread::sleep(wait.min(*next_attempt - now));
-                    }
+                    retry(port, next_attempt, wait, || open_serial(device, *baud).ok());
                     ReadOutcome::Nothing
                 }
             },
@@ -448,6 +453,22 @@ impl Link {
 
     fn drain(&mut self) {
         self.pending.extend(self.framer.by_ref());
+    }
+}
+
+/// Re-opens `slot` if the next attempt is due, otherwise sleeps toward it (at most `wait`).
+fn retry<T>(
+    slot: &mut Option<T>,
+    next_attempt: &mut Instant,
+    wait: Duration,
+    attempt: impl FnOnce() -> Option<T>,
+) {
+    let now = Instant::now();
+    if now >= *next_attempt {
+        *slot = attempt();
+        *next_attempt = Instant::now() + RETRY;
+    } else {
+        thread::sleep(wait.min(*next_attempt - now));
     }
 }
 
