@@ -1,7 +1,6 @@
 //! The simulator against a real companion-side link on loopback UDP: the library's `run_until`
 //! in a thread, a `terrain_link::Link` on `udpin:` as the ground side.
 
-use std::net::UdpSocket;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -12,13 +11,6 @@ use terrain_link::{Autopilot, Link, LinkUrl, Message, position_target};
 use terrain_vehicle_sim::{SimSummary, VehicleSimArgs, run_until};
 
 const SYS: u8 = 1;
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .and_then(|s| s.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
-}
 
 fn unix_ns() -> u128 {
     SystemTime::now()
@@ -104,14 +96,18 @@ struct Ground {
 }
 
 impl Ground {
-    fn open(port: u16) -> Ground {
-        let url: LinkUrl = format!("udpin:127.0.0.1:{port}").parse().unwrap();
-        Ground {
-            link: Link::open(&url, SYS, 191).unwrap(),
+    /// A ground side on a port of the system's choice.
+    fn open() -> (Ground, u16) {
+        let url: LinkUrl = "udpin:127.0.0.1:0".parse().unwrap();
+        let link = Link::open(&url, SYS, 191).unwrap();
+        let port = link.local_addr().expect("a bound UDP socket").port();
+        let ground = Ground {
+            link,
             heard: Heard::default(),
             first_sent: None,
             last_sent: None,
-        }
+        };
+        (ground, port)
     }
 
     fn take(&mut self, r: terrain_link::Received) {
@@ -189,8 +185,7 @@ struct Flight {
 fn fly(name: &str, extra: &[&str]) -> Flight {
     let dir = TempDir::new(name);
     let log = dir.0.join("truth.csv");
-    let port = free_port();
-    let mut ground = Ground::open(port);
+    let (mut ground, port) = Ground::open();
     let mut argv = vec!["--log", log.to_str().unwrap()];
     argv.extend_from_slice(extra);
     let sim = Sim::start(port, &argv);
@@ -512,4 +507,32 @@ fn packet_loss_thins_both_directions_but_the_stream_still_engages() {
     assert!(f.ground.heard.positions.len() > 20);
     assert!(summary.engaged_at_s.is_some());
     assert_eq!(summary.final_mode, "OFFBOARD");
+}
+
+#[test]
+fn latency_delays_both_directions() {
+    let mut f = fly(
+        "latency",
+        &["--latency-ms", "150", "--pilot-engage", "never"],
+    );
+    let ap = Autopilot::Px4;
+    let sent = unix_ns();
+    f.ground.send(&ap.set_mode_command(SYS, 1, ap.hold_mode()));
+    while f.ground.heard.acks.is_empty() {
+        assert!(unix_ns() < sent + 5_000_000_000, "no COMMAND_ACK");
+        f.ground.pump(0.01, None);
+    }
+    let answered = unix_ns();
+    let summary = f.sim.finish();
+    assert_eq!(
+        f.ground.heard.acks,
+        [(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED)]
+    );
+    // The command waited 150 ms on its way in and the answer 150 ms on its way out.
+    assert!(
+        answered >= sent + 300_000_000,
+        "answered after {} ns",
+        answered - sent
+    );
+    assert_eq!(summary.outgoing.lost + summary.incoming.lost, 0);
 }
