@@ -536,3 +536,53 @@ fn latency_delays_both_directions() {
     );
     assert_eq!(summary.outgoing.lost + summary.incoming.lost, 0);
 }
+
+/// A rest-to-rest quintic from NED (0, 0, -5) to (12, -4, -7) in 4 s: position, velocity and
+/// acceleration at `t` seconds (peak speed about 4.7 m/s, acceleration about 2.4 m/s^2).
+fn quintic(t: f64) -> [[f64; 3]; 3] {
+    let (d, tf) = ([12.0, -4.0, -2.0], 4.0);
+    let s = (t / tf).clamp(0.0, 1.0);
+    let p = 10.0 * s.powi(3) - 15.0 * s.powi(4) + 6.0 * s.powi(5);
+    let v = (30.0 * s.powi(2) - 60.0 * s.powi(3) + 30.0 * s.powi(4)) / tf;
+    let a = (60.0 * s - 180.0 * s.powi(2) + 120.0 * s.powi(3)) / (tf * tf);
+    [
+        [d[0] * p, d[1] * p, -5.0 + d[2] * p],
+        d.map(|x| x * v),
+        d.map(|x| x * a),
+    ]
+}
+
+#[test]
+fn a_streamed_polynomial_is_tracked_to_centimetres() {
+    let mut f = fly("track", &["--pilot-engage-after", "0"]);
+    let start = Instant::now();
+    let start_ns = unix_ns();
+    let mut next = Instant::now();
+    while start.elapsed() < Duration::from_secs(5) {
+        if Instant::now() >= next {
+            let [p, v, a] = quintic(start.elapsed().as_secs_f64()).map(|x| x.map(|c| c as f32));
+            f.ground.send(&position_target(SYS, 1, 0, p, v, a));
+            next += Duration::from_millis(50);
+        }
+        f.ground.pump(0.005, None);
+    }
+    f.sim.finish();
+    let rows = read_log(&f.log);
+    let flown: Vec<&Row> = rows.iter().filter(|r| r.unix_ns >= start_ns).collect();
+    assert!(flown.len() > 300);
+    assert!(
+        flown
+            .iter()
+            .all(|r| r.mode == "OFFBOARD" || r.unix_ns < start_ns + 100_000_000)
+    );
+    let worst = flown
+        .iter()
+        .map(|r| {
+            let [p, _, _] = quintic((r.unix_ns - start_ns) as f64 * 1e-9);
+            // Truth rows are map (East, North, Up); the path is NED.
+            ((r.pos[0] - p[1]).powi(2) + (r.pos[1] - p[0]).powi(2) + (r.pos[2] + p[2]).powi(2))
+                .sqrt()
+        })
+        .fold(0.0, f64::max);
+    assert!(worst < 0.1, "worst tracking error {worst} m");
+}
