@@ -255,6 +255,7 @@ impl Sim<'_> {
                 vel_map: MapFrame::ned_vector_to_map(self.mass.vel_ned),
                 mode: &mode,
                 armed: self.logic.armed(),
+                setpoints: self.summary.setpoints,
             })?;
             self.summary.truth_rows += 1;
         }
@@ -309,6 +310,9 @@ impl Sim<'_> {
             );
             self.last_mode = mode;
             self.summary.mode_changes += 1;
+            // Autopilots beat at 1 Hz; one heartbeat at once lets the companion see the change
+            // when it happens, so a test measures the executor, not the heartbeat period.
+            self.offer(self.heartbeat());
         }
     }
 

@@ -5,7 +5,8 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-pub const HEADER: &str = "unix_ns,time_boot_ms,x_m,y_m,altitude_m,vx_mps,vy_mps,vz_mps,mode,armed";
+pub const HEADER: &str =
+    "unix_ns,time_boot_ms,x_m,y_m,altitude_m,vx_mps,vy_mps,vz_mps,mode,armed,setpoints";
 
 /// One row, in map coordinates (x = East, y = North, altitude = -Down; velocities alike).
 #[derive(Debug, Clone, PartialEq)]
@@ -16,6 +17,8 @@ pub struct Row<'a> {
     pub vel_map: [f64; 3],
     pub mode: &'a str,
     pub armed: bool,
+    /// Setpoints accepted so far: when the stream stopped, to the step.
+    pub setpoints: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -52,11 +55,12 @@ impl TruthLog {
         let [vx, vy, vz] = r.vel_map.map(|v| v + 0.0);
         writeln!(
             self.out,
-            "{},{},{x:.4},{y:.4},{a:.4},{vx:.4},{vy:.4},{vz:.4},{},{}",
+            "{},{},{x:.4},{y:.4},{a:.4},{vx:.4},{vy:.4},{vz:.4},{},{},{}",
             r.unix_ns,
             r.time_boot_ms,
             r.mode,
-            u8::from(r.armed)
+            u8::from(r.armed),
+            r.setpoints
         )
         .and_then(|_| self.out.flush())
         .map_err(|source| TruthError {
@@ -83,13 +87,14 @@ mod tests {
             vel_map: [0.25, -0.0, -1.0],
             mode: "OFFBOARD",
             armed: true,
+            setpoints: 3,
         })
         .unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(
             text,
             format!(
-                "{HEADER}\n1700000000000000000,1234,1.0000,-2.5000,5.0000,0.2500,0.0000,-1.0000,OFFBOARD,1\n"
+                "{HEADER}\n1700000000000000000,1234,1.0000,-2.5000,5.0000,0.2500,0.0000,-1.0000,OFFBOARD,1,3\n"
             )
         );
         std::fs::remove_dir_all(&dir).unwrap();

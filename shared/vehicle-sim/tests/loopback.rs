@@ -205,6 +205,7 @@ struct Row {
     pos: [f64; 3],
     mode: String,
     armed: bool,
+    setpoints: u64,
 }
 
 fn read_log(path: &std::path::Path) -> Vec<Row> {
@@ -212,18 +213,19 @@ fn read_log(path: &std::path::Path) -> Vec<Row> {
     let mut lines = text.lines();
     assert_eq!(
         lines.next(),
-        Some("unix_ns,time_boot_ms,x_m,y_m,altitude_m,vx_mps,vy_mps,vz_mps,mode,armed")
+        Some("unix_ns,time_boot_ms,x_m,y_m,altitude_m,vx_mps,vy_mps,vz_mps,mode,armed,setpoints")
     );
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            assert_eq!(f.len(), 10, "{l}");
+            assert_eq!(f.len(), 11, "{l}");
             Row {
                 unix_ns: f[0].parse().unwrap(),
                 time_boot_ms: f[1].parse().unwrap(),
                 pos: [f[2], f[3], f[4]].map(|v| v.parse().unwrap()),
                 mode: f[8].to_string(),
                 armed: f[9] == "1",
+                setpoints: f[10].parse().unwrap(),
             }
         })
         .collect()
@@ -287,6 +289,17 @@ fn px4_engages_over_a_stream_flies_to_it_and_holds_when_it_stops() {
     let last = rows.last().unwrap();
     assert!((last.pos[1] - fell.pos[1]).abs() < 0.6);
     assert!((last.pos[2] - 5.0).abs() < 0.05 && last.armed);
+    // The count of setpoints grows while they stream and stands still once they stop.
+    assert_eq!(last.setpoints, summary.setpoints);
+    assert!(
+        rows.iter()
+            .any(|r| r.setpoints > 0 && r.setpoints < last.setpoints)
+    );
+    assert!(
+        rows.iter()
+            .filter(|r| r.unix_ns > stream_end + 20_000_000)
+            .all(|r| r.setpoints == last.setpoints)
+    );
     // One row per 10 ms step, in order; the reports agree with the truth.
     assert!(rows.len() >= 300, "{} rows", rows.len());
     assert!(
