@@ -112,9 +112,22 @@ enum Command {
         #[command(flatten)]
         flight: FlightArgs,
         /// lockstep: deterministic, the same results as `sim`; realtime: wall clock times
-        /// --speed, planning time charged to the budget.
-        #[arg(long, value_enum, default_value = "lockstep")]
-        clock: terrain_node::Clock,
+        /// --speed, planning time charged to the budget. Default: lockstep, realtime for the
+        /// MAVLink executor.
+        #[arg(long, value_enum)]
+        clock: Option<terrain_node::Clock>,
+        /// What flies the plans: the simulated vehicle or an autopilot over MAVLink (default:
+        /// the config's `[executor] kind`).
+        #[arg(long, value_enum)]
+        executor: Option<terrain_config::ExecutorKind>,
+        /// The autopilot's MAVLink URL (`udpin:0.0.0.0:14540`, `udpout:HOST:PORT`,
+        /// `tcpout:HOST:PORT`, `serial:/dev/ttyACM0:921600`); implies `--executor mavlink`.
+        #[arg(long, value_name = "URL")]
+        mavlink: Option<String>,
+        /// Let the MAVLink executor arm the vehicle and switch it to OFFBOARD / GUIDED itself
+        /// (`mavlink.take_control`); by default the pilot does.
+        #[arg(long)]
+        take_control: bool,
         /// Realtime speed factor (mission seconds per wall second).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
@@ -292,14 +305,39 @@ fn run(cli: Cli) -> Result<()> {
         Command::Mission {
             flight,
             clock,
+            executor,
+            mavlink,
+            take_control,
             speed,
             out,
         } => {
+            use terrain_config::ExecutorKind;
             let seed = flight.seed;
-            let (planner, cfg) = flight.resolve()?;
+            let (planner, mut cfg) = flight.resolve()?;
             if !(speed.is_finite() && speed > 0.0) {
                 bail!("--speed = {speed}: must be finite and > 0");
             }
+            if let Some(url) = mavlink {
+                if executor == Some(ExecutorKind::Sim) {
+                    bail!("--mavlink {url} needs --executor mavlink (got --executor sim)");
+                }
+                cfg.mavlink.url = url;
+                cfg.executor.kind = ExecutorKind::Mavlink;
+            }
+            if let Some(kind) = executor {
+                cfg.executor.kind = kind;
+            }
+            cfg.mavlink.take_control |= take_control;
+            let clock = match (cfg.executor.kind, clock) {
+                (ExecutorKind::Mavlink, Some(terrain_node::Clock::Lockstep)) => {
+                    bail!("--clock lockstep: the MAVLink executor flies on the wall clock")
+                }
+                (ExecutorKind::Mavlink, _) if speed != 1.0 => {
+                    bail!("--speed = {speed}: the MAVLink executor flies at --speed 1")
+                }
+                (ExecutorKind::Mavlink, _) => terrain_node::Clock::Realtime,
+                (ExecutorKind::Sim, c) => c.unwrap_or(terrain_node::Clock::Lockstep),
+            };
             cfg.validate()?;
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(format!("runs/mission-{}-{seed}", planner.name()))

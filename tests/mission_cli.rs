@@ -225,7 +225,7 @@ fn a_dying_process_stops_the_mission_naming_it() {
 }
 
 #[test]
-fn sigint_mid_mission_stops_everything_and_cleans_up() {
+fn sigint_mid_mission_records_what_was_captured_and_cleans_up() {
     let d = scratch("sigint");
     // The paper preset: replans take seconds, so the mission is surely in flight.
     let (mut child, mut lines) = spawn_logged(bin().args(["mission", "--out"]).arg(d.join("m")));
@@ -245,7 +245,22 @@ fn sigint_mid_mission_stops_everything_and_cleans_up() {
         rest.join("\n")
     );
     assert!(leftovers(&domain).is_empty(), "{:?}", leftovers(&domain));
-    assert!(!d.join("m").exists());
+    // The executor ended the mission; everything captured until then is fused and recorded.
+    let summary = json(&d.join("m/summary.json"));
+    assert_eq!(summary["executor"]["ended"], "interrupted", "{summary:#}");
+    let frames = summary["frames"].as_u64().unwrap();
+    assert!(frames >= 2, "{summary:#}");
+    let rows = std::fs::read_to_string(d.join("m/measurements.csv")).unwrap();
+    let recorded: std::collections::BTreeSet<&str> = rows
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next())
+        .collect();
+    assert_eq!(
+        recorded.len() as u64,
+        frames,
+        "every capture is in measurements.csv"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -175,12 +175,19 @@ fn command_for(
 }
 
 fn spawn(command: &[String], incarnation: u32) -> std::io::Result<Child> {
+    use std::os::unix::process::CommandExt;
     Command::new(&command[0])
         .args(&command[1..])
         .args(["--incarnation", &incarnation.to_string()])
         .stdin(Stdio::null())
+        // Its own process group: a Ctrl-C at the terminal reaches the launcher only, which
+        // lets the executor end the mission first.
+        .process_group(0)
         .spawn()
 }
+
+/// How long an interrupted mission may take to fly its last hold and write its run directory.
+const DRAIN_LIMIT: Duration = Duration::from_secs(60);
 
 fn launch(
     args: &MissionArgs,
@@ -227,6 +234,8 @@ fn launch(
     let poll = Duration::from_millis(20);
     let mut failure: Option<String> = None;
     let mut interrupted = false;
+    // Ctrl-C: the executor was told to end the mission (since then).
+    let mut draining: Option<Instant> = None;
     let mut recorder_done: Option<Instant> = None;
     loop {
         for p in procs.iter_mut().filter(|p| p.status.is_none()) {
@@ -299,6 +308,29 @@ fn launch(
             break;
         }
         if !bus.wait(poll) {
+            let executor = procs
+                .iter()
+                .find(|p| p.role == Role::Executor && p.status.is_none());
+            match (draining, executor) {
+                (None, Some(e)) => {
+                    tracing::warn!(
+                        "mission: interrupted: the executor ends the mission and everything \
+                         captured so far is recorded; interrupt again to stop at once"
+                    );
+                    // SAFETY: signalling a child we started and have not yet reaped.
+                    unsafe {
+                        libc::kill(e.child.id() as libc::pid_t, libc::SIGINT);
+                    }
+                    draining = Some(Instant::now());
+                }
+                _ => {
+                    interrupted = true;
+                    break;
+                }
+            }
+        }
+        if draining.is_some_and(|t| t.elapsed() > DRAIN_LIMIT) {
+            tracing::warn!("mission: the interrupted mission did not end within {DRAIN_LIMIT:?}");
             interrupted = true;
             break;
         }
@@ -343,6 +375,12 @@ fn launch(
     }
     if interrupted {
         anyhow::bail!("interrupted; every process was stopped and the domain cleaned up");
+    }
+    if draining.is_some() {
+        anyhow::bail!(
+            "interrupted: the mission ended early; {} holds everything captured until then",
+            args.out.display()
+        );
     }
     Ok(MissionReport {
         out: args.out.clone(),

@@ -188,9 +188,19 @@ impl Bus {
         })
     }
 
-    /// Sleeps one cycle; false once SIGINT or SIGTERM arrived.
+    /// Sleeps one cycle; false once per SIGINT or SIGTERM.
     pub fn wait(&self, cycle: Duration) -> bool {
-        self.node.wait(cycle).is_ok()
+        match self.node.wait(cycle) {
+            Ok(()) => true,
+            Err(iceoryx2::node::NodeWaitFailure::Interrupt) => {
+                // The signal cut the sleep short and its flag is still set: read it now, so
+                // one signal is one `false` (the executor ends a mission on the first and
+                // stops at once on a second).
+                let _ = self.node.wait(Duration::ZERO);
+                false
+            }
+            Err(_) => false,
+        }
     }
 
     pub fn captures(&self) -> Result<PortFactory<Svc, CaptureEvent, ()>, BusError> {

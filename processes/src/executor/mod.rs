@@ -18,8 +18,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use terrain_config::Config;
+use terrain_config::ExecutorKind;
 use terrain_msgs::{
-    CONTRACT_VERSION, CaptureEvent, PlanHeader, PlanRequest, Role, StatusEvent, decode_plan, status,
+    CONTRACT_VERSION, CaptureEvent, ExecutorReport, PlanHeader, PlanRequest, Role, StatusEvent,
+    TrackingSample, decode_plan, ending, executor_kind, status,
 };
 use terrain_node::bus::{Pub, Sub, stream_publisher, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Node, Outcome, monotonic_ns};
@@ -43,6 +45,45 @@ pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
 const FLIGHT_KIND: &[u8; 4] = b"EFLT";
 const CAPTURES_KIND: &[u8; 4] = b"ECAP";
 const STATUS_KIND: &[u8; 4] = b"ESTA";
+const TRACKING_KIND: &[u8; 4] = b"ETRK";
+
+mod mavlink;
+mod sim;
+
+/// The counters of an [`ExecutorReport`], kept with the flight state across a restart.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+struct Tally {
+    setpoints_sent: u64,
+    heartbeats: u64,
+    frames_received: u64,
+    garbage_bytes: u64,
+    crc_errors: u64,
+    unknown_messages: u64,
+    malformed: u64,
+    non_finite: u64,
+    foreign: u64,
+    link_losses: u64,
+    pilot_takeovers: u64,
+    camera_triggers: u64,
+}
+
+/// How a flight ended: mission time, frames captured, the [`ending`] code.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Ended {
+    t: f64,
+    frames: u64,
+    ended: u32,
+}
+
+impl Ended {
+    fn budget(t: f64, frames: u64) -> Self {
+        Self {
+            t,
+            frames,
+            ended: ending::BUDGET,
+        }
+    }
+}
 
 /// A plan as flown: enough to fly it again.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,6 +131,7 @@ struct Flight {
     index: u64,
     hover_total: f64,
     phase: Phase,
+    tally: Tally,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -109,10 +151,21 @@ struct StoredCapture {
     pose: [f64; 3],
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct StoredTrack {
+    sample: u64,
+    plan: u64,
+    t_s: f64,
+    planned: [f64; 3],
+    reported: [f64; 3],
+}
+
 struct Ports {
     requests: Pub<PlanRequest>,
     captures: Pub<CaptureEvent>,
     plans: Sub<[f64], PlanHeader>,
+    tracking: Pub<TrackingSample>,
+    reports: Pub<ExecutorReport>,
 }
 
 /// The executor's ports, memory and durable state.
@@ -122,7 +175,10 @@ struct Exec {
     flight: Flight,
     captures: Vec<StoredCapture>,
     statuses: Vec<StoredStatus>,
+    tracks: Vec<StoredTrack>,
     last_request: Option<PlanRequest>,
+    /// The report sent with DONE, for a restarted recorder.
+    report: Option<ExecutorReport>,
     files: Option<Files>,
     fsync: bool,
 }
@@ -131,6 +187,7 @@ struct Files {
     flight: PathBuf,
     captures: LogWriter,
     statuses: LogWriter,
+    tracks: LogWriter,
 }
 
 fn unix_ns() -> u64 {
@@ -224,6 +281,54 @@ impl Exec {
         Ok(())
     }
 
+    /// The ending of a flight stopped by SIGINT or SIGTERM: where it got to.
+    fn interrupted(&self) -> Ended {
+        tracing::warn!(
+            "executor: interrupted: ending the mission at t = {:.1} s",
+            self.flight.time
+        );
+        Ended {
+            t: self.flight.time,
+            frames: self.flight.frame,
+            ended: ending::INTERRUPTED,
+        }
+    }
+
+    /// Where the vehicle was meant to be and where it said it was, at mission time `t_s`.
+    fn track(
+        &mut self,
+        plan: u64,
+        t_s: f64,
+        planned: [f64; 3],
+        reported: [f64; 3],
+    ) -> anyhow::Result<()> {
+        let t = StoredTrack {
+            sample: self.tracks.len() as u64,
+            plan,
+            t_s,
+            planned,
+            reported,
+        };
+        if let Some(f) = &mut self.files {
+            f.tracks.append(&t)?;
+        }
+        self.tracks.push(t);
+        self.send_track(&t)
+    }
+
+    fn send_track(&self, t: &StoredTrack) -> anyhow::Result<()> {
+        self.ports.tracking.send_copy(TrackingSample {
+            contract: CONTRACT_VERSION,
+            _reserved: 0,
+            sample: t.sample,
+            plan: t.plan,
+            t_s: t.t_s,
+            planned: t.planned,
+            reported: t.reported,
+        })?;
+        Ok(())
+    }
+
     /// Answers restarted peers and notes the mission's end; call in every wait.
     fn service(&mut self) -> anyhow::Result<()> {
         for s in self.node.statuses()? {
@@ -259,6 +364,12 @@ impl Exec {
                     }
                 }
                 Some(Role::Recorder) => {
+                    for t in &self.tracks {
+                        self.send_track(t)?;
+                    }
+                    if let Some(r) = self.report {
+                        self.ports.reports.send_copy(r)?;
+                    }
                     for st in self.statuses.clone() {
                         self.send_status(&st)?;
                     }
@@ -319,6 +430,8 @@ fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
     let acks = bus.acks()?;
     let status_f = bus.status()?;
     let snapshots = bus.snapshots()?;
+    let tracking = bus.tracking()?;
+    let reports = bus.executor_reports()?;
     let snap_sub = subscriber(&snapshots, "snapshot")?;
     let mut prior = false;
     let timeout = Duration::from_secs_f64(config.pipeline.startup_timeout_s);
@@ -335,6 +448,8 @@ fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
             ("plan", subscribers(&plans), 2),
             ("ack", subscribers(&acks), 1),
             ("status", subscribers(&status_f), 5),
+            ("tracking", subscribers(&tracking), 1),
+            ("executor_report", subscribers(&reports), 1),
             ("snapshot", subscribers(&snapshots), 3),
         ];
         if last_report.elapsed() > Duration::from_secs(5) {
@@ -358,11 +473,22 @@ fn start_of(config: &Config) -> [f64; 3] {
 }
 
 pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
+    let mavlink = config.executor.kind == ExecutorKind::Mavlink;
+    if mavlink && (common.clock != Clock::Realtime || common.speed != 1.0) {
+        anyhow::bail!(
+            "executor.kind = \"mavlink\" flies on the wall clock: it needs --clock realtime \
+             --speed 1 (got --clock {} --speed {})",
+            common.clock.name(),
+            common.speed
+        );
+    }
     let node = Node::open(Role::Executor, common, config)?;
     let ports = Ports {
         requests: stream_publisher(&node.bus.plan_requests()?, "plan_request")?,
         captures: stream_publisher(&node.bus.captures()?, "capture")?,
         plans: subscriber(&node.bus.plans()?, "plan")?,
+        tracking: stream_publisher(&node.bus.tracking()?, "tracking")?,
+        reports: stream_publisher(&node.bus.executor_reports()?, "executor_report")?,
     };
     let mut exec = Exec {
         node,
@@ -375,10 +501,13 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             index: 0,
             hover_total: 0.0,
             phase: Phase::Waiting,
+            tally: Tally::default(),
         },
         captures: Vec::new(),
         statuses: Vec::new(),
+        tracks: Vec::new(),
         last_request: None,
+        report: None,
         files: None,
         fsync: config.pipeline.fsync,
     };
@@ -391,27 +520,62 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         return Ok(Outcome::Interrupted);
     }
     tracing::info!("executor: pipeline up ({} clock)", common.clock.name());
-    let flown = match common.clock {
-        Clock::Lockstep => fly_lockstep(config, &mut exec)?,
-        Clock::Realtime => fly_realtime(config, &mut exec, common.speed, restored)?,
+    let (kind, ended) = if mavlink {
+        (
+            executor_kind::MAVLINK,
+            mavlink::fly(config, &mut exec, restored)?,
+        )
+    } else {
+        let ended = match common.clock {
+            Clock::Lockstep => sim::fly_lockstep(config, &mut exec)?,
+            Clock::Realtime => sim::fly_realtime(config, &mut exec, common.speed, restored)?,
+        };
+        (executor_kind::SIM, ended)
     };
-    let Some((t_end, frames)) = flown else {
-        return Ok(Outcome::Interrupted);
-    };
-    exec.end_mission(t_end, frames)?;
+    exec.end_mission(kind, ended)?;
     exec.linger()
 }
 
 impl Exec {
-    /// Announces the end (once: a restarted executor may find it on record).
-    fn end_mission(&mut self, t_end: f64, frames: u64) -> anyhow::Result<()> {
+    /// Sends the report and announces the end (once: a restarted executor may find it on
+    /// record).
+    fn end_mission(&mut self, kind: u32, e: Ended) -> anyhow::Result<()> {
+        let t = self.flight.tally;
+        let report = ExecutorReport {
+            contract: CONTRACT_VERSION,
+            kind,
+            ended: e.ended,
+            _reserved: 0,
+            t_s: e.t,
+            origin_unix_ns: self.flight.origin_unix_ns,
+            tracking_samples: self.tracks.len() as u64,
+            setpoints_sent: t.setpoints_sent,
+            heartbeats: t.heartbeats,
+            frames_received: t.frames_received,
+            garbage_bytes: t.garbage_bytes,
+            crc_errors: t.crc_errors,
+            unknown_messages: t.unknown_messages,
+            malformed: t.malformed,
+            non_finite: t.non_finite,
+            foreign: t.foreign,
+            link_losses: t.link_losses,
+            pilot_takeovers: t.pilot_takeovers,
+            camera_triggers: t.camera_triggers,
+        };
+        self.ports.reports.send_copy(report)?;
+        self.report = Some(report);
         if !self.statuses.iter().any(|s| s.kind == status::DONE) {
             self.flight.phase = Phase::Done;
-            self.flight.time = t_end;
-            self.flight.frame = frames;
+            self.flight.time = e.t;
+            self.flight.frame = e.frames;
             self.save()?;
-            self.status(status::DONE, 0, frames, t_end, 0.0)?;
-            tracing::info!("executor: mission over at t = {t_end:.1} s after {frames} captures");
+            self.status(status::DONE, 0, e.frames, e.t, e.ended as f64)?;
+            tracing::info!(
+                "executor: mission over ({}) at t = {:.1} s after {} captures",
+                ending::name(e.ended).unwrap_or("?"),
+                e.t,
+                e.frames
+            );
         }
         Ok(())
     }
@@ -437,6 +601,8 @@ impl Exec {
             LogWriter::open::<StoredCapture>(&dir.join("captures.bin"), CAPTURES_KIND, fsync)?;
         let (statuses, s) =
             LogWriter::open::<StoredStatus>(&dir.join("status.bin"), STATUS_KIND, fsync)?;
+        let (tracks, k) =
+            LogWriter::open::<StoredTrack>(&dir.join("tracking.bin"), TRACKING_KIND, fsync)?;
         let mut restored = false;
         if let Some(f) = read_state::<Flight>(&flight_path, FLIGHT_KIND)? {
             tracing::info!(
@@ -452,201 +618,13 @@ impl Exec {
         }
         self.captures = c.records;
         self.statuses = s.records;
+        self.tracks = k.records;
         self.files = Some(Files {
             flight: flight_path,
             captures,
             statuses,
+            tracks,
         });
         Ok(restored)
-    }
-}
-
-/// Flies in simulated time, exactly as `terrain-ipp sim` does. Returns (mission time, frames).
-fn fly_lockstep(config: &Config, exec: &mut Exec) -> anyhow::Result<Option<(f64, u64)>> {
-    let budget = config.flight.budget_s;
-    let period = 1.0 / config.flight.camera_rate_hz;
-    let coeffs = config.planning.polynomial_coeffs;
-    loop {
-        let plan = match exec.flight.phase.clone() {
-            Phase::Done => return Ok(Some((exec.flight.time, exec.flight.frame))),
-            Phase::Flying {
-                plan,
-                start,
-                first_frame,
-            } => {
-                // Resumed mid-plan: fly it again from its start (same frames).
-                exec.flight.time = start;
-                exec.flight.frame = first_frame;
-                plan
-            }
-            Phase::Waiting => {
-                let (index, time, position) =
-                    (exec.flight.index, exec.flight.time, exec.flight.position);
-                exec.save()?;
-                exec.request(index, time, position, budget)?;
-                // Planning may take long (a CMA-ES replan of the paper takes seconds): no timeout.
-                let plan = loop {
-                    exec.service()?;
-                    if let Some(p) = exec.take_plan(index, coeffs)? {
-                        break p;
-                    }
-                    if !exec.node.wait() {
-                        return Ok(None);
-                    }
-                };
-                exec.flight.phase = Phase::Flying {
-                    plan: plan.clone(),
-                    start: time,
-                    first_frame: exec.flight.frame,
-                };
-                exec.save()?;
-                plan
-            }
-        };
-        let trajectory = plan.trajectory()?;
-        let index = plan.index;
-        let time = exec.flight.time;
-        let duration = trajectory.duration();
-        let sites = terrain_mission::captures(&trajectory, time, period, budget)?;
-        for &(t_abs, p) in &sites.sites {
-            let frame = exec.flight.frame;
-            exec.capture(frame, index, t_abs, p)?;
-            exec.flight.frame += 1;
-        }
-        let end = terrain_mission::plan_end(time, duration, budget, sites.cut);
-        let (flown_s, budget_spent) = (end.flown_s, end.budget_spent);
-        let frame = exec.flight.frame;
-        exec.status(status::PLAN_FLOWN, index, frame, time, flown_s)?;
-        exec.flight.position = trajectory.position(flown_s);
-        exec.flight.time += duration;
-        exec.flight.index += 1;
-        if budget_spent || plan.last {
-            let t_end = exec.flight.time.min(budget);
-            return Ok(Some((t_end, frame)));
-        }
-        exec.flight.phase = Phase::Waiting;
-    }
-}
-
-/// Flies on the wall clock times `speed`; the next plan is requested when a plan starts, from
-/// its end. Returns (mission time, frames).
-fn fly_realtime(
-    config: &Config,
-    exec: &mut Exec,
-    speed: f64,
-    restored: bool,
-) -> anyhow::Result<Option<(f64, u64)>> {
-    let budget = config.flight.budget_s;
-    let period = 1.0 / config.flight.camera_rate_hz;
-    let coeffs = config.planning.polynomial_coeffs;
-    if !restored {
-        exec.flight.origin_unix_ns = unix_ns();
-    }
-    let origin = exec.flight.origin_unix_ns;
-    // The mission clock survives a restart: it is the wall clock since the mission began.
-    let now = move || unix_ns().saturating_sub(origin) as f64 * 1e-9 * speed;
-    match exec.flight.phase.clone() {
-        Phase::Done => return Ok(Some((exec.flight.time, exec.flight.frame))),
-        Phase::Flying { plan, start, .. } if restored => {
-            // The plan was cut by the crash: record how far it got; hold the last position.
-            let flown = (exec.flight.time - start).max(0.0);
-            let frame = exec.flight.frame;
-            exec.status(status::PLAN_FLOWN, plan.index, frame, start, flown)?;
-            exec.flight.index = plan.index + 1;
-            let t = now().min(budget);
-            exec.flight.time = t;
-            tracing::info!(
-                "executor: restarted during plan {}: holding at {:?} from t = {t:.1} s until plan {} arrives",
-                plan.index,
-                exec.flight.position,
-                exec.flight.index
-            );
-            let (i, p) = (exec.flight.index, exec.flight.position);
-            exec.request(i, t, p, budget)?;
-        }
-        Phase::Waiting | Phase::Flying { .. } => {
-            let (i, p) = (exec.flight.index, exec.flight.position);
-            let t = if restored { now().min(budget) } else { 0.0 };
-            exec.request(i, t, p, budget)?;
-        }
-    }
-    exec.flight.phase = Phase::Waiting;
-    exec.save()?;
-    loop {
-        let index = exec.flight.index;
-        // Hover until the plan arrives; the waiting is charged to the budget.
-        let wait_start = now();
-        let plan = loop {
-            exec.service()?;
-            if let Some(p) = exec.take_plan(index, coeffs)? {
-                break Some(p);
-            }
-            if now() >= budget {
-                break None;
-            }
-            if !exec.node.wait() {
-                return Ok(None);
-            }
-        };
-        let hovered = now() - wait_start;
-        exec.flight.hover_total += hovered;
-        if hovered > 0.0 {
-            let frame = exec.flight.frame;
-            exec.status(status::HOVER, index, frame, wait_start, hovered)?;
-        }
-        let Some(plan) = plan else {
-            return Ok(Some((budget, exec.flight.frame)));
-        };
-        let trajectory = plan.trajectory()?;
-        let start = now();
-        let duration = trajectory.duration();
-        let end = (start + duration).min(budget);
-        exec.flight.phase = Phase::Flying {
-            plan: plan.clone(),
-            start,
-            first_frame: exec.flight.frame,
-        };
-        exec.flight.time = start;
-        exec.save()?;
-        if !plan.last && end < budget {
-            exec.request(index + 1, start, trajectory.position(duration), budget)?;
-        }
-        let mut sites = trajectory.sample(period)?.into_iter().peekable();
-        loop {
-            exec.service()?;
-            let t = now();
-            while let Some(&(ts, p)) = sites.peek() {
-                if start + ts > t || start + ts > budget {
-                    break;
-                }
-                let frame = exec.flight.frame;
-                exec.capture(frame, index, start + ts, p)?;
-                exec.flight.frame += 1;
-                exec.flight.time = start + ts;
-                exec.flight.position = p;
-                exec.save()?;
-                sites.next();
-            }
-            if t >= end {
-                break;
-            }
-            if !exec.node.wait() {
-                return Ok(None);
-            }
-        }
-        let frame = exec.flight.frame;
-        exec.status(status::PLAN_FLOWN, index, frame, start, end - start)?;
-        exec.flight.index += 1;
-        exec.flight.position = trajectory.position(end - start);
-        exec.flight.time = end;
-        exec.flight.phase = Phase::Waiting;
-        exec.save()?;
-        if plan.last || end >= budget {
-            tracing::info!(
-                "executor: hovered {:.1} s waiting for plans",
-                exec.flight.hover_total
-            );
-            return Ok(Some((end, frame)));
-        }
     }
 }
