@@ -253,8 +253,8 @@ fn ten_percent_packet_loss_still_completes() {
 
 #[test]
 fn a_link_drop_longer_than_the_timeout_pauses_and_the_mission_resumes() {
-    // quick.toml keeps the default link_timeout_s = 1.5: drop for 2.5 s.
-    let (d, _sim, summary) = fly("drop", &["--event", "5:drop:2.5"], &["--take-control"]);
+    // quick.toml keeps the default link_timeout_s = 3.5: drop for 4.5 s.
+    let (d, _sim, summary) = fly("drop", &["--event", "5:drop:4.5"], &["--take-control"]);
     let ex = &summary["executor"];
     assert_eq!(ex["ended"], "budget", "{summary:#}");
     assert_eq!(ex["link"]["link_losses"], 1, "{summary:#}");

@@ -61,6 +61,7 @@ fn send_batch(
     let mut s = publisher.loan_slice_uninit(batch.len()).unwrap();
     *s.user_header_mut() = header;
     s.write_from_slice(batch).send().unwrap();
+    terrain_node::wake_peers();
 }
 
 fn header(frame: u64, count: usize) -> BatchHeader {
@@ -82,6 +83,7 @@ fn done(bus_status: &terrain_node::bus::Pub<StatusEvent>) {
             ..Default::default()
         })
         .unwrap();
+    terrain_node::wake_peers();
 }
 
 /// The quick preset, its map and the map's cell count.
@@ -99,6 +101,8 @@ fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
     let fusion = spawn("fusion", "configs/quick.toml", &dom, &[]);
     {
         let bus = Bus::new(&dom, "test").unwrap();
+        // A peer that publishes wakes the others, as the pipeline's processes do.
+        let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
         let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
         let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
@@ -196,6 +200,8 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     );
     {
         let bus = Bus::new(&dom, "test").unwrap();
+        // A peer that publishes wakes the others, as the pipeline's processes do.
+        let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
         let requests = stream_publisher(&bus.plan_requests().unwrap(), "test").unwrap();
         let plans = subscriber(&bus.plans().unwrap(), "test").unwrap();
@@ -227,7 +233,8 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
             ..Default::default()
         };
         s.write_from_fn(|_| 0.0).send().unwrap();
-        // The planner polls every millisecond while idle: it reads that one before the next.
+        terrain_node::wake_peers();
+        // The planner wakes on it and reads it before the next.
         std::thread::sleep(Duration::from_millis(300));
         // The right size, but a NaN in the covariance.
         let mut s = bogus.loan_slice_uninit(n + n * n).unwrap();
@@ -241,6 +248,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
         s.write_from_fn(|i| if i == n + 7 { f64::NAN } else { 0.5 })
             .send()
             .unwrap();
+        terrain_node::wake_peers();
         std::thread::sleep(Duration::from_millis(300));
 
         let f = &config.flight;
@@ -253,6 +261,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
                 ..Default::default()
             })
             .unwrap();
+        terrain_node::wake_peers();
         // A camera stream while the planner works.
         let truth = GroundTruth::from_config(&config, 1).unwrap();
         let mut camera = Camera::new(
@@ -321,6 +330,8 @@ fn supervised_fusion(
     let mut last: Option<(SnapshotHeader, Vec<f64>)> = None;
     {
         let bus = Bus::new(dom, "test").unwrap();
+        // A peer that publishes wakes the others, as the pipeline's processes do.
+        let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", 256, true).unwrap();
         let snaps = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
         let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
@@ -354,6 +365,7 @@ fn supervised_fusion(
                         ..Default::default()
                     })
                     .unwrap();
+                terrain_node::wake_peers();
             }
         }
         let (ok, log) = finish(fusion);

@@ -150,6 +150,7 @@ impl Fusion {
         sample
             .write_from_fn(|i| if i < n { mean[i] } else { cov[i - n] })
             .send()?;
+        terrain_node::wake_peers();
         self.version += 1;
         Ok(())
     }
@@ -162,6 +163,7 @@ impl Fusion {
             next_frame: self.seq.next_frame,
             epoch: self.epoch,
         })?;
+        terrain_node::wake_peers();
         Ok(())
     }
 
@@ -322,6 +324,7 @@ fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Re
             }
         })
         .send()?;
+    terrain_node::wake_peers();
     Ok(())
 }
 

@@ -84,6 +84,7 @@ fn publish(
     sample
         .write_from_fn(|i| measurement_from_f64s(&r.measurements[i]))
         .send()?;
+    terrain_node::wake_peers();
     Ok(())
 }
 

@@ -103,6 +103,7 @@ fn send_plan(
     let mut sample = plans.loan_slice_uninit(payload.len())?;
     *sample.user_header_mut() = *header;
     sample.write_from_slice(payload).send()?;
+    terrain_node::wake_peers();
     Ok(())
 }
 

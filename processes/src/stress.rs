@@ -252,6 +252,8 @@ fn run_point(args: &StressArgs, p: &Point) -> anyhow::Result<PointResult> {
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string())?;
     let bus = Bus::new(&domain, Role::Stress.name())?;
+    // Its captures and requests wake the processes under test at once, as the executor's do.
+    let _wake = terrain_node::open_wake(&bus)?;
     let result = drive(
         args,
         p,
@@ -476,6 +478,8 @@ fn measure(
                 pose: [next(), next(), ALTITUDE_M],
                 capture_ns: monotonic_ns(),
             })?;
+            terrain_node::wake_peers();
+            terrain_node::wake_peers();
             sent += 1;
         }
         drain(sent, &mut fused, &mut late, &mut plans_got, &mut plan_index)?;
@@ -493,6 +497,7 @@ fn measure(
         frames: sent,
         ..StatusEvent::new(status::DONE, Role::Stress)
     })?;
+    terrain_node::wake_peers();
     // Let the probes write their logs, and fusion finish what it had (bounded).
     let t_end = Instant::now();
     while t_end.elapsed() < Duration::from_secs(10)

@@ -69,6 +69,7 @@ impl Process for Coverage<'_> {
                 ..PlanHeader::default()
             };
             sample.write_from_slice(&payload).send()?;
+            terrain_node::wake_peers();
             tracing::info!(
                 "coverage-planner: plan {} sent ({:.1} s)",
                 r.plan,

@@ -247,6 +247,7 @@ impl Exec {
             remaining_budget_s: budget - t_s,
         };
         self.ports.requests.send_copy(r)?;
+        terrain_node::wake_peers();
         self.last_request = Some(r);
         Ok(())
     }
@@ -278,6 +279,7 @@ impl Exec {
             pose: c.pose,
             capture_ns: monotonic_ns(),
         })?;
+        terrain_node::wake_peers();
         Ok(())
     }
 
@@ -326,6 +328,7 @@ impl Exec {
             planned: t.planned,
             reported: t.reported,
         })?;
+        terrain_node::wake_peers();
         Ok(())
     }
 
@@ -357,6 +360,7 @@ impl Exec {
                 Some(Role::Planner) => {
                     if let (Some(r), Phase::Waiting) = (self.last_request, &self.flight.phase) {
                         self.ports.requests.send_copy(r)?;
+                        terrain_node::wake_peers();
                         tracing::info!(
                             "executor: planner restarted: asked again for plan {}",
                             r.plan
@@ -369,6 +373,7 @@ impl Exec {
                     }
                     if let Some(r) = self.report {
                         self.ports.reports.send_copy(r)?;
+                        terrain_node::wake_peers();
                     }
                     for st in self.statuses.clone() {
                         self.send_status(&st)?;
@@ -563,6 +568,7 @@ impl Exec {
             camera_triggers: t.camera_triggers,
         };
         self.ports.reports.send_copy(report)?;
+        terrain_node::wake_peers();
         self.report = Some(report);
         if !self.statuses.iter().any(|s| s.kind == status::DONE) {
             self.flight.phase = Phase::Done;

@@ -108,7 +108,8 @@ fn default_resume_s() -> f64 {
     10.0
 }
 fn default_link_timeout_s() -> f64 {
-    1.5
+    // Autopilots beat at 1 Hz: one lost heartbeat must not end a mission.
+    3.5
 }
 fn default_reconnect_s() -> f64 {
     10.0

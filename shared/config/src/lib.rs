@@ -217,7 +217,7 @@ mod tests {
 
     #[test]
     fn pipeline_keys_are_checked() {
-        let e = with(|t| t.replace("poll_ms = 1.0", "poll_ms = 0.0")).unwrap_err();
+        let e = with(|t| t.replace("poll_ms = 20.0", "poll_ms = 0.0")).unwrap_err();
         assert!(e.to_string().contains("`pipeline.poll_ms` = 0"), "{e}");
         let e = with(|t| format!("{t}\n[pipeline.commands]\nmapper = [\"x\"]\n")).unwrap_err();
         assert!(e.to_string().contains("`pipeline.commands.mapper`"), "{e}");

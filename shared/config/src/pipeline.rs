@@ -12,7 +12,9 @@ pub const PROCESS_ROLES: &[&str] = &["ingest", "fusion", "planner", "executor", 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineConfig {
-    /// How long each process sleeps between polls of its services, milliseconds.
+    /// The longest a waiting process sleeps before it polls its services again, milliseconds.
+    /// A process that publishes wakes its peers at once (the `wake` event), so this only bounds
+    /// the wait for a peer that never wakes anyone; idle processes sleep this long.
     #[serde(default = "default_poll_ms")]
     pub poll_ms: f64,
     /// How long the launcher and the executor wait for every process to come up, seconds.
@@ -83,7 +85,7 @@ fn default_linger_s() -> f64 {
 }
 
 fn default_poll_ms() -> f64 {
-    1.0
+    20.0
 }
 
 fn default_startup_timeout_s() -> f64 {

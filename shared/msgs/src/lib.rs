@@ -25,6 +25,7 @@
 //! | `status` | [`StatusEvent`] | executor (mission events), every process (STARTED), recorder (FINISHED) -> everyone |
 //! | `tracking` | [`TrackingSample`] | executor -> recorder |
 //! | `executor_report` | [`ExecutorReport`] | executor -> recorder |
+//! | `wake` | an iceoryx2 event service (no payload) | every publisher -> every waiting process |
 //!
 //! # Quality of service
 //!
@@ -92,10 +93,12 @@ pub enum Service {
     Status,
     Tracking,
     ExecutorReport,
+    /// An event service, not a stream: publishers notify it so that waiting peers wake.
+    Wake,
 }
 
 impl Service {
-    pub const ALL: [Service; 10] = [
+    pub const ALL: [Service; 11] = [
         Service::Capture,
         Service::Measurements,
         Service::Frames,
@@ -106,6 +109,7 @@ impl Service {
         Service::Status,
         Service::Tracking,
         Service::ExecutorReport,
+        Service::Wake,
     ];
 
     /// The last part of the service name.
@@ -121,6 +125,7 @@ impl Service {
             Service::Status => "status",
             Service::Tracking => "tracking",
             Service::ExecutorReport => "executor_report",
+            Service::Wake => "wake",
         }
     }
 

@@ -27,6 +27,9 @@
 //! SIGINT and SIGTERM end the sleep: the loop returns [`Outcome::Interrupted`].
 
 pub mod bus;
+mod wake;
+
+pub use wake::{Wake, open_wake, wake_peers};
 
 use bus::{Bus, Pub, Sub, stream_publisher, subscriber};
 use clap::{Args, Parser, ValueEnum};
@@ -319,6 +322,7 @@ pub struct Node {
     status_pub: Option<Pub<StatusEvent>>,
     status_sub: Sub<StatusEvent>,
     done: Option<Done>,
+    wake: Wake,
 }
 
 impl Node {
@@ -332,7 +336,9 @@ impl Node {
             Role::Probe => None,
             _ => Some(stream_publisher(&bus.status()?, "status")?),
         };
+        let wake = open_wake(&bus)?;
         Ok(Self {
+            wake,
             role,
             poll: common.poll(config),
             ending: Ending::new(state.is_some(), config),
@@ -363,6 +369,7 @@ impl Node {
             anyhow::bail!("{}: this role does not publish status", self.role);
         };
         p.send_copy(event)?;
+        wake_peers();
         Ok(())
     }
 
@@ -402,9 +409,20 @@ impl Node {
         self.done
     }
 
-    /// Sleeps one cycle; false once SIGINT or SIGTERM arrived.
+    /// Sleeps until a peer publishes (see [`wake_peers`]) or `pipeline.poll_ms` passes; false
+    /// once per SIGINT or SIGTERM.
     pub fn wait(&self) -> bool {
-        self.bus.wait(self.poll)
+        self.wait_at_most(self.poll)
+    }
+
+    /// [`Node::wait`], but never longer than `max`.
+    pub fn wait_at_most(&self, max: Duration) -> bool {
+        if let Err(e) = self.wake.wait(max.min(self.poll)) {
+            // A signal cut the wait short (the check below reads it), or the event broke:
+            // then this is a short nap, and polling goes on.
+            tracing::debug!("{}: wake wait: {e:?}", self.role);
+        }
+        self.bus.wait(Duration::ZERO)
     }
 
     /// Waits for `cond`, polling every cycle; Err on timeout, Ok(false) on a signal.

@@ -176,7 +176,7 @@ impl Flight<'_> {
             self.last_heartbeat_sent = Some(Instant::now());
         }
         self.exec.service()?;
-        let go_on = self.exec.node.wait();
+        let go_on = self.exec.node.wait_at_most(Duration::from_millis(1));
         self.vehicle.pump_until(deadline)?;
         self.exec.flight.tally = self.vehicle.tally;
         Ok(go_on)
