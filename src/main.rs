@@ -3,6 +3,7 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use std::path::{Path, PathBuf};
+use terrain_config::footprint::{Footprint, Workload};
 use terrain_config::{Config, KernelKind, NoiseModel};
 
 #[derive(Parser, Debug)]
@@ -246,7 +247,15 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::CheckConfig { file } => {
             let config = Config::load(&file)?;
+            // The heaviest command: the whole pipeline, its state folder and a run directory.
+            let f = fits(
+                &config,
+                Workload::Mission,
+                Some(Path::new("runs")),
+                Some(&std::env::temp_dir()),
+            )?;
             print!("{}", config.to_toml_string());
+            eprintln!("{}", fit_summary(&f));
             Ok(())
         }
         Command::Survey {
@@ -258,6 +267,8 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = config.load()?;
             let pose_list = terrain_record::poses::read_poses(&poses)?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/survey-{seed}")));
+            let frames = pose_list.len() as u64;
+            fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
             let report =
                 terrain_ipp::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
                     tracing::info!("{line}")
@@ -296,6 +307,7 @@ fn run(cli: Cli) -> Result<()> {
             cfg.validate()?;
             let out =
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/sim-{}-{seed}", planner.name())));
+            fits(&cfg, Workload::Sim, Some(&out), None)?;
             let report = terrain_ipp::sim::run(&cfg, planner, seed, &out, &mut |line| {
                 tracing::info!("{line}")
             })?;
@@ -342,6 +354,13 @@ fn run(cli: Cli) -> Result<()> {
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(format!("runs/mission-{}-{seed}", planner.name()))
             });
+            // The launcher keeps the processes' state folders in the temporary directory.
+            fits(
+                &cfg,
+                Workload::Mission,
+                Some(&out),
+                Some(&std::env::temp_dir()),
+            )?;
             let args = terrain_processes::launcher::MissionArgs {
                 config: cfg,
                 clock,
@@ -384,6 +403,13 @@ fn run(cli: Cli) -> Result<()> {
                     map_cells,
                 }]
             };
+            for p in &points {
+                // A point the stress test itself refuses is reported by it, naming its option.
+                if let Ok((c, _)) = terrain_processes::stress::point_config(&base, p) {
+                    let probes = planners as u64;
+                    fits(&c, Workload::Stress { probes }, Some(&out), None)?;
+                }
+            }
             let args = terrain_processes::stress::StressArgs {
                 base,
                 points,
@@ -409,6 +435,30 @@ fn run(cli: Cli) -> Result<()> {
             noise,
         } => bench(&config, trials, &methods, out, jobs, seed_base, noise),
     }
+}
+
+/// Refuses a config that would not fit this machine's memory or disk, before anything is
+/// allocated.
+fn fits(
+    cfg: &Config,
+    workload: Workload,
+    run_dir: Option<&Path>,
+    state_dir: Option<&Path>,
+) -> Result<Footprint> {
+    Ok(terrain_node::fit::check(cfg, workload, run_dir, state_dir)?)
+}
+
+fn fit_summary(f: &Footprint) -> String {
+    use terrain_config::footprint::{human, total};
+    format!(
+        "estimate: memory {} (of which shared memory written {}), shared memory reserved {}, \
+         state folder {}, run directory {}",
+        human(total(&f.memory)),
+        human(total(&f.shared_resident)),
+        human(total(&f.shared_memory)),
+        human(total(&f.state_dir)),
+        human(total(&f.run_dir))
+    )
 }
 
 fn print_sim_report(r: &terrain_ipp::sim::SimReport) {
@@ -496,6 +546,11 @@ fn bench(
             .map(|n| n.get())
             .unwrap_or(1)
     });
+    let workload = Workload::Bench {
+        jobs: jobs.min(trials * methods.len()) as u64,
+        runs: (trials * methods.len()) as u64,
+    };
+    fits(&cfg, workload, Some(&out), None)?;
     let spec = BenchSpec {
         config: cfg,
         trials,

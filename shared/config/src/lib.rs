@@ -15,6 +15,7 @@ mod coverage;
 mod error;
 mod executor;
 mod flight;
+pub mod footprint;
 mod gp;
 mod grid;
 mod ground_truth;

@@ -27,6 +27,7 @@
 //! SIGINT and SIGTERM end the sleep: the loop returns [`Outcome::Interrupted`].
 
 pub mod bus;
+pub mod fit;
 
 use bus::{Bus, Pub, Sub, stream_publisher, subscriber};
 use clap::{Args, Parser, ValueEnum};

@@ -1,0 +1,567 @@
+//! What a config needs of the machine, estimated before anything is allocated: memory (process
+//! heaps and iceoryx2 shared memory) and disk (state folder and run directory). Pure arithmetic
+//! on the config; the caller supplies the shared-memory segments (the bus knows its QoS) and
+//! compares the result with what the machine has ([`Footprint::check`]).
+//!
+//! The dominant term is the covariance: n^2 f64 for n = `grid.rows` x `grid.cols` cells. The
+//! copies of it each process holds at its peak are counted in [`copies`]; docs/PERFORMANCE.md
+//! gives the whole formula.
+
+use std::fmt;
+
+use crate::Config;
+
+/// Bytes of one f64.
+const F64: u128 = 8;
+/// Code, stacks, allocator slack and small buffers of one process besides what is counted.
+pub const PROCESS_BASE_BYTES: u128 = 24 << 20;
+/// Plots, CSVs and summaries of a run directory besides the arrays and per-frame rows.
+const RUN_DIR_BASE_BYTES: u128 = 8 << 20;
+/// One row of measurements.csv (frame, cell block, value, variance, pose), bytes.
+const MEASUREMENT_ROW_BYTES: u128 = 96;
+/// The planner's pre-summed boxes are built only while they stay below this (objective/gain.rs).
+const PLANNER_BOXES_MAX_BYTES: u128 = 256 << 20;
+
+/// How many n x n f64 matrices a process holds at its peak.
+pub mod copies {
+    /// Fusion: the covariance; writing a checkpoint copies it into the record, encodes it and
+    /// frames the encoding (restoring holds the file, the decoded record and the prior: fewer).
+    pub const FUSION: u128 = 4;
+    /// A planner: its copy of the snapshot's covariance, Q = P D_I P and the columns it is made
+    /// of, and the interleaved (P, Q) pairs of the gain (two values per cell pair).
+    pub const PLANNER: u128 = 5;
+    /// A planner's pre-summed boxes (two interleaved n x n pairs) when they fit their cap.
+    pub const PLANNER_BOXES: u128 = 4;
+    /// The recorder: the final map it copies out of shared memory, and the map of `sim`.
+    pub const MAP: u128 = 1;
+}
+
+/// Which command the estimate is for: they run different processes and write different files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Workload {
+    /// `mission`: the five pipeline processes, shared memory, the state folder, a run directory.
+    Mission,
+    /// `sim`: one process (map, planner, recorder) and a run directory.
+    Sim,
+    /// `survey`: one process fusing given poses (no planner) and a run directory.
+    Survey { frames: u64 },
+    /// `bench`: `jobs` simulated missions at once, `runs` run directories in all.
+    Bench { jobs: u64, runs: u64 },
+    /// `stress`: fusion, ingest, the planner and `probes` snapshot holders, no run directory
+    /// beyond CSVs and plots.
+    Stress { probes: u64 },
+}
+
+/// An iceoryx2 publisher's quality of service, as far as it sizes the data segment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    pub max_subscribers: u64,
+    pub subscriber_buffer: u64,
+    pub subscriber_borrowed: u64,
+    pub history: u64,
+    pub publisher_loans: u64,
+}
+
+impl Qos {
+    /// Samples iceoryx2 reserves per publisher: every subscriber may hold a full buffer and its
+    /// borrowed samples, the history keeps its own, and the publisher may hold its loans.
+    pub fn samples(&self) -> u64 {
+        self.max_subscribers * (self.subscriber_buffer + self.subscriber_borrowed)
+            + self.history
+            + self.publisher_loans
+    }
+}
+
+/// One service's data segments: each publisher reserves `qos.samples()` chunks of
+/// `chunk_bytes` (virtual: tmpfs pages exist only once written).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub service: String,
+    pub publishers: u64,
+    pub qos: Qos,
+    /// One sample: iceoryx2's header, the user header and the payload, aligned.
+    pub chunk_bytes: u64,
+    /// Subscribers connected during the run (not the maximum the service allows).
+    pub subscribers: u64,
+    /// Bytes a publisher writes into one chunk at most (headers included).
+    pub written_bytes: u64,
+}
+
+/// Bookkeeping the pool allocator keeps per chunk (its free-list index).
+pub const SEGMENT_CHUNK_OVERHEAD: u128 = 4;
+
+/// tmpfs allocates shared memory a page at a time.
+const PAGE: u128 = 4096;
+
+impl Segment {
+    /// The data segments' size: what iceoryx2 reserves (the files in /dev/shm).
+    pub fn bytes(&self) -> u128 {
+        self.publishers as u128
+            * self.qos.samples() as u128
+            * (self.chunk_bytes as u128 + SEGMENT_CHUNK_OVERHEAD)
+    }
+
+    /// What can become resident: the pool hands the most recently freed chunk out first, so
+    /// only the chunks in use at once are ever written: the history, what each connected
+    /// subscriber may buffer and borrow, and the publisher's loans; each to its written pages.
+    pub fn resident_bytes(&self) -> u128 {
+        let q = self.qos;
+        let in_use = (q.history
+            + self.subscribers * (q.subscriber_buffer + q.subscriber_borrowed)
+            + q.publisher_loans)
+            .min(q.samples());
+        let (chunk, written) = (self.chunk_bytes as u128, self.written_bytes as u128);
+        let pages = if written >= chunk {
+            // Whole chunks, side by side.
+            (in_use as u128 * chunk).div_ceil(PAGE)
+        } else {
+            // The start of each chunk, which may straddle one more page.
+            in_use as u128 * (written.div_ceil(PAGE) + 1)
+        };
+        self.publishers as u128 * pages * PAGE
+    }
+}
+
+/// One term of an estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Part {
+    pub what: String,
+    pub bytes: u128,
+}
+
+fn part(what: impl Into<String>, bytes: u128) -> Part {
+    Part {
+        what: what.into(),
+        bytes,
+    }
+}
+
+/// Where the bytes go: memory (heaps plus the shared memory written), the shared memory
+/// reserved (address space and /dev/shm files) and written (it has to fit /dev/shm), and the
+/// two folders written.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Footprint {
+    pub memory: Vec<Part>,
+    pub shared_memory: Vec<Part>,
+    pub shared_resident: Vec<Part>,
+    pub state_dir: Vec<Part>,
+    pub run_dir: Vec<Part>,
+}
+
+/// Sum of a list of parts.
+pub fn total(parts: &[Part]) -> u128 {
+    parts.iter().map(|p| p.bytes).sum()
+}
+
+/// Cells one capture measures at most: the footprint at the highest altitude, within the map.
+pub fn cells_per_frame(cfg: &Config) -> u128 {
+    let n = cfg.cells() as u128;
+    let h = cfg.flight.altitude_max_m;
+    let res = cfg.grid.resolution_m;
+    let side = |fov_deg: f64, cells: usize| {
+        let metres = 2.0 * h * (fov_deg.to_radians() / 2.0).tan();
+        // Saturating float-to-int: a huge footprint is capped by the map below.
+        ((metres / res).ceil() as u128 + 1).min(cells as u128)
+    };
+    (side(cfg.sensor.fov_x_deg, cfg.grid.cols) * side(cfg.sensor.fov_y_deg, cfg.grid.rows)).min(n)
+}
+
+/// Captures of one mission: the budget at the camera rate (plus the first).
+pub fn frames(cfg: &Config) -> u128 {
+    // Less a hair so 200 s at 0.15 Hz is 30 frames, not 31 from rounding.
+    (cfg.flight.budget_s * cfg.flight.camera_rate_hz - 1e-9)
+        .ceil()
+        .max(0.0) as u128
+        + 1
+}
+
+/// One fused frame in fusion's journal (and the recorder's log): the mean and variances after
+/// it and its measurements (six f64 each).
+pub fn journal_frame_bytes(cfg: &Config) -> u128 {
+    (2 * cfg.cells() as u128 + 6 * cells_per_frame(cfg)) * F64 + 64
+}
+
+impl Footprint {
+    /// The estimate of `cfg` under `workload`; `segments`: the shared memory the pipeline's
+    /// publishers reserve at this grid (ignored by the single-process commands).
+    pub fn estimate(cfg: &Config, workload: Workload, segments: &[Segment]) -> Self {
+        let n = cfg.cells() as u128;
+        let cov = n * n * F64;
+        let planner_boxes = if 2 * cov * 2 <= PLANNER_BOXES_MAX_BYTES {
+            copies::PLANNER_BOXES * cov
+        } else {
+            0
+        };
+        let planner = copies::PLANNER * cov + planner_boxes;
+        let frames_n = match workload {
+            Workload::Survey { frames } => frames as u128,
+            _ => frames(cfg),
+        };
+        let run_dir = |runs: u128| {
+            vec![
+                part("map_cov.npy", runs * (cov + 128)),
+                part(
+                    "per-frame CSV rows",
+                    runs * frames_n * cells_per_frame(cfg) * MEASUREMENT_ROW_BYTES,
+                ),
+                part("plots and summaries", runs * RUN_DIR_BASE_BYTES),
+            ]
+        };
+        let shm: Vec<Part> = segments
+            .iter()
+            .map(|s| part(format!("shared memory `{}`", s.service), s.bytes()))
+            .collect();
+        let resident: Vec<Part> = segments
+            .iter()
+            .map(|s| {
+                part(
+                    format!("shared memory `{}` written", s.service),
+                    s.resident_bytes(),
+                )
+            })
+            .collect();
+        let mut f = Footprint::default();
+        match workload {
+            Workload::Mission | Workload::Stress { .. } => {
+                f.memory.push(part(
+                    "fusion: covariance and checkpoint copies",
+                    copies::FUSION * cov,
+                ));
+                f.memory.push(part("planner: covariance copies", planner));
+                let processes = if let Workload::Stress { probes } = workload {
+                    3 + probes as u128
+                } else {
+                    f.memory
+                        .push(part("recorder: final map", copies::MAP * cov));
+                    5
+                };
+                f.memory.push(part(
+                    "process code and buffers",
+                    processes * PROCESS_BASE_BYTES,
+                ));
+                f.shared_memory = shm;
+                f.shared_resident = resident;
+                f.memory.extend(f.shared_resident.iter().cloned());
+                if workload == Workload::Mission {
+                    f.state_dir = vec![
+                        // The checkpoint and the temporary file that replaces it.
+                        part("fusion checkpoints", 2 * (cov + n * F64 + 256)),
+                        part(
+                            "fusion journal and recorder log",
+                            2 * frames_n * journal_frame_bytes(cfg),
+                        ),
+                    ];
+                    f.run_dir = run_dir(1);
+                }
+            }
+            Workload::Sim => {
+                f.memory.push(part("map covariance", copies::MAP * cov));
+                f.memory.push(part("planner: covariance copies", planner));
+                f.memory
+                    .push(part("process code and buffers", PROCESS_BASE_BYTES));
+                f.run_dir = run_dir(1);
+            }
+            Workload::Survey { .. } => {
+                f.memory.push(part("map covariance", copies::MAP * cov));
+                f.memory
+                    .push(part("process code and buffers", PROCESS_BASE_BYTES));
+                f.run_dir = run_dir(1);
+            }
+            Workload::Bench { jobs, runs } => {
+                let jobs = jobs.max(1) as u128;
+                f.memory.push(part(
+                    format!("{jobs} missions at once: map covariances"),
+                    jobs * copies::MAP * cov,
+                ));
+                f.memory.push(part(
+                    format!("{jobs} missions at once: planner covariance copies"),
+                    jobs * planner,
+                ));
+                f.memory
+                    .push(part("process code and buffers", jobs * PROCESS_BASE_BYTES));
+                f.run_dir = run_dir(runs.max(1) as u128);
+            }
+        }
+        f
+    }
+
+    /// Compares the estimate with what the machine has; the refusal names the grid keys, the
+    /// bytes needed (biggest parts first) and the bytes available.
+    pub fn check(&self, cfg: &Config, machine: &Machine) -> Result<(), DoesNotFit> {
+        let mut short = Vec::new();
+        let mut need = |what: &str, parts: Vec<Part>, available: Option<u128>| {
+            let needed = total(&parts);
+            if let Some(available) = available
+                && needed > available
+            {
+                short.push(Shortfall {
+                    what: what.to_string(),
+                    needed,
+                    available,
+                    parts,
+                });
+            }
+        };
+        need("memory (MemAvailable)", self.memory.clone(), machine.memory);
+        need(
+            "shared memory (/dev/shm)",
+            self.shared_resident.clone(),
+            machine.shared_memory,
+        );
+        match (&machine.state_disk, &machine.run_disk) {
+            // One file system holds both folders: they share its free space.
+            (Some(s), Some(r)) if s.device == r.device => need(
+                &format!("disk ({} and {})", s.path, r.path),
+                [self.state_dir.clone(), self.run_dir.clone()].concat(),
+                Some(s.available),
+            ),
+            (s, r) => {
+                if let Some(s) = s {
+                    need(
+                        &format!("disk ({})", s.path),
+                        self.state_dir.clone(),
+                        Some(s.available),
+                    );
+                }
+                if let Some(r) = r {
+                    need(
+                        &format!("disk ({})", r.path),
+                        self.run_dir.clone(),
+                        Some(r.available),
+                    );
+                }
+            }
+        }
+        if short.is_empty() {
+            Ok(())
+        } else {
+            Err(DoesNotFit {
+                rows: cfg.grid.rows,
+                cols: cfg.grid.cols,
+                short,
+            })
+        }
+    }
+}
+
+/// A file system's free space for an unprivileged writer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Disk {
+    /// The folder asked about (shown in messages).
+    pub path: String,
+    /// Identifies the file system, so two folders on one are counted together.
+    pub device: u64,
+    pub available: u128,
+}
+
+/// What the machine has; `None`: not known (not checked).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Machine {
+    pub memory: Option<u128>,
+    pub shared_memory: Option<u128>,
+    pub state_disk: Option<Disk>,
+    pub run_disk: Option<Disk>,
+}
+
+/// One resource the estimate exceeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shortfall {
+    pub what: String,
+    pub needed: u128,
+    pub available: u128,
+    pub parts: Vec<Part>,
+}
+
+/// The refusal: the config would not fit this machine.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DoesNotFit {
+    pub rows: usize,
+    pub cols: usize,
+    pub short: Vec<Shortfall>,
+}
+
+/// Bytes with a decimal unit, for people.
+pub fn human(bytes: u128) -> String {
+    let units = ["B", "kB", "MB", "GB", "TB", "PB", "EB"];
+    let mut v = bytes as f64;
+    let mut u = 0;
+    while v >= 1000.0 && u + 1 < units.len() {
+        v /= 1000.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{v:.1} {}", units[u])
+    }
+}
+
+impl std::error::Error for DoesNotFit {}
+
+impl fmt::Display for DoesNotFit {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "config keys `grid.rows` = {} and `grid.cols` = {} ({} cells): the map does not fit this machine:",
+            self.rows,
+            self.cols,
+            self.rows as u128 * self.cols as u128
+        )?;
+        for s in &self.short {
+            let mut parts = s.parts.clone();
+            parts.sort_by_key(|p| std::cmp::Reverse(p.bytes));
+            let biggest: Vec<String> = parts
+                .iter()
+                .filter(|p| p.bytes > 0)
+                .take(3)
+                .map(|p| format!("{} {}", p.what, human(p.bytes)))
+                .collect();
+            write!(
+                f,
+                "\n  {}: needs {} bytes ({}; biggest: {}) but {} bytes ({}) are available",
+                s.what,
+                s.needed,
+                human(s.needed),
+                biggest.join(", "),
+                s.available,
+                human(s.available)
+            )?;
+        }
+        write!(f, "\n  use a smaller or coarser grid")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(rows: usize, cols: usize) -> Config {
+        let mut c = Config::paper_sim();
+        c.grid.rows = rows;
+        c.grid.cols = cols;
+        c
+    }
+
+    fn snapshot(n: u64) -> Segment {
+        let qos = Qos {
+            max_subscribers: 8,
+            subscriber_buffer: 1,
+            subscriber_borrowed: 2,
+            history: 1,
+            publisher_loans: 2,
+        };
+        let chunk_bytes = (n + n * n) * 8 + 128;
+        Segment {
+            service: "snapshot".into(),
+            publishers: 1,
+            qos,
+            chunk_bytes,
+            subscribers: 2,
+            written_bytes: chunk_bytes,
+        }
+    }
+
+    #[test]
+    fn samples_follow_the_reservation_rule() {
+        let q = Qos {
+            max_subscribers: 16,
+            subscriber_buffer: 256,
+            subscriber_borrowed: 2,
+            history: 0,
+            publisher_loans: 2,
+        };
+        assert_eq!(q.samples(), 4130);
+        assert_eq!(snapshot(1600).qos.samples(), 27);
+        // Of the 27 reserved, history 1 + 2 subscribers x 3 + 2 loans can be written.
+        let s = snapshot(1600);
+        assert_eq!(s.bytes(), 27 * (s.chunk_bytes as u128 + 4));
+        assert_eq!(
+            s.resident_bytes(),
+            (9 * s.chunk_bytes as u128).div_ceil(4096) * 4096
+        );
+    }
+
+    #[test]
+    fn the_paper_mission_is_dominated_by_the_snapshot_and_the_planner() {
+        let c = Config::paper_sim();
+        let f = Footprint::estimate(&c, Workload::Mission, &[snapshot(1600)]);
+        let cov = 1600u128 * 1600 * 8;
+        let mem = total(&f.memory);
+        // Fusion 4, planner 5 + 4 boxes, recorder 1 covariance, plus 9 snapshot samples.
+        assert_eq!(
+            mem,
+            14 * cov + 5 * PROCESS_BASE_BYTES + snapshot(1600).resident_bytes()
+        );
+        assert_eq!(total(&f.shared_memory), snapshot(1600).bytes());
+        assert!(total(&f.state_dir) > 2 * cov);
+        assert!(total(&f.run_dir) > cov);
+    }
+
+    #[test]
+    fn a_400_by_400_grid_is_refused_naming_keys_and_bytes() {
+        let c = grid(400, 400);
+        let f = Footprint::estimate(&c, Workload::Sim, &[]);
+        let machine = Machine {
+            memory: Some(8 << 30),
+            ..Default::default()
+        };
+        let e = f.check(&c, &machine).unwrap_err();
+        let msg = e.to_string();
+        for want in [
+            "`grid.rows` = 400",
+            "`grid.cols` = 400",
+            "memory (MemAvailable): needs ",
+            "planner: covariance copies 1.0 TB",
+            &format!("but {} bytes", 8u128 << 30),
+        ] {
+            assert!(msg.contains(want), "{want:?} missing from: {msg}");
+        }
+        // No boxes at this size: 1 map + 5 planner copies of 204.8 GB.
+        assert_eq!(e.short[0].needed, 6 * 204_800_000_000 + PROCESS_BASE_BYTES);
+    }
+
+    #[test]
+    fn folders_on_one_file_system_share_its_space() {
+        let c = Config::paper_sim();
+        let f = Footprint::estimate(&c, Workload::Mission, &[]);
+        let (s, r) = (total(&f.state_dir), total(&f.run_dir));
+        let disk = |device, available| Disk {
+            path: format!("/d{device}"),
+            device,
+            available,
+        };
+        let apart = Machine {
+            state_disk: Some(disk(1, s)),
+            run_disk: Some(disk(2, r)),
+            ..Default::default()
+        };
+        assert!(f.check(&c, &apart).is_ok());
+        let together = Machine {
+            state_disk: Some(disk(1, s + r - 1)),
+            run_disk: Some(disk(1, s + r - 1)),
+            ..Default::default()
+        };
+        let e = f.check(&c, &together).unwrap_err();
+        assert!(e.to_string().contains("disk (/d1 and /d1)"), "{e}");
+        assert!(f.check(&c, &Machine::default()).is_ok());
+    }
+
+    #[test]
+    fn frames_and_journal_follow_the_budget_and_the_camera() {
+        let mut c = Config::paper_sim();
+        assert_eq!(frames(&c), 31);
+        c.flight.budget_s = 3600.0;
+        c.flight.camera_rate_hz = 10.0;
+        assert_eq!(frames(&c), 36_001);
+        let per_frame = journal_frame_bytes(&c);
+        assert!((2 * 1600 * 8..=8 * 1600 * 8 + 64).contains(&per_frame));
+        let f = Footprint::estimate(&c, Workload::Mission, &[]);
+        assert!(total(&f.state_dir) > 2 * 36_001 * 2 * 1600 * 8);
+    }
+
+    #[test]
+    fn human_units() {
+        assert_eq!(human(999), "999 B");
+        assert_eq!(human(204_800_000_000), "204.8 GB");
+    }
+}
