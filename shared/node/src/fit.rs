@@ -235,32 +235,35 @@ mod tests {
     use crate::bus::Bus;
     use iceoryx2::prelude::PortFactory as _;
 
+    use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
+
+    fn qos_of(c: &StaticConfig, loans: usize) -> Qos {
+        Qos {
+            max_subscribers: c.max_subscribers() as u64,
+            subscriber_buffer: c.subscriber_max_buffer_size() as u64,
+            subscriber_borrowed: c.subscriber_max_borrowed_samples() as u64,
+            history: c.history_size() as u64,
+            publisher_loans: loans as u64,
+        }
+    }
+
     /// The QoS mirrored here is the one the bus opens its services with.
     #[test]
     fn mirrored_qos_matches_the_services_the_bus_opens() {
         let domain = format!("fitqos{}", std::process::id());
+        let loans = crate::bus::domain_config(&domain)
+            .unwrap()
+            .defaults
+            .publish_subscribe
+            .publisher_max_loaned_samples;
         let bus = Bus::new(&domain, "fit").unwrap();
         let snap = bus.snapshots().unwrap();
-        let c = snap.static_config();
-        let seen = Qos {
-            max_subscribers: c.max_subscribers() as u64,
-            subscriber_buffer: c.subscriber_max_buffer_size() as u64,
-            subscriber_borrowed: c.subscriber_max_borrowed_samples() as u64,
-            history: c.history_size() as u64,
-            publisher_loans: PUBLISHER_LOANS,
-        };
-        assert_eq!(seen, SNAPSHOT_QOS);
+        assert_eq!(qos_of(snap.static_config(), loans), SNAPSHOT_QOS);
         let frames = bus.frames().unwrap();
-        let c = frames.static_config();
-        let seen = Qos {
-            max_subscribers: c.max_subscribers() as u64,
-            subscriber_buffer: c.subscriber_max_buffer_size() as u64,
-            subscriber_borrowed: c.subscriber_max_borrowed_samples() as u64,
-            history: c.history_size() as u64,
-            publisher_loans: PUBLISHER_LOANS,
-        };
-        assert_eq!(seen, STREAM_QOS);
-        drop((snap, frames, bus));
+        assert_eq!(qos_of(frames.static_config(), loans), STREAM_QOS);
+        let plans = bus.plans().unwrap();
+        assert_eq!(qos_of(plans.static_config(), loans), STREAM_QOS);
+        drop((snap, frames, plans, bus));
         crate::bus::close_domain(&domain);
     }
 
