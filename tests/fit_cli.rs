@@ -89,6 +89,40 @@ fn a_400_by_400_grid_is_refused_by_check_config_sim_and_mission() {
 }
 
 #[test]
+fn survey_bench_and_stress_refuse_it_too() {
+    let dir = scratch("fit", "others");
+    let config = big_config(&dir);
+    let poses = dir.join("p.csv");
+    std::fs::write(&poses, "x,y,altitude\n0,0,4\n").unwrap();
+    let poses = poses.to_string_lossy().into_owned();
+    let runs = [
+        ("survey", vec!["--poses", poses.as_str()]),
+        ("bench", vec!["--trials", "1", "--methods", "lattice"]),
+        // Stress sizes its own square map of the config's resolution.
+        ("stress", vec!["--map-cells", "160000"]),
+    ];
+    for (command, args) in runs {
+        let out = dir.join(command);
+        let o = terrain_ipp()
+            .arg(command)
+            .arg("--config")
+            .arg(&config)
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_refused(&o);
+        assert!(
+            !out.exists(),
+            "{command} wrote {} before refusing",
+            out.display()
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn the_presets_fit() {
     for preset in ["configs/paper-sim.toml", "configs/quick.toml"] {
         let o = terrain_ipp()
