@@ -165,16 +165,49 @@ pub fn memory_available() -> Option<u128> {
         .parse()
         .ok()?;
     let mut available = kb * 1024;
-    let read = |f: &str| {
-        std::fs::read_to_string(Path::new("/sys/fs/cgroup").join(f))
-            .ok()
-            .and_then(|s| s.trim().parse::<u128>().ok())
+    // The process's own cgroup, as a systemd unit's MemoryMax or a container's limit sets it:
+    // v2 (the `0::` line) or v1 (the `memory` controller's line).
+    let cgroups = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
+    let path = |prefix: &str| {
+        cgroups
+            .lines()
+            .find_map(|l| l.strip_prefix(prefix))
+            .map(|p| p.trim_start_matches('/').to_string())
     };
-    // "max" (no limit) does not parse: then only MemAvailable counts.
-    if let (Some(max), Some(current)) = (read("memory.max"), read("memory.current")) {
-        available = available.min(max.saturating_sub(current));
+    let root = Path::new("/sys/fs/cgroup");
+    let limits = [
+        path("0::").map(|p| (root.join(p), "memory.max", "memory.current")),
+        path(&format!("{}:memory:", v1_memory_id(&cgroups))).map(|p| {
+            (
+                root.join("memory").join(p),
+                "memory.limit_in_bytes",
+                "memory.usage_in_bytes",
+            )
+        }),
+    ];
+    for (dir, max, current) in limits.into_iter().flatten() {
+        let read = |f: &str| {
+            std::fs::read_to_string(dir.join(f))
+                .ok()
+                .and_then(|s| s.trim().parse::<u128>().ok())
+        };
+        // "max" (no limit) does not parse: then only MemAvailable counts.
+        if let (Some(max), Some(current)) = (read(max), read(current)) {
+            available = available.min(max.saturating_sub(current));
+        }
     }
     Some(available)
+}
+
+/// The hierarchy id of the v1 memory controller in /proc/self/cgroup (`4:memory:/...`).
+fn v1_memory_id(cgroups: &str) -> &str {
+    cgroups
+        .lines()
+        .find_map(|l| {
+            let (id, rest) = l.split_once(':')?;
+            rest.starts_with("memory:").then_some(id)
+        })
+        .unwrap_or("-")
 }
 
 /// The nearest folder of `path` that exists (a run directory is created later).
@@ -274,6 +307,13 @@ mod tests {
         let d = m.run_disk.expect("the run directory's file system");
         assert!(d.available > 0);
         assert_eq!(d.path, "target/not-yet/run");
+    }
+
+    #[test]
+    fn the_v1_memory_controller_is_found_by_name() {
+        let v1 = "9:name=systemd:/\n4:memory:/job/7\n1:cpu:/\n0::/\n";
+        assert_eq!(v1_memory_id(v1), "4");
+        assert_eq!(v1_memory_id("0::/user.slice\n"), "-");
     }
 
     #[test]
