@@ -51,6 +51,26 @@ fn assert_refused(o: &Output) {
     }
 }
 
+/// `terrain-ipp COMMAND --config CONFIG ARGS --out DIR/COMMAND` is refused and writes nothing.
+fn assert_command_refused(command: &str, config: &Path, args: &[&str], dir: &Path) {
+    let out = dir.join(command);
+    let o = terrain_ipp()
+        .arg(command)
+        .arg("--config")
+        .arg(config)
+        .args(args)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_refused(&o);
+    assert!(
+        !out.exists(),
+        "{command} wrote {} before refusing",
+        out.display()
+    );
+}
+
 #[test]
 fn a_400_by_400_grid_is_refused_by_check_config_sim_and_mission() {
     let dir = scratch("fit", "big");
@@ -69,21 +89,7 @@ fn a_400_by_400_grid_is_refused_by_check_config_sim_and_mission() {
         stderr(&o)
     );
     for command in ["sim", "mission"] {
-        let out = dir.join(command);
-        let o = terrain_ipp()
-            .arg(command)
-            .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert_refused(&o);
-        assert!(
-            !out.exists(),
-            "{command} wrote {} before refusing",
-            out.display()
-        );
+        assert_command_refused(command, &config, &[], &dir);
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -102,22 +108,7 @@ fn survey_bench_and_stress_refuse_it_too() {
         ("stress", vec!["--map-cells", "160000"]),
     ];
     for (command, args) in runs {
-        let out = dir.join(command);
-        let o = terrain_ipp()
-            .arg(command)
-            .arg("--config")
-            .arg(&config)
-            .args(args)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert_refused(&o);
-        assert!(
-            !out.exists(),
-            "{command} wrote {} before refusing",
-            out.display()
-        );
+        assert_command_refused(command, &config, &args, &dir);
     }
     std::fs::remove_dir_all(&dir).ok();
 }
