@@ -27,6 +27,7 @@
 //! SIGINT and SIGTERM end the sleep: the loop returns [`Outcome::Interrupted`].
 
 pub mod bus;
+pub mod fit;
 mod wake;
 
 pub use wake::{Wake, open_wake, wake_peers};
