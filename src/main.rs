@@ -135,6 +135,17 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Remove what dead launchers left behind (state folders, iceoryx2 files in shared memory);
+    /// a running mission's are never touched. `mission` does the same when it starts.
+    Clean {
+        /// The config whose `pipeline.state_root` holds the state folders (default: the built-in
+        /// defaults' root).
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Print what would be removed and why, remove nothing.
+        #[arg(long)]
+        dry_run: bool,
+    },
     /// Latency stress test: the real ingest, fusion and planner processes and K snapshot-holding
     /// probes under a synthetic camera load; per-hop latency percentiles, throughput, CPU and
     /// peak RSS per process (stress.csv, latency-*.png).
@@ -354,6 +365,25 @@ fn run(cli: Cli) -> Result<()> {
             };
             let report = terrain_processes::launcher::run_mission(&args)?;
             print_mission_report(&report.out)?;
+            Ok(())
+        }
+        Command::Clean { config, dry_run } => {
+            use terrain_processes::launcher;
+            let root = launcher::state_root(&config.load()?.pipeline)?;
+            let found = launcher::clean(&root, dry_run);
+            for f in &found {
+                println!("{}", f.describe(dry_run));
+            }
+            let dead = found.iter().filter(|f| f.removed()).count();
+            let failed = found.iter().map(|f| f.failed.len()).sum::<usize>();
+            println!(
+                "{dead} dead launcher(s) {} (state root {})",
+                if dry_run { "found" } else { "cleaned up" },
+                root.display()
+            );
+            if failed > 0 {
+                bail!("{failed} path(s) could not be removed");
+            }
             Ok(())
         }
         Command::VehicleSim { args } => terrain_vehicle_sim::run(&args),

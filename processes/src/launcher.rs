@@ -120,18 +120,306 @@ pub struct MissionReport {
 }
 
 /// Runs a mission to the end. Errors name the process that failed and its exit status.
+///
+/// First removes what dead launchers left behind (see [`clean`]), then makes this mission's
+/// state folder `<state root>/<domain>` (mode 0700) and records in it who owns the domain,
+/// before anything of the domain exists in shared memory.
 pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
+    let root = state_root(&args.config.pipeline)?;
+    for found in clean(&root, false) {
+        if found.removed() {
+            tracing::warn!("mission: {}", found.describe(false));
+        }
+    }
     let domain = fresh_domain();
-    let work = std::env::temp_dir().join(format!("terrain-ipp-{domain}"));
-    std::fs::create_dir_all(&work).with_context(|| format!("create {}", work.display()))?;
+    let work = root.join(&domain);
+    private_dir(&work)?;
+    write_owner(&work)?;
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, args.config.to_toml_string())
         .with_context(|| format!("write {}", config_path.display()))?;
     let state = work.join("state");
-    std::fs::create_dir_all(&state).with_context(|| format!("create {}", state.display()))?;
+    private_dir(&state)?;
     let result = launch(args, &domain, &config_path, &state);
     let _ = std::fs::remove_dir_all(&work);
     result
+}
+
+/// Where state folders live: `pipeline.state_root`, else [`default_state_root`].
+pub fn state_root(pipeline: &terrain_config::PipelineConfig) -> anyhow::Result<PathBuf> {
+    let root = match &pipeline.state_root {
+        Some(r) => r.clone(),
+        None => {
+            let xdg = std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from);
+            // SAFETY: geteuid has no preconditions and cannot fail.
+            let uid = unsafe { libc::geteuid() };
+            let run_writable = uid == 0 && {
+                // SAFETY: a NUL-terminated literal path; access only reads it.
+                unsafe { libc::access(c"/run".as_ptr(), libc::W_OK) == 0 }
+            };
+            default_state_root(xdg.as_deref(), uid, run_writable, &std::env::temp_dir())
+        }
+    };
+    if !root.exists() {
+        if let Some(parent) = root.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("pipeline.state_root: create {}", parent.display()))?;
+        }
+        private_dir(&root).context("pipeline.state_root")?;
+    }
+    let meta = std::fs::symlink_metadata(&root)
+        .with_context(|| format!("pipeline.state_root: {}", root.display()))?;
+    if !meta.is_dir() {
+        anyhow::bail!(
+            "pipeline.state_root = {}: not a directory (a link is refused too)",
+            root.display()
+        );
+    }
+    Ok(root)
+}
+
+/// The state root a system service would use: the user's runtime directory, else `/run` for
+/// root, else a per-user folder in the temporary directory (per user, so no other user can make
+/// it first).
+pub fn default_state_root(
+    xdg_runtime_dir: Option<&Path>,
+    uid: u32,
+    run_writable: bool,
+    temp_dir: &Path,
+) -> PathBuf {
+    match xdg_runtime_dir {
+        Some(x) if x.is_absolute() => x.join("terrain-ipp"),
+        _ if uid == 0 && run_writable => PathBuf::from("/run/terrain-ipp"),
+        _ => temp_dir.join(format!("terrain-ipp-{uid}")),
+    }
+}
+
+/// Creates a folder (not its parents) readable by its owner only; an existing one must be a
+/// folder of ours and is made 0700.
+fn private_dir(path: &Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _, PermissionsExt as _};
+    match std::fs::DirBuilder::new().mode(0o700).create(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(e).with_context(|| format!("create {}", path.display())),
+    }
+    let meta =
+        std::fs::symlink_metadata(path).with_context(|| format!("inspect {}", path.display()))?;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if !meta.is_dir() || meta.uid() != me {
+        anyhow::bail!(
+            "{}: not a folder owned by uid {me} (owner {}); refusing to keep state there",
+            path.display(),
+            meta.uid()
+        );
+    }
+    // The umask may have taken bits from the mode: set it exactly.
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o700))
+        .with_context(|| format!("chmod 0700 {}", path.display()))
+}
+
+/// The file in a state folder that names the launcher owning the domain.
+const OWNER_FILE: &str = "owner";
+
+/// A process's start time in clock ticks since boot (`/proc/PID/stat` field 22) and whether it
+/// has exited (a zombie: dead, not yet reaped); None when there is no such process.
+fn proc_start(pid: u32) -> Option<(u64, bool)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) may hold spaces and parentheses: count from its last `)`.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let exited = matches!(fields.first(), Some(&"Z") | Some(&"X"));
+    Some((fields.get(19)?.parse().ok()?, exited))
+}
+
+/// Records this launcher (pid and start time) as the owner of the state folder's domain;
+/// written whole or not at all.
+fn write_owner(dir: &Path) -> anyhow::Result<()> {
+    let pid = std::process::id();
+    let (start, _) =
+        proc_start(pid).with_context(|| format!("read /proc/{pid}/stat (own start time)"))?;
+    let tmp = dir.join(format!("{OWNER_FILE}.tmp"));
+    std::fs::write(&tmp, format!("pid {pid}\nstart {start}\n"))
+        .with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, dir.join(OWNER_FILE))
+        .with_context(|| format!("write {}", dir.join(OWNER_FILE).display()))
+}
+
+/// Reads an owner record: (pid, start time).
+fn read_owner(dir: &Path) -> Option<(u32, u64)> {
+    let text = std::fs::read_to_string(dir.join(OWNER_FILE)).ok()?;
+    let mut pid = None;
+    let mut start = None;
+    for line in text.lines() {
+        match line.split_once(' ') {
+            Some(("pid", v)) => pid = v.trim().parse().ok(),
+            Some(("start", v)) => start = v.trim().parse().ok(),
+            _ => {}
+        }
+    }
+    Some((pid?, start?))
+}
+
+/// The launcher pid in a domain name made by [`fresh_domain`] (`tipp<pid>x<hex>`, the stress
+/// tool adds `s`); None for any other name.
+fn domain_pid(domain: &str) -> Option<u32> {
+    let (pid, tail) = domain.strip_prefix("tipp")?.split_once('x')?;
+    let tail = tail.strip_suffix('s').unwrap_or(tail);
+    let hex = !tail.is_empty() && tail.bytes().all(|b| b.is_ascii_hexdigit());
+    (hex && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| pid.parse().ok())
+        .flatten()
+}
+
+/// Why a domain's launcher is dead, or None while it may be alive. With an owner record the
+/// start time tells a reused pid from the launcher; without one (a folder being made, or an
+/// older launcher's) only the pid in the domain name is known, and a running process of that
+/// pid keeps the domain.
+fn launcher_gone(domain: &str, folder: Option<&Path>) -> Option<String> {
+    let pid = domain_pid(domain)?;
+    match folder.and_then(read_owner) {
+        Some((pid, start)) => match proc_start(pid) {
+            None => Some(format!("its launcher (pid {pid}) is gone")),
+            Some((_, true)) => Some(format!("its launcher (pid {pid}) has exited")),
+            Some((now, false)) if now != start => Some(format!(
+                "its launcher (pid {pid}, started at tick {start}) is gone; pid {pid} is now \
+                 another process (started at tick {now})"
+            )),
+            Some(_) => None,
+        },
+        None => match proc_start(pid) {
+            None => Some(format!("no owner record and no process {pid}")),
+            Some((_, true)) => Some(format!("no owner record and process {pid} has exited")),
+            Some(_) => None,
+        },
+    }
+}
+
+/// A domain found by [`clean`], and what was (or would be) done with it.
+#[derive(Debug, Clone)]
+pub struct Leftover {
+    pub domain: String,
+    /// Why it is dead, or why it was kept.
+    pub reason: String,
+    /// Its state folders and iceoryx2 files: removed, or to be removed on a dry run (empty when
+    /// kept).
+    pub paths: Vec<PathBuf>,
+    /// Paths that could not be removed, with the error.
+    pub failed: Vec<(PathBuf, String)>,
+    pub kept: bool,
+}
+
+impl Leftover {
+    /// Whether anything of a dead launcher was found.
+    pub fn removed(&self) -> bool {
+        !self.kept && !self.paths.is_empty()
+    }
+
+    /// One paragraph for the log or the terminal.
+    pub fn describe(&self, dry_run: bool) -> String {
+        if self.kept {
+            return format!("kept domain {}: {}", self.domain, self.reason);
+        }
+        let verb = if dry_run { "would remove" } else { "removed" };
+        let mut s = format!("domain {}: {}", self.domain, self.reason);
+        for p in &self.paths {
+            s.push_str(&format!("\n  {verb} {}", p.display()));
+        }
+        for (p, e) in &self.failed {
+            s.push_str(&format!("\n  could not remove {}: {e}", p.display()));
+        }
+        s
+    }
+}
+
+/// Finds the domains of dead launchers and removes (unless `dry_run`) their state folders, in
+/// `root` and the temporary directory's older `terrain-ipp-<domain>` form, and their iceoryx2
+/// files. A domain stays while its launcher may be running or any of its iceoryx2 nodes is not
+/// known to be dead (processes still stopping after their launcher died); such domains are
+/// listed with `kept` set.
+pub fn clean(root: &Path, dry_run: bool) -> Vec<Leftover> {
+    use std::collections::BTreeMap;
+    let mut folders: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
+    let mut scan = |dir: &Path, prefix: &str| {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(domain) = name.strip_prefix(prefix)
+                && domain_pid(domain).is_some()
+                && e.file_type().is_ok_and(|t| t.is_dir())
+            {
+                folders
+                    .entry(domain.to_string())
+                    .or_default()
+                    .push(e.path());
+            }
+        }
+    };
+    scan(root, "");
+    scan(&std::env::temp_dir(), "terrain-ipp-");
+    let mut domains: Vec<String> = terrain_node::bus::domains_on_disk("tipp")
+        .into_iter()
+        .filter(|d| domain_pid(d).is_some())
+        .collect();
+    domains.extend(folders.keys().cloned());
+    domains.sort();
+    domains.dedup();
+    let mut found = Vec::new();
+    for domain in domains {
+        let dirs = folders.remove(&domain).unwrap_or_default();
+        let owner_dir = dirs.iter().find(|d| d.join(OWNER_FILE).exists());
+        let Some(reason) = launcher_gone(&domain, owner_dir.or(dirs.first()).map(|d| &**d)) else {
+            found.push(Leftover {
+                reason: "its launcher is running".into(),
+                domain,
+                paths: Vec::new(),
+                failed: Vec::new(),
+                kept: true,
+            });
+            continue;
+        };
+        match terrain_node::bus::live_nodes(&domain) {
+            Ok(0) => {}
+            live => {
+                let why = match live {
+                    Ok(n) => format!("{reason}, but {n} of its processes may still run"),
+                    Err(e) => format!("{reason}, but its processes cannot be listed: {e}"),
+                };
+                found.push(Leftover {
+                    domain,
+                    reason: why,
+                    paths: Vec::new(),
+                    failed: Vec::new(),
+                    kept: true,
+                });
+                continue;
+            }
+        }
+        let mut paths = dirs;
+        paths.extend(terrain_node::bus::domain_files(&domain));
+        let mut failed = Vec::new();
+        if !dry_run {
+            for d in paths.iter().filter(|p| p.is_dir()) {
+                if let Err(e) = std::fs::remove_dir_all(d)
+                    && e.kind() != std::io::ErrorKind::NotFound
+                {
+                    failed.push((d.clone(), e.to_string()));
+                }
+            }
+            close_domain(&domain);
+            for f in terrain_node::bus::domain_files(&domain) {
+                failed.push((f, "still there after cleaning the domain".into()));
+            }
+        }
+        found.push(Leftover {
+            domain,
+            reason,
+            paths,
+            failed,
+            kept: false,
+        });
+    }
+    found
 }
 
 fn command_for(
@@ -197,6 +485,14 @@ fn launch(
 ) -> anyhow::Result<MissionReport> {
     // The launcher's own node gives it iceoryx2's SIGINT/SIGTERM handling.
     let bus = Bus::new(domain, Role::Launcher.name())?;
+    // Before any other process opens the domain: its management segment is world-writable.
+    match terrain_node::bus::restrict_domain_files(domain) {
+        Ok(changed) if !changed.is_empty() => {
+            tracing::debug!("mission: made {changed:?} owner-only");
+        }
+        Ok(_) => {}
+        Err(e) => tracing::warn!("mission: cannot restrict the domain's files: {e}"),
+    }
     let pipeline = &args.config.pipeline;
     let t0 = Instant::now();
     let mut procs: Vec<Proc> = Vec::new();
@@ -386,4 +682,86 @@ fn launch(
         out: args.out.clone(),
         domain: domain.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_state_root_is_where_a_service_keeps_runtime_state() {
+        let tmp = Path::new("/tmp");
+        let xdg = Some(Path::new("/run/user/1000"));
+        assert_eq!(
+            default_state_root(xdg, 1000, false, tmp),
+            Path::new("/run/user/1000/terrain-ipp")
+        );
+        assert_eq!(
+            default_state_root(None, 0, true, tmp),
+            Path::new("/run/terrain-ipp")
+        );
+        assert_eq!(
+            default_state_root(None, 0, false, tmp),
+            Path::new("/tmp/terrain-ipp-0")
+        );
+        assert_eq!(
+            default_state_root(None, 1000, false, tmp),
+            Path::new("/tmp/terrain-ipp-1000")
+        );
+        // A relative runtime directory is not trusted.
+        assert_eq!(
+            default_state_root(Some(Path::new("run")), 1000, false, tmp),
+            Path::new("/tmp/terrain-ipp-1000")
+        );
+    }
+
+    #[test]
+    fn only_launcher_domains_name_a_pid() {
+        assert_eq!(domain_pid("tipp123x4fa0"), Some(123));
+        assert_eq!(domain_pid("tipp123x4fa0s"), Some(123));
+        assert_eq!(domain_pid(&fresh_domain()), Some(std::process::id()));
+        for other in [
+            "tipp",
+            "tippx12",
+            "tipp12x",
+            "tipp12xzz",
+            "bustypes12",
+            "tipp1a2x3",
+        ] {
+            assert_eq!(domain_pid(other), None, "{other}");
+        }
+    }
+
+    #[test]
+    fn an_owner_record_tells_a_live_launcher_from_a_reused_pid() {
+        let dir = std::env::temp_dir().join(format!("tipp-owner-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        private_dir(&dir).unwrap();
+        let me = std::process::id();
+        let domain = format!("tipp{me}x1");
+        write_owner(&dir).unwrap();
+        assert_eq!(launcher_gone(&domain, Some(&dir)), None);
+        // The same pid with another start time: a process that reused the launcher's pid.
+        let (start, _) = proc_start(me).unwrap();
+        std::fs::write(
+            dir.join(OWNER_FILE),
+            format!("pid {me}\nstart {}\n", start + 1),
+        )
+        .unwrap();
+        let why = launcher_gone(&domain, Some(&dir)).unwrap();
+        assert!(why.contains("is now another process"), "{why}");
+        // No owner record: the running pid in the name keeps the domain.
+        std::fs::remove_file(dir.join(OWNER_FILE)).unwrap();
+        assert_eq!(launcher_gone(&domain, Some(&dir)), None);
+        // A process that has exited and been reaped.
+        let mut child = Command::new("true").spawn().unwrap();
+        let pid = child.id();
+        child.wait().unwrap();
+        let why = launcher_gone(&format!("tipp{pid}x1"), None).unwrap();
+        assert!(why.contains(&format!("no process {pid}")), "{why}");
+        use std::os::unix::fs::PermissionsExt as _;
+        let mode = std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o700);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

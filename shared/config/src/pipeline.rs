@@ -49,6 +49,11 @@ pub struct PipelineConfig {
     /// catch up, unless the recorder reports FINISHED first.
     #[serde(default = "default_linger_s")]
     pub linger_s: f64,
+    /// Where the launcher keeps each mission's state folder (`<root>/<domain>`, mode 0700).
+    /// Unset: `$XDG_RUNTIME_DIR/terrain-ipp`, else `/run/terrain-ipp` when running as root, else
+    /// a per-user folder in the temporary directory (see docs/ARCHITECTURE.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_root: Option<std::path::PathBuf>,
 }
 
 /// The launcher's answer to a dead process.
@@ -103,6 +108,7 @@ impl Default for PipelineConfig {
             fsync: false,
             gap_timeout_s: default_gap_timeout_s(),
             linger_s: default_linger_s(),
+            state_root: None,
         }
     }
 }
@@ -129,6 +135,15 @@ impl PipelineConfig {
         positive_count("pipeline.checkpoint_every", self.checkpoint_every as usize)?;
         positive("pipeline.gap_timeout_s", self.gap_timeout_s)?;
         positive("pipeline.linger_s", self.linger_s)?;
+        if let Some(root) = &self.state_root
+            && !root.is_absolute()
+        {
+            return Err(ConfigError::invalid(
+                "pipeline.state_root",
+                root.display(),
+                "must be an absolute path (every process of a mission resolves it alike)",
+            ));
+        }
         for (role, cmd) in &self.commands {
             if !PROCESS_ROLES.contains(&role.as_str()) {
                 return Err(ConfigError::invalid(

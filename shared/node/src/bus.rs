@@ -331,16 +331,28 @@ pub fn cleanup_domain(domain: &str) -> Result<usize, BusError> {
     Ok(cleaned)
 }
 
-/// Files of a domain left in the iceoryx2 directories (shared memory and the node/service
-/// registry), for checking that a mission cleaned up after itself.
-pub fn domain_files(domain: &str) -> Vec<std::path::PathBuf> {
-    let prefix = format!("{domain}_");
-    let mut out = Vec::new();
+/// The directories iceoryx2 keeps files in: shared memory, and the node and service registry
+/// (of `config`, and the default one).
+fn iceoryx2_roots(config: Option<&Config>) -> Vec<std::path::PathBuf> {
     let mut roots = vec![std::path::PathBuf::from("/dev/shm")];
-    if let Ok(c) = domain_config(domain) {
+    if let Some(c) = config {
         roots.push(std::path::PathBuf::from(c.global.root_path().to_string()));
     }
+    roots.push(std::path::PathBuf::from(
+        Config::default().global.root_path().to_string(),
+    ));
     roots.push(std::path::PathBuf::from("/tmp/iceoryx2"));
+    roots.sort();
+    roots.dedup();
+    roots
+}
+
+/// Every file below `roots` whose name `keep` accepts, sorted.
+fn files_below(
+    roots: Vec<std::path::PathBuf>,
+    keep: impl Fn(&str) -> bool,
+) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
     for root in roots {
         let mut stack = vec![root];
         while let Some(dir) = stack.pop() {
@@ -349,9 +361,10 @@ pub fn domain_files(domain: &str) -> Vec<std::path::PathBuf> {
             };
             for e in entries.flatten() {
                 let path = e.path();
-                if path.is_dir() {
+                // Never follow a link out of the iceoryx2 directories.
+                if e.file_type().is_ok_and(|t| t.is_dir()) {
                     stack.push(path);
-                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                } else if keep(&e.file_name().to_string_lossy()) {
                     out.push(path);
                 }
             }
@@ -360,6 +373,63 @@ pub fn domain_files(domain: &str) -> Vec<std::path::PathBuf> {
     out.sort();
     out.dedup();
     out
+}
+
+/// Files of a domain left in the iceoryx2 directories (shared memory and the node/service
+/// registry), for checking that a mission cleaned up after itself.
+pub fn domain_files(domain: &str) -> Vec<std::path::PathBuf> {
+    let prefix = format!("{domain}_");
+    let config = domain_config(domain).ok();
+    files_below(iceoryx2_roots(config.as_ref()), |name| {
+        name.starts_with(&prefix)
+    })
+}
+
+/// Domains whose name starts with `prefix` and that have files in the iceoryx2 directories
+/// (a domain's files are named `<domain>_...`).
+pub fn domains_on_disk(prefix: &str) -> std::collections::BTreeSet<String> {
+    files_below(iceoryx2_roots(None), |name| name.starts_with(prefix))
+        .iter()
+        .filter_map(|p| {
+            let name = p.file_name()?.to_string_lossy().into_owned();
+            name.split_once('_').map(|(d, _)| d.to_string())
+        })
+        .collect()
+}
+
+/// Nodes of a domain that may still be running: alive, or in a state this process cannot
+/// judge (another user's, or half created). Dead nodes do not count.
+pub fn live_nodes(domain: &str) -> Result<usize, BusError> {
+    let config = domain_config(domain)?;
+    let mut live = 0;
+    Node::<Svc>::list(&config, |state| {
+        if !matches!(state, NodeState::Dead(_)) {
+            live += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(err(format!("list nodes of domain `{domain}`")))?;
+    Ok(live)
+}
+
+/// Takes group and world access away from this user's files of a domain. iceoryx2 0.10 creates
+/// the domain's global management segment with mode 0666 whatever its configuration says;
+/// every process of a mission runs as the launcher's user, which needs owner access only.
+/// Returns the files changed.
+pub fn restrict_domain_files(domain: &str) -> std::io::Result<Vec<std::path::PathBuf>> {
+    use std::os::unix::fs::{MetadataExt as _, PermissionsExt as _};
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let mut changed = Vec::new();
+    for f in domain_files(domain) {
+        let meta = std::fs::symlink_metadata(&f)?;
+        let mode = meta.mode() & 0o7777;
+        if meta.file_type().is_file() && meta.uid() == me && mode & 0o077 != 0 {
+            std::fs::set_permissions(&f, std::fs::Permissions::from_mode(mode & 0o700))?;
+            changed.push(f);
+        }
+    }
+    Ok(changed)
 }
 
 /// Ends a domain once none of its processes runs any more: cleans dead nodes, then removes the
