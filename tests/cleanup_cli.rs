@@ -4,6 +4,7 @@
 mod common;
 
 use common::*;
+use std::ffi::OsStr;
 use std::io::{BufRead, BufReader};
 use std::os::unix::fs::PermissionsExt as _;
 use std::os::unix::process::ExitStatusExt as _;
@@ -16,6 +17,23 @@ static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+}
+
+/// Waits for this test's turn; returns its scratch folder, its state root (not yet made) and
+/// the quick preset with that root.
+fn take_turn(
+    name: &str,
+) -> (
+    std::sync::MutexGuard<'static, ()>,
+    PathBuf,
+    PathBuf,
+    PathBuf,
+) {
+    let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let d = scratch("terrain-cleanup", name);
+    let root = d.join("state-root");
+    let config = config_with_root(&d, &root);
+    (turn, d, root, config)
 }
 
 /// The quick preset with its state folders under `root`.
@@ -41,20 +59,14 @@ fn start_mission(
     out: &Path,
     budget_s: &str,
 ) -> (Child, String, std::thread::JoinHandle<Vec<String>>) {
-    let mut child = bin()
-        .args([
-            "mission",
-            "--clock",
-            "realtime",
-            "--budget-s",
-            budget_s,
-            "--config",
-        ])
-        .arg(config)
-        .arg("--out")
-        .arg(out)
-        .stdout(Stdio::null())
+    let (config, out) = (config.as_os_str(), out.as_os_str());
+    let args = ["mission", "--clock", "realtime", "--budget-s", budget_s];
+    let mut cmd = bin();
+    cmd.args(args)
+        .args([OsStr::new("--config"), config, OsStr::new("--out"), out]);
+    let mut child = cmd
         .stderr(Stdio::piped())
+        .stdout(Stdio::null())
         .spawn()
         .unwrap();
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
@@ -114,10 +126,7 @@ fn mode(p: &Path) -> u32 {
 
 #[test]
 fn clean_removes_a_killed_launchers_leftovers_and_keeps_a_live_mission() {
-    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let d = scratch("terrain-cleanup", "clean");
-    let root = d.join("state-root");
-    let config = config_with_root(&d, &root);
+    let (_turn, d, root, config) = take_turn("clean");
     let (mut live, live_domain, live_log) = start_mission(&config, &d.join("live"), "20");
     let dead = kill_a_launcher(&config, &d.join("dead"));
 
@@ -196,10 +205,7 @@ fn clean_removes_a_killed_launchers_leftovers_and_keeps_a_live_mission() {
 
 #[test]
 fn the_next_mission_removes_a_killed_launchers_leftovers() {
-    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let d = scratch("terrain-cleanup", "next");
-    let root = d.join("state-root");
-    let config = config_with_root(&d, &root);
+    let (_turn, d, root, config) = take_turn("next");
     let dead = kill_a_launcher(&config, &d.join("dead"));
     assert!(root.join(&dead).exists());
     assert!(!terrain_node::bus::domain_files(&dead).is_empty());

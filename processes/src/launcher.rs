@@ -691,28 +691,19 @@ mod tests {
     #[test]
     fn the_default_state_root_is_where_a_service_keeps_runtime_state() {
         let tmp = Path::new("/tmp");
-        let xdg = Some(Path::new("/run/user/1000"));
-        assert_eq!(
-            default_state_root(xdg, 1000, false, tmp),
-            Path::new("/run/user/1000/terrain-ipp")
-        );
-        assert_eq!(
-            default_state_root(None, 0, true, tmp),
-            Path::new("/run/terrain-ipp")
-        );
-        assert_eq!(
-            default_state_root(None, 0, false, tmp),
-            Path::new("/tmp/terrain-ipp-0")
-        );
-        assert_eq!(
-            default_state_root(None, 1000, false, tmp),
-            Path::new("/tmp/terrain-ipp-1000")
-        );
-        // A relative runtime directory is not trusted.
-        assert_eq!(
-            default_state_root(Some(Path::new("run")), 1000, false, tmp),
-            Path::new("/tmp/terrain-ipp-1000")
-        );
+        let user = Some(Path::new("/run/user/1000"));
+        // (XDG_RUNTIME_DIR, uid, /run writable) -> root; a relative runtime directory is
+        // not trusted.
+        let cases = [
+            (user, 1000, false, "/run/user/1000/terrain-ipp"),
+            (None, 0, true, "/run/terrain-ipp"),
+            (None, 0, false, "/tmp/terrain-ipp-0"),
+            (None, 1000, true, "/tmp/terrain-ipp-1000"),
+            (Some(Path::new("run")), 1000, false, "/tmp/terrain-ipp-1000"),
+        ];
+        for (xdg, uid, run, want) in cases {
+            assert_eq!(default_state_root(xdg, uid, run, tmp), Path::new(want));
+        }
     }
 
     #[test]
