@@ -369,7 +369,8 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Clean { config, dry_run } => {
             use terrain_processes::launcher;
-            let root = launcher::state_root(&config.load()?.pipeline)?;
+            // A root that does not exist holds no state folders; clean still frees shared memory.
+            let root = launcher::state_root_path(&config.load()?.pipeline);
             let found = launcher::clean(&root, dry_run);
             for f in &found {
                 println!("{}", f.describe(dry_run));

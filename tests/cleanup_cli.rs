@@ -206,6 +206,8 @@ fn clean_removes_a_killed_launchers_leftovers_and_keeps_a_live_mission() {
 #[test]
 fn the_next_mission_removes_a_killed_launchers_leftovers() {
     let (_turn, d, root, config) = take_turn("next");
+    clean(&config, true);
+    assert!(!root.exists(), "clean makes no state root");
     let dead = kill_a_launcher(&config, &d.join("dead"));
     assert!(root.join(&dead).exists());
     assert!(!terrain_node::bus::domain_files(&dead).is_empty());

@@ -145,21 +145,10 @@ pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
     result
 }
 
-/// Where state folders live: `pipeline.state_root`, else [`default_state_root`].
+/// Where state folders live: `pipeline.state_root`, else [`default_state_root`]. Made (0700,
+/// with its parents) when missing.
 pub fn state_root(pipeline: &terrain_config::PipelineConfig) -> anyhow::Result<PathBuf> {
-    let root = match &pipeline.state_root {
-        Some(r) => r.clone(),
-        None => {
-            let xdg = std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from);
-            // SAFETY: geteuid has no preconditions and cannot fail.
-            let uid = unsafe { libc::geteuid() };
-            let run_writable = uid == 0 && {
-                // SAFETY: a NUL-terminated literal path; access only reads it.
-                unsafe { libc::access(c"/run".as_ptr(), libc::W_OK) == 0 }
-            };
-            default_state_root(xdg.as_deref(), uid, run_writable, &std::env::temp_dir())
-        }
-    };
+    let root = state_root_path(pipeline);
     if !root.exists() {
         if let Some(parent) = root.parent() {
             std::fs::create_dir_all(parent)
@@ -176,6 +165,23 @@ pub fn state_root(pipeline: &terrain_config::PipelineConfig) -> anyhow::Result<P
         );
     }
     Ok(root)
+}
+
+/// Where state folders live, without making anything.
+pub fn state_root_path(pipeline: &terrain_config::PipelineConfig) -> PathBuf {
+    match &pipeline.state_root {
+        Some(r) => r.clone(),
+        None => {
+            let xdg = std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from);
+            // SAFETY: geteuid has no preconditions and cannot fail.
+            let uid = unsafe { libc::geteuid() };
+            let run_writable = uid == 0 && {
+                // SAFETY: a NUL-terminated literal path; access only reads it.
+                unsafe { libc::access(c"/run".as_ptr(), libc::W_OK) == 0 }
+            };
+            default_state_root(xdg.as_deref(), uid, run_writable, &std::env::temp_dir())
+        }
+    }
 }
 
 /// The state root a system service would use: the user's runtime directory, else `/run` for
