@@ -263,7 +263,9 @@ fn run(cli: Cli) -> Result<()> {
                 &config,
                 Workload::Mission,
                 Some(Path::new("runs")),
-                Some(&std::env::temp_dir()),
+                Some(&terrain_processes::launcher::state_root_path(
+                    &config.pipeline,
+                )),
             )?;
             print!("{}", config.to_toml_string());
             eprintln!("{}", fit_summary(&f));
@@ -365,12 +367,12 @@ fn run(cli: Cli) -> Result<()> {
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(format!("runs/mission-{}-{seed}", planner.name()))
             });
-            // The launcher keeps the processes' state folders in the temporary directory.
+            // The launcher keeps the processes' state folders under the state root.
             fits(
                 &cfg,
                 Workload::Mission,
                 Some(&out),
-                Some(&std::env::temp_dir()),
+                Some(&terrain_processes::launcher::state_root_path(&cfg.pipeline)),
             )?;
             let args = terrain_processes::launcher::MissionArgs {
                 config: cfg,
