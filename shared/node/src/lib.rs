@@ -23,8 +23,9 @@
 //!
 //! Each cycle [`run`] reads the status service (noting DONE and FINISHED for [`Ending`]) and
 //! hands every event to [`Process::on_status`], asks [`Process::may_exit`], calls
-//! [`Process::step`], and sleeps one `pipeline.poll_ms` unless the step asks to go again.
-//! SIGINT and SIGTERM end the sleep: the loop returns [`Outcome::Interrupted`].
+//! [`Process::step`], and unless the step asks to go again waits until a peer publishes (the
+//! `wake` event, [`wake_peers`]) or `pipeline.poll_ms` passes. SIGINT and SIGTERM end the wait:
+//! the loop returns [`Outcome::Interrupted`].
 
 pub mod bus;
 pub mod fit;
