@@ -132,9 +132,7 @@ pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
         }
     }
     let domain = fresh_domain();
-    let work = root.join(&domain);
-    private_dir(&work)?;
-    write_owner(&work)?;
+    let work = claim_state_folder(&args.config.pipeline, &domain)?;
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, args.config.to_toml_string())
         .with_context(|| format!("write {}", config_path.display()))?;
@@ -237,6 +235,18 @@ fn proc_start(pid: u32) -> Option<(u64, bool)> {
     let fields: Vec<&str> = rest.split_whitespace().collect();
     let exited = matches!(fields.first(), Some(&"Z") | Some(&"X"));
     Some((fields.get(19)?.parse().ok()?, exited))
+}
+
+/// Makes `<state root>/<domain>` (mode 0700) and records this process as the domain's owner,
+/// so that `clean` leaves it alone while this process lives and removes it once it is dead.
+pub fn claim_state_folder(
+    pipeline: &terrain_config::PipelineConfig,
+    domain: &str,
+) -> anyhow::Result<PathBuf> {
+    let work = state_root(pipeline)?.join(domain);
+    private_dir(&work)?;
+    write_owner(&work)?;
+    Ok(work)
 }
 
 /// Records this launcher (pid and start time) as the owner of the state folder's domain;

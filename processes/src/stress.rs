@@ -247,8 +247,7 @@ fn spawn_role(
 fn run_point(args: &StressArgs, p: &Point) -> anyhow::Result<PointResult> {
     let (config, batch_cells) = point_config(&args.base, p)?;
     let domain = format!("{}s", crate::launcher::fresh_domain());
-    let work = std::env::temp_dir().join(format!("terrain-ipp-{domain}"));
-    std::fs::create_dir_all(&work)?;
+    let work = crate::launcher::claim_state_folder(&config.pipeline, &domain)?;
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string())?;
     let bus = Bus::new(&domain, Role::Stress.name())?;
