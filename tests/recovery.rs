@@ -132,8 +132,17 @@ fn kill(pid: i32) {
 
 const ROLES: [&str; 5] = ["ingest", "fusion", "planner", "executor", "recorder"];
 
+/// The missions of this file run one after the other: each kills processes at random moments,
+/// and the restart timing they check is the pipeline's own, not two missions' contention.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
+    let _serial = one_at_a_time();
     let d = scratch("lockstep");
     // Checkpoints every 4 frames, so a restart restores checkpoint + journal tail. A short
     // startup timeout makes a recorder that waits for a report in vain fail fast.
@@ -282,6 +291,7 @@ fn batches(path: &Path) -> Vec<Vec<Measurement>> {
 
 #[test]
 fn fusion_killed_in_a_realtime_flight_restores_every_acknowledged_batch() {
+    let _serial = one_at_a_time();
     let d = scratch("realtime");
     let config_path = root().join("configs/quick.toml");
     let out = d.join("m");
