@@ -106,12 +106,13 @@ impl Vehicle {
 
     fn count_link(&mut self) {
         let c = self.link.counters();
-        let t = &mut self.tally;
-        t.frames_received += c.frames - self.seen.frames;
-        t.garbage_bytes += c.garbage_bytes - self.seen.garbage_bytes;
-        t.crc_errors += c.crc_errors - self.seen.crc_errors;
-        t.unknown_messages += c.unknown_messages - self.seen.unknown_messages;
-        t.malformed += c.malformed - self.seen.malformed;
+        let (t, was) = (&mut self.tally, &self.seen);
+        // The link's counters only grow; saturate anyway so no counter can ever panic.
+        t.frames_received += c.frames.saturating_sub(was.frames);
+        t.garbage_bytes += c.garbage_bytes.saturating_sub(was.garbage_bytes);
+        t.crc_errors += c.crc_errors.saturating_sub(was.crc_errors);
+        t.unknown_messages += c.unknown_messages.saturating_sub(was.unknown_messages);
+        t.malformed += c.malformed.saturating_sub(was.malformed);
         self.seen = c;
     }
 
