@@ -46,9 +46,11 @@ fn a_lattice_mission_gives_four_valid_figures() {
     let config = quick();
     let outcome = fly(&config, PlannerChoice::Lattice, 3, &mut |_| {}).unwrap();
     assert!(
-        outcome.frames.len() >= 3,
+        outcome.log.captures.len() >= 3,
         "the quick mission should capture a few frames"
     );
+    let kept: Vec<&str> = outcome.frames.iter().map(|k| k.which).collect();
+    assert_eq!(kept, ["first", "middle"]);
     let scratch = TempDir::new("full");
     let run = RunDir::create(&scratch.0.join("run")).unwrap();
     mission_figures(&run, &config, &outcome).unwrap();
@@ -65,7 +67,7 @@ fn a_lattice_mission_gives_four_valid_figures() {
 fn short_mission(k: usize) {
     let config = quick();
     let mut o = fly(&config, PlannerChoice::Lattice, 5, &mut |_| {}).unwrap();
-    o.frames.truncate(k);
+    o.frames.retain(|f| f.capture < k);
     o.log.captures.truncate(k);
     o.log.metrics.truncate(k);
     let t = o.log.captures.last().map_or(0.0, |c| c.0);
@@ -77,8 +79,8 @@ fn short_mission(k: usize) {
     keep(&run, &format!("short{k}"));
     check(&run, "path_3d.png", (1000, 800));
     check(&run, "metrics.png", (1440, 880));
-    // Two frames: first (= middle) and end; one frame: first and end; none: the end alone;
-    // plus the ground truth.
+    // Two frames, both before half the budget: first and end; one frame: first and end; none:
+    // the end alone; plus the ground truth.
     let columns = if k == 0 { 2 } else { 3 };
     check(&run, "map_evolution.png", (columns * 560, 2 * 480));
     if k == 0 {

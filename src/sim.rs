@@ -12,7 +12,8 @@ use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
 use terrain_record::summary::SimExtra;
 use terrain_record::{
-    ExecutorRecord, FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord, RunDir, write_outcome,
+    EvolutionPicks, ExecutorRecord, FrameEntry, FrameSnapshot, MissionOutcome, MissionRecord,
+    PlanRecord, RunDir, RunLog, write_outcome,
 };
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
@@ -47,7 +48,15 @@ pub fn fly(
     ));
 
     let truth_values = truth.values.clone();
-    let mut record = MissionRecord::new(planner, seed, truth, prior_metrics, prior_build_s);
+    let mut record = MissionRecord::new(
+        planner,
+        seed,
+        truth,
+        prior_metrics,
+        prior_build_s,
+        EvolutionPicks::new(config.flight.budget_s),
+        RunLog::new(),
+    );
     let mut time = 0.0;
     let mut position = [
         config.flight.start_x_m,
@@ -91,12 +100,22 @@ pub fn fly(
             let fusion_s = tf.elapsed().as_secs_f64();
             let variances = map.variances();
             let m = metrics::compute(&map.mean, &variances, &truth_values, threshold);
-            let snapshot = FrameSnapshot {
+            let snapshot = record.wants_map(t_abs).map(|_| FrameSnapshot {
                 t_s: t_abs,
                 mean: map.mean.clone(),
                 variances,
-            };
-            record.frame(frame, p, &batch, m, snapshot, fusion_s);
+            });
+            record.frame(
+                frame,
+                &batch,
+                FrameEntry {
+                    t_s: t_abs,
+                    pose: p,
+                    metrics: m,
+                    fusion_s,
+                    map: snapshot,
+                },
+            );
             frame += 1;
             times.push(t_abs);
             progress(&format!(

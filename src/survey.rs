@@ -127,8 +127,7 @@ fn survey_into(
     run.write_npy("ground_truth.npy", grid.rows, grid.cols, &truth.values)?;
     run.write_npy("map_mean.npy", grid.rows, grid.cols, &map.mean)?;
     run.write_npy("map_cov.npy", n, n, map.covariance())?;
-    run.write_text("measurements.csv", &log.measurements_csv)?;
-    run.write_text("metrics.csv", &log.metrics_csv)?;
+    log.write_csvs(run)?;
     terrain_record::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
 
     let total: f64 = fusion_s.iter().sum();

@@ -172,7 +172,8 @@ fn the_shared_memory_estimate_matches_a_running_mission() {
     let seen = watch_segments(&mut child);
     assert!(child.wait().unwrap().success());
 
-    let segments = terrain_node::fit::segments(&config, 2);
+    let sizing = terrain_node::bus::Sizing::mission(&config);
+    let segments = terrain_node::fit::segments(&config, &sizing, 2);
     let mut expected: Vec<u128> = segments
         .iter()
         .flat_map(|s: &Segment| {

@@ -318,7 +318,7 @@ fn bad_planner_and_speed_are_clear_errors() {
 #[test]
 fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
     use terrain_msgs::{BatchHeader, CONTRACT_VERSION, WireMeasurement};
-    use terrain_node::bus::{Bus, slice_publisher, subscribers};
+    use terrain_node::bus::{Bus, Sizing, slice_publisher, subscribers};
     let d = scratch("inject");
     let (mut child, mut lines) = spawn_logged(
         bin()
@@ -358,7 +358,8 @@ fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
     ];
     // Kept alive until the mission ends: a dropped publisher takes its unread samples along.
     let intruder = {
-        let bus = Bus::new(&domain, "intruder").unwrap();
+        let quick = terrain_config::Config::load(&root().join("configs/quick.toml")).unwrap();
+        let bus = Bus::new(&domain, "intruder", Sizing::mission(&quick)).unwrap();
         let factory = bus.measurements().unwrap();
         let publisher = slice_publisher(&factory, "intruder", 16, true).unwrap();
         assert!(subscribers(&factory) >= 1);

@@ -10,7 +10,7 @@ use terrain_msgs::{
     BatchHeader, CONTRACT_VERSION, PlanRequest, SnapshotHeader, StatusEvent, WireMeasurement,
     status,
 };
-use terrain_node::bus::{Bus, slice_publisher, stream_publisher, subscriber, subscribers};
+use terrain_node::bus::{Bus, Sizing, slice_publisher, stream_publisher, subscriber, subscribers};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 
@@ -100,7 +100,7 @@ fn fusion_refuses_hostile_batches_and_keeps_what_it_fused() {
     let (config, grid, n) = quick();
     let fusion = spawn("fusion", "configs/quick.toml", &dom, &[]);
     {
-        let bus = Bus::new(&dom, "test").unwrap();
+        let bus = Bus::new(&dom, "test", Sizing::mission(&config)).unwrap();
         // A peer that publishes wakes the others, as the pipeline's processes do.
         let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
@@ -199,7 +199,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
         &["--clock", "realtime"],
     );
     {
-        let bus = Bus::new(&dom, "test").unwrap();
+        let bus = Bus::new(&dom, "test", Sizing::mission(&config)).unwrap();
         // A peer that publishes wakes the others, as the pipeline's processes do.
         let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", n, true).unwrap();
@@ -329,7 +329,7 @@ fn supervised_fusion(
     );
     let mut last: Option<(SnapshotHeader, Vec<f64>)> = None;
     {
-        let bus = Bus::new(dom, "test").unwrap();
+        let bus = Bus::new(dom, "test", Sizing::mission(&quick().0)).unwrap();
         // A peer that publishes wakes the others, as the pipeline's processes do.
         let _wake = terrain_node::open_wake(&bus).unwrap();
         let batches = slice_publisher(&bus.measurements().unwrap(), "test", 256, true).unwrap();

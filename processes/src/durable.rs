@@ -142,6 +142,7 @@ pub fn parse_log<T: DeserializeOwned>(
 pub struct LogWriter {
     file: File,
     path: PathBuf,
+    kind: [u8; 4],
     sync: bool,
     pub records: u64,
 }
@@ -179,6 +180,7 @@ impl LogWriter {
         let writer = Self {
             file,
             path: path.to_path_buf(),
+            kind: *kind,
             sync,
             records: contents.records.len() as u64,
         };
@@ -187,23 +189,14 @@ impl LogWriter {
 
     /// Appends one record with a single write; synced to disk if the log was opened so.
     pub fn append<T: Serialize>(&mut self, record: &T) -> anyhow::Result<()> {
-        let payload = encode(record)?;
-        if payload.len() as u64 > MAX_PAYLOAD {
-            bail!(
-                "{}: record of {} bytes is too large",
-                self.path.display(),
-                payload.len()
-            );
+        let buf = frame_record(&self.path, record)?;
+        let before = self.file.stream_position()?;
+        if let Err(e) = self.file.write_all(&buf) {
+            // A full disk can take part of the record: cut it (a reader would drop it anyway).
+            let _ = self.file.set_len(before);
+            let _ = self.file.seek(SeekFrom::Start(before));
+            return Err(e).with_context(|| format!("append to {}", self.path.display()));
         }
-        let mut buf = Vec::with_capacity(RECORD_HEADER + payload.len());
-        buf.extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        buf.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        let header_crc = crc32fast::hash(&buf[..8]);
-        buf.extend_from_slice(&header_crc.to_le_bytes());
-        buf.extend_from_slice(&payload);
-        self.file
-            .write_all(&buf)
-            .with_context(|| format!("append to {}", self.path.display()))?;
         if self.sync {
             self.file
                 .sync_data()
@@ -216,6 +209,66 @@ impl LogWriter {
     pub fn path(&self) -> &Path {
         &self.path
     }
+
+    /// Replaces the whole log by `records` (compaction): written to a temporary file, synced
+    /// when the log is, renamed over the log, and appending continues after them. A crash
+    /// leaves either the old log or the new one, never a mix.
+    pub fn compact<T: Serialize>(&mut self, records: &[T]) -> anyhow::Result<()> {
+        let kind: [u8; 4] = self.kind;
+        let mut bytes = preamble(LOG_MAGIC, &kind).to_vec();
+        for r in records {
+            bytes.extend_from_slice(&frame_record(&self.path, r)?);
+        }
+        let tmp = self.path.with_extension("compact");
+        {
+            let mut f = File::create(&tmp).with_context(|| format!("create {}", tmp.display()))?;
+            f.write_all(&bytes)
+                .with_context(|| format!("write {}", tmp.display()))?;
+            if self.sync {
+                f.sync_all()
+                    .with_context(|| format!("sync {}", tmp.display()))?;
+            }
+        }
+        std::fs::rename(&tmp, &self.path)
+            .with_context(|| format!("rename {} to {}", tmp.display(), self.path.display()))?;
+        if self.sync
+            && let Some(dir) = self.path.parent()
+        {
+            File::open(dir).and_then(|d| d.sync_all()).ok();
+        }
+        let mut file = OpenOptions::new()
+            .append(true)
+            .open(&self.path)
+            .with_context(|| format!("open {}", self.path.display()))?;
+        file.seek(SeekFrom::End(0))?;
+        self.file = file;
+        self.records = records.len() as u64;
+        Ok(())
+    }
+
+    /// Bytes the log holds now.
+    pub fn len_bytes(&self) -> u64 {
+        self.file.metadata().map(|m| m.len()).unwrap_or(0)
+    }
+}
+
+/// One record as it is laid out in a log: length, checksums, payload.
+fn frame_record<T: Serialize>(path: &Path, record: &T) -> anyhow::Result<Vec<u8>> {
+    let payload = encode(record)?;
+    if payload.len() as u64 > MAX_PAYLOAD {
+        bail!(
+            "{}: record of {} bytes is too large",
+            path.display(),
+            payload.len()
+        );
+    }
+    let mut buf = Vec::with_capacity(RECORD_HEADER + payload.len());
+    buf.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    buf.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+    let header_crc = crc32fast::hash(&buf[..8]);
+    buf.extend_from_slice(&header_crc.to_le_bytes());
+    buf.extend_from_slice(&payload);
+    Ok(buf)
 }
 
 /// Replaces a state file atomically: temporary file, sync, rename, sync of the directory.
@@ -447,6 +500,28 @@ mod tests {
         let c: LogContents<(u64, Vec<f64>)> = read_log(&p, b"TEST").unwrap();
         assert_eq!(c.records.len(), 5);
         assert_eq!(c.records[4], (9, vec![]));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_compacted_log_holds_what_it_was_given_and_appends_after_it() {
+        let d = scratch("compact");
+        let path = d.join("log.bin");
+        let (mut w, _) = LogWriter::open::<u64>(&path, b"TEST", false).unwrap();
+        for v in 0..10u64 {
+            w.append(&v).unwrap();
+        }
+        let before = w.len_bytes();
+        w.compact(&[7u64, 8, 9]).unwrap();
+        assert!(w.len_bytes() < before);
+        assert_eq!(w.records, 3);
+        w.append(&10u64).unwrap();
+        drop(w);
+        let (w, c) = LogWriter::open::<u64>(&path, b"TEST", false).unwrap();
+        assert_eq!(c.records, vec![7, 8, 9, 10]);
+        assert_eq!(c.torn_bytes, 0);
+        assert_eq!(w.records, 4);
+        assert!(!path.with_extension("compact").exists());
         std::fs::remove_dir_all(&d).unwrap();
     }
 

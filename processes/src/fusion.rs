@@ -75,6 +75,33 @@ pub enum JournalRecord {
     Refused { frame: u64, in_sequence: bool },
     /// Frames `from..to` never arrived within the gap timeout and were given up.
     Skipped { from: u64, to: u64 },
+    /// First record of a compacted journal: the records after it are numbered from `first`
+    /// (the ones before were dropped at a checkpoint).
+    Compacted { first: u64 },
+}
+
+/// A journal as read: the records (without a compaction marker) and the number of the first.
+struct Numbered {
+    first: u64,
+    records: Vec<JournalRecord>,
+}
+
+impl Numbered {
+    fn from(mut records: Vec<JournalRecord>) -> Self {
+        match records.first() {
+            Some(JournalRecord::Compacted { first }) => {
+                let first = *first;
+                records.remove(0);
+                Self { first, records }
+            }
+            _ => Self { first: 0, records },
+        }
+    }
+
+    /// Records in all, counting the dropped ones.
+    fn end(&self) -> u64 {
+        self.first + self.records.len() as u64
+    }
 }
 
 /// Counters that travel in every snapshot header.
@@ -115,6 +142,11 @@ struct Fusion {
     epoch: u64,
     prior_build_s: f64,
     journal: Option<LogWriter>,
+    /// Number of the journal file's first record; above 0 the file starts with a
+    /// [`JournalRecord::Compacted`] marker (compaction always drops something).
+    journal_first: u64,
+    /// The recorder's durable watermark (RECORDED): frame reports below it need no replay.
+    recorded: Option<u64>,
     checkpoint: Option<PathBuf>,
     since_checkpoint: u64,
     checkpoint_every: u64,
@@ -242,8 +274,16 @@ impl Fusion {
         Ok(())
     }
 
+    /// Journal records in all, counting the ones compaction dropped.
+    fn journal_end(&self) -> u64 {
+        self.journal.as_ref().map_or(0, |j| {
+            self.journal_first + j.records - u64::from(self.journal_first > 0)
+        })
+    }
+
     fn write_checkpoint(&mut self) -> anyhow::Result<()> {
-        let (Some(path), Some(journal)) = (&self.checkpoint, &self.journal) else {
+        let journal_records = self.journal_end();
+        let (Some(path), Some(_)) = (&self.checkpoint, &self.journal) else {
             return Ok(());
         };
         let t0 = Instant::now();
@@ -254,7 +294,7 @@ impl Fusion {
         let c = Checkpoint {
             rows: grid.rows as u64,
             cols: grid.cols as u64,
-            journal_records: journal.records,
+            journal_records,
             frames_fused,
             measurements_fused,
             snapshot_version: self.version,
@@ -264,10 +304,43 @@ impl Fusion {
         };
         write_state(path, CHECKPOINT_KIND, &c, self.fsync)?;
         self.since_checkpoint = 0;
+        // The record and its encoding were map-sized.
+        terrain_node::memory::release_freed();
         tracing::debug!(
             "fusion: checkpoint after {} journal records in {:.0} ms",
             c.journal_records,
             t0.elapsed().as_secs_f64() * 1e3
+        );
+        self.compact_journal()
+    }
+
+    /// After a checkpoint, drops the journal records that neither a restore (they precede the
+    /// checkpoint) nor a replay to the recorder (their frames are below its watermark) needs.
+    /// Until the recorder has reported a watermark, everything stays.
+    fn compact_journal(&mut self) -> anyhow::Result<()> {
+        let end = self.journal_end();
+        let (Some(journal), Some(watermark)) = (&mut self.journal, self.recorded) else {
+            return Ok(());
+        };
+        let contents = read_log::<JournalRecord>(journal.path(), JOURNAL_KIND)?;
+        let numbered = Numbered::from(contents.records);
+        let needed = numbered
+            .records
+            .iter()
+            .position(|r| matches!(r, JournalRecord::Fused { frame, .. } if *frame >= watermark))
+            .map_or(end, |k| numbered.first + k as u64);
+        if needed <= numbered.first {
+            return Ok(());
+        }
+        let skip = (needed - numbered.first) as usize;
+        let mut kept = Vec::with_capacity(1 + numbered.records.len() - skip);
+        kept.push(JournalRecord::Compacted { first: needed });
+        kept.extend(numbered.records.into_iter().skip(skip));
+        journal.compact(&kept)?;
+        self.journal_first = needed;
+        tracing::debug!(
+            "fusion: journal compacted to records {needed}..{end} ({} bytes)",
+            journal.len_bytes()
         );
         Ok(())
     }
@@ -334,11 +407,13 @@ fn restore(
     config: &Config,
     dir: &Path,
     fsync: bool,
-) -> anyhow::Result<(GaussianMap, Sequence, u64, LogWriter, f64)> {
+) -> anyhow::Result<(GaussianMap, Sequence, u64, Journal, f64)> {
     let t0 = Instant::now();
     let (journal, contents) =
         LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, fsync)?;
-    let records = contents.records;
+    let numbered = Numbered::from(contents.records);
+    let (first, end) = (numbered.first, numbered.end());
+    let records = numbered.records;
     let mut map = prior_map(config, Par::Seq)?;
     let prior_build_s = t0.elapsed().as_secs_f64();
     let grid = map.grid;
@@ -349,19 +424,18 @@ fn restore(
                 && c.cols == grid.cols as u64
                 && c.mean.len() == n
                 && c.cov.len() == n * n
-                && c.journal_records <= records.len() as u64 =>
+                && (first..=end).contains(&c.journal_records) =>
         {
             Some(c)
         }
         Ok(Some(c)) => {
             tracing::error!(
-                "fusion: ignoring checkpoint of a {} x {} map after {} journal records (map {} x {}, journal holds {}): rebuilding from the prior and the whole journal",
+                "fusion: ignoring checkpoint of a {} x {} map after {} journal records (map {} x {}, journal holds records {first}..{end}): rebuilding from the prior and the whole journal",
                 c.rows,
                 c.cols,
                 c.journal_records,
                 grid.rows,
                 grid.cols,
-                records.len()
             );
             None
         }
@@ -373,6 +447,12 @@ fn restore(
             None
         }
     };
+    if checkpoint.is_none() && first > 0 {
+        anyhow::bail!(
+            "{}: no usable checkpoint, and the journal was compacted (it starts at record {first}): the map cannot be rebuilt; remove the state folder to start the mission afresh",
+            dir.display()
+        );
+    }
     let (mut seq, version, from) = match checkpoint {
         Some(c) => {
             let mut m = GaussianMap::new(grid, 0.0, c.cov);
@@ -380,12 +460,17 @@ fn restore(
             m.frames_fused = c.frames_fused;
             m.measurements_fused = c.measurements_fused;
             map = m;
-            (c.sequence, c.snapshot_version, c.journal_records as usize)
+            (
+                c.sequence,
+                c.snapshot_version,
+                (c.journal_records - first) as usize,
+            )
         }
         // The prior's snapshot was version 0.
         None => (Sequence::default(), 1, 0),
     };
     for (k, record) in records.iter().enumerate().skip(from) {
+        let k = first + k as u64;
         match record {
             JournalRecord::Fused {
                 frame,
@@ -423,18 +508,36 @@ fn restore(
                 seq.skipped += to - from;
                 seq.next_frame = *to;
             }
+            JournalRecord::Compacted { .. } => {
+                anyhow::bail!("journal record {k}: a compaction marker inside the journal")
+            }
         }
     }
     tracing::info!(
         "fusion: restored {} frames ({} journal records, {} from the checkpoint) in {:.2} s; next frame {}",
         map.frames_fused,
-        records.len(),
-        from,
+        end,
+        first + from as u64,
         t0.elapsed().as_secs_f64(),
         seq.next_frame
     );
     let version = next_version(version, &records[from.min(records.len())..]);
-    Ok((map, seq, version, journal, prior_build_s))
+    Ok((
+        map,
+        seq,
+        version,
+        Journal {
+            writer: journal,
+            first,
+        },
+        prior_build_s,
+    ))
+}
+
+/// Fusion's journal as restored: its writer and the number of its first record.
+struct Journal {
+    writer: LogWriter,
+    first: u64,
 }
 
 /// The snapshot version to publish next, from the one due when `records` began: a snapshot
@@ -450,8 +553,18 @@ fn next_version(due: u64, records: &[JournalRecord]) -> u64 {
 /// Replays the frame reports of journaled frames `from` onwards (for a restarted recorder).
 fn replay_reports(ports: &Ports, dir: &Path, from: u64, n: usize) -> anyhow::Result<usize> {
     let contents = read_log::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND)?;
+    let records = Numbered::from(contents.records).records;
+    let oldest = records.iter().find_map(|r| match r {
+        JournalRecord::Fused { frame, .. } => Some(*frame),
+        _ => None,
+    });
+    if let Some(oldest) = oldest.filter(|o| *o > from) {
+        tracing::warn!(
+            "fusion: frame reports {from}..{oldest} are no longer in the journal (compacted below the recorder's watermark): not replayed"
+        );
+    }
     let mut sent = 0;
-    for r in &contents.records {
+    for r in &records {
         if let JournalRecord::Fused { frame, .. } = r
             && *frame >= from
         {
@@ -479,6 +592,8 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     let mut node = Node::open(Role::Fusion, common, config)?;
     let fsync = config.pipeline.fsync;
     let (map, seq, version, journal, prior_build_s) = open_map(config, node.state.as_deref())?;
+    // A restore held the prior, the checkpoint and the journal at once.
+    terrain_node::memory::release_freed();
     let n = map.grid.cells();
     let bus = &node.bus;
     let mut p = FusionProcess {
@@ -496,7 +611,9 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             version,
             epoch: node.incarnation,
             prior_build_s,
-            journal,
+            journal_first: journal.as_ref().map_or(0, |j| j.first),
+            journal: journal.map(|j| j.writer),
+            recorded: None,
             checkpoint: node.state.as_ref().map(|d| d.join(CHECKPOINT_FILE)),
             since_checkpoint: 0,
             checkpoint_every: config.pipeline.checkpoint_every,
@@ -527,7 +644,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
 fn open_map(
     config: &Config,
     state: Option<&Path>,
-) -> anyhow::Result<(GaussianMap, Sequence, u64, Option<LogWriter>, f64)> {
+) -> anyhow::Result<(GaussianMap, Sequence, u64, Option<Journal>, f64)> {
     Ok(match state {
         Some(dir) => {
             let (m, s, v, j, p) = restore(config, dir, config.pipeline.fsync)?;
@@ -570,7 +687,10 @@ impl Process for FusionProcess {
     fn on_status(&mut self, node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
         match (s.kind, s.sender()) {
             (status::STARTED, Some(Role::Ingest)) => self.f.ack(&self.ports, ack::STATE, 0)?,
+            (status::RECORDED, Some(Role::Recorder)) => self.f.recorded = Some(s.frames),
             (status::STARTED, Some(Role::Recorder)) => {
+                // What a restarted recorder has is its watermark too.
+                self.f.recorded = Some(s.frames);
                 if let Some(dir) = &node.state {
                     let sent = replay_reports(&self.ports, dir, s.frames, self.shape.cells())?;
                     tracing::info!(
@@ -672,6 +792,106 @@ impl Process for FusionProcess {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Fuses `frames` captures of the quick mission into a fusion with a state folder, with a
+    /// checkpoint every `every` frames and a recorder `lag` frames behind.
+    fn fly(dir: &Path, frames: u64, every: u64, lag: u64) -> Fusion {
+        use terrain_sim::camera::Camera;
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let config = Config::load(&root.join("configs/quick.toml")).unwrap();
+        let truth = terrain_sim::ground_truth::GroundTruth::from_config(&config, 5).unwrap();
+        let mut camera = Camera::new(
+            terrain_mapping::SensorModel::from_config(&config.sensor),
+            config.sensor.noise_model,
+            5,
+        );
+        let (journal, _) =
+            LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, false).unwrap();
+        let mut f = Fusion {
+            map: prior_map(&config, Par::Seq).unwrap(),
+            seq: Sequence::default(),
+            version: 1,
+            epoch: 0,
+            prior_build_s: 0.0,
+            journal: Some(journal),
+            journal_first: 0,
+            recorded: None,
+            checkpoint: Some(dir.join(CHECKPOINT_FILE)),
+            since_checkpoint: 0,
+            checkpoint_every: every,
+            fsync: false,
+        };
+        let grid = f.map.grid;
+        for frame in 0..frames {
+            let x = 2.0 + (frame % 7) as f64 * 3.0;
+            let batch = camera.capture(&grid, &truth.values, x, 10.0, 8.0 + (frame % 3) as f64);
+            f.map.fuse(&batch).unwrap();
+            f.seq.next_frame += 1;
+            let record = JournalRecord::Fused {
+                frame,
+                plan: 0,
+                t_s: frame as f64,
+                pose: [x, 10.0, 8.0],
+                capture_ns: frame,
+                update_s: 0.0,
+                measurements: batch
+                    .iter()
+                    .map(|m| measurement_f64s(&crate::convert::wire(m)))
+                    .collect(),
+                mean: f.map.mean.clone(),
+                variances: f.map.variances(),
+            };
+            f.journal(&record).unwrap();
+            f.version += 1;
+            f.recorded = frame.checked_sub(lag);
+            f.since_checkpoint += 1;
+            if f.since_checkpoint >= f.checkpoint_every {
+                f.write_checkpoint().unwrap();
+            }
+        }
+        f
+    }
+
+    fn frames_in(dir: &Path) -> Vec<u64> {
+        let c = read_log::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND).unwrap();
+        Numbered::from(c.records)
+            .records
+            .iter()
+            .filter_map(|r| match r {
+                JournalRecord::Fused { frame, .. } => Some(*frame),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_journal_compacted_at_every_checkpoint_still_restores_exactly() {
+        let dir = std::env::temp_dir().join(format!("tipp-compact-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut f = fly(&dir, 40, 4, 6);
+        // Only what a restore (after the last checkpoint) or a replay (from the recorder's
+        // watermark, 39 - 6) needs is left: frames 33..40, not 40 frames.
+        assert_eq!(frames_in(&dir), (33..40).collect::<Vec<u64>>());
+        let config =
+            Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/quick.toml"))
+                .unwrap();
+        let (mut restored, seq, version, journal, _) = restore(&config, &dir, false).unwrap();
+        assert_eq!(restored.mean, f.map.mean);
+        assert_eq!(restored.covariance(), f.map.covariance());
+        assert_eq!(seq, f.seq);
+        assert_eq!(version, f.version);
+        assert_eq!(journal.first, 33);
+        assert_eq!(restored.frames_fused, 40);
+        std::fs::remove_dir_all(&dir).unwrap();
+
+        // Without a watermark from the recorder nothing is dropped.
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = fly(&dir, 12, 4, u64::MAX);
+        assert_eq!(frames_in(&dir), (0..12).collect::<Vec<u64>>());
+        drop(f);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn restored_version_counts_the_snapshots_published_not_the_records() {

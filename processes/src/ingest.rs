@@ -109,6 +109,10 @@ struct Ingest {
     pending: BTreeMap<u64, CaptureEvent>,
     next_capture: u64,
     outbox: Option<LogWriter>,
+    /// The newest batch in the outbox: a restart resumes after it (camera noise included).
+    newest: Option<OutboxRecord>,
+    /// Acknowledged batches the outbox may hold before it is compacted.
+    compact_after: u64,
     captures: Sub<CaptureEvent>,
     acks: Sub<AckEvent>,
     batches: Pub<[WireMeasurement], BatchHeader>,
@@ -132,13 +136,15 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         pending: BTreeMap::new(),
         next_capture: 0,
         outbox: None,
+        newest: None,
+        compact_after: config.pipeline.checkpoint_every,
         captures: subscriber(&node.bus.captures()?, "capture")?,
         acks: subscriber(&node.bus.acks()?, "ack")?,
-        // A capture can never yield more blocks than the map has cells.
+        // The most blocks a capture can yield (the bus sizing's).
         batches: slice_publisher(
             &node.bus.measurements()?,
             "measurements",
-            grid.cells(),
+            node.bus.sizing.max_len(terrain_msgs::Service::Measurements),
             true,
         )?,
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
@@ -173,6 +179,7 @@ impl Ingest {
                 self.next_capture
             );
         }
+        self.newest = contents.records.last().cloned();
         // Unknown which of them fusion has: kept until its state says.
         self.unacked
             .extend(contents.records.into_iter().map(|r| (r.frame, r)));
@@ -205,6 +212,27 @@ impl Ingest {
                 self.unacked.remove(&a.frame);
             }
         }
+        self.compact_outbox()
+    }
+
+    /// Rewrites the outbox to the batches fusion has not acknowledged, and the newest one
+    /// (where a restart resumes), once enough acknowledged ones have piled up: the outbox
+    /// stays a few batches long however long the mission.
+    fn compact_outbox(&mut self) -> anyhow::Result<()> {
+        let Some(w) = &mut self.outbox else {
+            return Ok(());
+        };
+        let live = self.unacked.len() as u64 + 1;
+        if w.records < live + self.compact_after {
+            return Ok(());
+        }
+        let mut kept: Vec<&OutboxRecord> = self.unacked.values().collect();
+        if let Some(n) = &self.newest
+            && kept.last().is_none_or(|k| k.frame < n.frame)
+        {
+            kept.push(n);
+        }
+        w.compact(&kept)?;
         Ok(())
     }
 
@@ -258,6 +286,7 @@ impl Process for Ingest {
             };
             if let Some(w) = &mut self.outbox {
                 w.append(&record)?;
+                self.newest = Some(record.clone());
             }
             publish(&self.batches, &record)?;
             self.unacked.insert(record.frame, record);

@@ -125,6 +125,7 @@ pub struct MissionReport {
 /// state folder `<state root>/<domain>` (mode 0700) and records in it who owns the domain,
 /// before anything of the domain exists in shared memory.
 pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
+    writable_run_dir(&args.out)?;
     let root = state_root(&args.config.pipeline)?;
     for found in clean(&root, false) {
         if found.removed() {
@@ -141,6 +142,26 @@ pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
     let result = launch(args, &domain, &config_path, &state);
     let _ = std::fs::remove_dir_all(&work);
     result
+}
+
+/// Refuses a run directory that cannot be written before anything starts: its folder is made
+/// and a probe folder created and removed beside it, where the recorder stages the run.
+fn writable_run_dir(out: &Path) -> anyhow::Result<()> {
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let probe = parent.join(format!(".terrain-ipp-probe-{}", std::process::id()));
+    std::fs::create_dir_all(parent)
+        .and_then(|()| std::fs::create_dir(&probe))
+        .and_then(|()| std::fs::remove_dir(&probe))
+        .with_context(|| {
+            format!(
+                "--out {}: the run directory cannot be written in {}",
+                out.display(),
+                parent.display()
+            )
+        })
 }
 
 /// Where state folders live: `pipeline.state_root`, else [`default_state_root`]. Made (0700,
@@ -500,7 +521,11 @@ fn launch(
     state: &Path,
 ) -> anyhow::Result<MissionReport> {
     // The launcher's own node gives it iceoryx2's SIGINT/SIGTERM handling.
-    let bus = Bus::new(domain, Role::Launcher.name())?;
+    let bus = Bus::new(
+        domain,
+        Role::Launcher.name(),
+        terrain_node::bus::Sizing::mission(&args.config),
+    )?;
     // Before any other process opens the domain: its management segment is world-writable.
     match terrain_node::bus::restrict_domain_files(domain) {
         Ok(changed) if !changed.is_empty() => {
@@ -569,7 +594,16 @@ fn launch(
             );
             p.crashes
                 .push((p.child.id(), status_text(&s), t0.elapsed().as_secs_f64()));
-            if pipeline.on_crash == CrashPolicy::Restart && p.restarts < pipeline.max_restarts {
+            if s.code() == Some(i32::from(terrain_node::EXIT_STORAGE)) {
+                // A full or read-only disk: a restart would fail the same way.
+                failure.get_or_insert(format!(
+                    "the {} process (pid {}) cannot write its files (disk full or read-only; its error is above); stopping the mission",
+                    p.role,
+                    p.child.id()
+                ));
+            } else if pipeline.on_crash == CrashPolicy::Restart
+                && p.restarts < pipeline.max_restarts
+            {
                 let backoff = pipeline.restart_backoff_ms * 2f64.powi(p.restarts as i32) / 1000.0;
                 tracing::warn!(
                     "mission: {what}; restarting it ({} of at most {}) in {:.0} ms",

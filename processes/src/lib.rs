@@ -58,11 +58,13 @@ pub fn run_process(args: &[OsString]) -> i32 {
             return 2;
         }
     };
-    // ExitCode has no accessor; the processes use 0, 1 and 130.
+    // ExitCode has no accessor; the processes use 0, 1, 130 and EXIT_STORAGE.
     if code == ExitCode::SUCCESS {
         0
     } else if code == ExitCode::from(130) {
         130
+    } else if code == ExitCode::from(terrain_node::EXIT_STORAGE) {
+        i32::from(terrain_node::EXIT_STORAGE)
     } else {
         1
     }

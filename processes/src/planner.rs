@@ -16,10 +16,10 @@ use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
 use terrain_msgs::{
-    MapShape, PlanHeader, PlanParts, PlanRequest, Role, SnapshotHeader, StatusEvent,
+    MapShape, PlanHeader, PlanParts, PlanRequest, Role, Service, SnapshotHeader, StatusEvent,
     check_contract, decode_snapshot, encode_plan, status,
 };
-use terrain_node::bus::{MAX_PLAN_VALUES, Pub, SnapshotSample, Sub, slice_publisher, subscriber};
+use terrain_node::bus::{Pub, SnapshotSample, Sub, slice_publisher, subscriber};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::ReplanSettings;
@@ -115,6 +115,8 @@ struct Planner<'a> {
     settings: ReplanSettings,
     requests: Sub<PlanRequest>,
     plans: Pub<[f64], PlanHeader>,
+    /// Values the plan publisher has room for (the bus sizing's longest plan).
+    max_plan_values: usize,
     latest: Latest,
     /// Every plan published, by index (kept on disk when supervised).
     published: BTreeMap<u64, PlanRecord>,
@@ -127,6 +129,7 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
     let grid = Grid::from_config(&config.grid);
     let sensor = SensorModel::from_config(&config.sensor);
     let bus = &node.bus;
+    let max_plan_values = bus.sizing.max_len(Service::Plan);
     let mut p = Planner {
         config,
         args,
@@ -134,7 +137,8 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
         grid,
         sensor,
         requests: subscriber(&bus.plan_requests()?, "plan_request")?,
-        plans: slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?,
+        plans: slice_publisher(&bus.plans()?, "plan", max_plan_values, true)?,
+        max_plan_values,
         latest: Latest {
             sub: subscriber(&bus.snapshots()?, "snapshot")?,
             sample: None,
@@ -212,6 +216,7 @@ impl Planner<'_> {
             &request,
             self.args.common.seed,
             version,
+            self.max_plan_values,
         )?;
         // What fusion published meanwhile.
         self.latest.refresh(&shape)?;
@@ -248,7 +253,9 @@ impl Planner<'_> {
 impl Process for Planner<'_> {
     fn on_status(&mut self, _node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
         if s.kind == status::STARTED && s.sender() == Some(Role::Recorder) {
-            for r in self.published.values() {
+            // Only the plans it lacks (`plan`: the first not on its record): the executor reads
+            // the same stream, and a whole mission's plans at once would fill its buffer.
+            for r in self.published.range(s.plan..).map(|(_, r)| r) {
                 self.resend(r)?;
             }
         }
@@ -285,6 +292,7 @@ impl Process for Planner<'_> {
         };
         if ready && let Some((request, received)) = self.pending.take() {
             self.answer(request, received)?;
+            terrain_node::memory::release_freed();
             return Ok(Flow::Again);
         }
         Ok(Flow::Wait)
@@ -303,6 +311,7 @@ fn make_plan(
     request: &PlanRequest,
     seed: u64,
     snapshot_version: u64,
+    max_values: usize,
 ) -> anyhow::Result<(PlanHeader, Vec<f64>, f64)> {
     let index = request.plan as usize;
     let mut header = PlanHeader {
@@ -348,9 +357,9 @@ fn make_plan(
     header.coeffs = trajectory.coeffs_per_axis() as u64;
     header.derivative = trajectory.cost_derivative() as u64;
     let payload = encode_plan(&parts);
-    if payload.len() > MAX_PLAN_VALUES {
+    if payload.len() > max_values {
         anyhow::bail!(
-            "plan {index}: {} values do not fit the plan service's {MAX_PLAN_VALUES}",
+            "plan {index}: {} values do not fit the plan service's {max_values}",
             payload.len()
         );
     }

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
 use terrain_msgs::{CONTRACT_VERSION, CaptureEvent, PlanRequest, Role, StatusEvent, status};
-use terrain_node::bus::{Bus, MAX_SNAPSHOT_SUBSCRIBERS, stream_publisher, subscriber, subscribers};
+use terrain_node::bus::{Bus, Sizing, stream_publisher, subscriber, subscribers};
 use terrain_node::monotonic_ns;
 
 /// One stress point.
@@ -42,6 +42,10 @@ pub struct StressArgs {
     pub self_exe: PathBuf,
     pub log_level: String,
 }
+
+/// Most probes (`--planners`): each is one more snapshot reader the snapshot service reserves
+/// shared memory for.
+pub const MAX_PROBES: usize = 7;
 
 /// The camera altitude of the synthetic load (m); no downsampling.
 const ALTITUDE_M: f64 = 8.0;
@@ -158,11 +162,10 @@ pub struct PointResult {
 }
 
 pub fn run_stress(args: &StressArgs) -> anyhow::Result<Vec<PointResult>> {
-    if args.planners + 1 > MAX_SNAPSHOT_SUBSCRIBERS {
+    if args.planners > MAX_PROBES {
         bail!(
-            "--planners = {}: at most {} (the snapshot service has room for {MAX_SNAPSHOT_SUBSCRIBERS} subscribers, one is the planner)",
-            args.planners,
-            MAX_SNAPSHOT_SUBSCRIBERS - 1
+            "--planners = {}: at most {MAX_PROBES} (each probe is a snapshot reader the snapshot service reserves shared memory for)",
+            args.planners
         );
     }
     if !(args.duration_s.is_finite() && args.duration_s > 0.0) {
@@ -250,7 +253,11 @@ fn run_point(args: &StressArgs, p: &Point) -> anyhow::Result<PointResult> {
     let work = crate::launcher::claim_state_folder(&config.pipeline, &domain)?;
     let config_path = work.join("config.toml");
     std::fs::write(&config_path, config.to_toml_string())?;
-    let bus = Bus::new(&domain, Role::Stress.name())?;
+    let bus = Bus::new(
+        &domain,
+        Role::Stress.name(),
+        Sizing::stress(&config, args.planners),
+    )?;
     // Its captures and requests wake the processes under test at once, as the executor's do.
     let _wake = terrain_node::open_wake(&bus)?;
     let result = drive(
@@ -280,6 +287,10 @@ fn drive(
     domain: &str,
     work: &Path,
 ) -> anyhow::Result<PointResult> {
+    // Created here, before the processes under test open them: they size the snapshot and
+    // status services as in a mission, for fewer readers than the probes add (iceoryx2 opens a
+    // service that has at least the room asked for).
+    let _snapshots = bus.snapshots()?;
     let captures_pub = stream_publisher(&bus.captures()?, "capture")?;
     let requests = stream_publisher(&bus.plan_requests()?, "plan_request")?;
     let status_pub = stream_publisher(&bus.status()?, "status")?;

@@ -62,3 +62,22 @@ pub fn worst_difference(a: &[f64], b: &[f64]) -> f64 {
         .map(|(p, q)| (p - q).abs())
         .fold(0.0, f64::max)
 }
+
+/// The lines `child` writes to its (piped) stderr, on a channel fed by a thread, so the pipe
+/// never fills while the test waits for something else.
+pub fn stderr_lines(child: &mut std::process::Child) -> std::sync::mpsc::Receiver<String> {
+    use std::io::BufRead as _;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = child.stderr.take().expect("stderr is piped");
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}

@@ -10,8 +10,10 @@
 use clap::Parser;
 use std::process::ExitCode;
 use terrain_config::Config;
-use terrain_msgs::{CONTRACT_VERSION, PlanHeader, PlanParts, PlanRequest, Role, encode_plan};
-use terrain_node::bus::{MAX_PLAN_VALUES, Pub, SnapshotSub, Sub, slice_publisher, subscriber};
+use terrain_msgs::{
+    CONTRACT_VERSION, PlanHeader, PlanParts, PlanRequest, Role, Service, encode_plan,
+};
+use terrain_node::bus::{Pub, SnapshotSub, Sub, slice_publisher, subscriber};
 use terrain_node::{CommonArgs, Flow, Node, Outcome, Process};
 
 #[derive(Debug, Parser)]
@@ -34,6 +36,8 @@ struct Coverage<'a> {
     config: &'a Config,
     requests: Sub<PlanRequest>,
     plans: Pub<[f64], PlanHeader>,
+    /// Values the plan publisher has room for.
+    max_values: usize,
     // Subscribed so the executor counts a planner on the snapshot service; never read.
     _snapshots: SnapshotSub,
 }
@@ -57,6 +61,14 @@ impl Process for Coverage<'_> {
                 coefficients: traj.coefficients().to_vec(),
             };
             let payload = encode_plan(&parts);
+            if payload.len() > self.max_values {
+                anyhow::bail!(
+                    "plan {}: {} values do not fit the plan service's {}",
+                    r.plan,
+                    payload.len(),
+                    self.max_values
+                );
+            }
             let mut sample = self.plans.loan_slice_uninit(payload.len())?;
             *sample.user_header_mut() = PlanHeader {
                 contract: CONTRACT_VERSION,
@@ -83,11 +95,14 @@ impl Process for Coverage<'_> {
 fn run(args: &Args, config: &Config) -> anyhow::Result<Outcome> {
     let mut node = Node::open(Role::Planner, &args.common, config)?;
     let bus = &node.bus;
+    // The bus sizes the plan service for the longest plan of the config, coverage included.
+    let max_values = bus.sizing.max_len(Service::Plan);
     let mut planner = Coverage {
         config,
+        max_values,
         requests: subscriber(&bus.plan_requests()?, "plan_request")?,
         _snapshots: subscriber(&bus.snapshots()?, "snapshot")?,
-        plans: slice_publisher(&bus.plans()?, "plan", MAX_PLAN_VALUES, true)?,
+        plans: slice_publisher(&bus.plans()?, "plan", max_values, true)?,
     };
     terrain_node::run(&mut node, &mut planner)
 }

@@ -375,8 +375,18 @@ impl Exec {
                         self.ports.reports.send_copy(r)?;
                         terrain_node::wake_peers();
                     }
+                    // Events of a plan, from the first plan it lacks (every process reads the
+                    // status stream); the few others (DONE, pauses) all.
+                    let of_a_plan = [
+                        status::PLAN_FLOWN,
+                        status::HOVER,
+                        status::PLAN_SLOWED,
+                        status::PLAN_REFUSED,
+                    ];
                     for st in self.statuses.clone() {
-                        self.send_status(&st)?;
+                        if st.plan >= s.plan || !of_a_plan.contains(&st.kind) {
+                            self.send_status(&st)?;
+                        }
                     }
                 }
                 _ => {}

@@ -60,15 +60,38 @@ pub struct Qos {
     pub subscriber_borrowed: u64,
     pub history: u64,
     pub publisher_loans: u64,
+    /// A full buffer drops its oldest sample (the snapshot) instead of making the publisher wait.
+    pub safe_overflow: bool,
 }
 
 impl Qos {
-    /// Samples iceoryx2 reserves per publisher: every subscriber may hold a full buffer and its
-    /// borrowed samples, the history keeps its own, and the publisher may hold its loans.
+    /// Samples reserved per publisher. iceoryx2's worst case: every subscriber may hold a full
+    /// buffer and its borrowed samples, the history keeps its own, the publisher its loans.
+    /// Under safe overflow every buffer holds the newest samples sent, the same ones the
+    /// history keeps, so the buffers need only `max(buffer, history)` samples between them and
+    /// the bus's publishers reserve just that ([`Qos::safe_overflow_samples`]).
     pub fn samples(&self) -> u64 {
+        if self.safe_overflow {
+            self.safe_overflow_samples()
+        } else {
+            self.worst_case_samples()
+        }
+    }
+
+    /// iceoryx2's own count, what it reserves unless told otherwise.
+    pub fn worst_case_samples(&self) -> u64 {
         self.max_subscribers * (self.subscriber_buffer + self.subscriber_borrowed)
             + self.history
             + self.publisher_loans
+    }
+
+    /// Distinct samples in use at once under safe overflow: the newest `max(buffer, history)`
+    /// sent, every subscriber's borrowed samples and the publisher's loans.
+    pub fn safe_overflow_samples(&self) -> u64 {
+        (self.subscriber_buffer.max(self.history)
+            + self.max_subscribers * self.subscriber_borrowed
+            + self.publisher_loans)
+            .min(self.worst_case_samples())
     }
 }
 
@@ -90,6 +113,9 @@ pub struct Segment {
 /// Bookkeeping the pool allocator keeps per chunk (its free-list index).
 pub const SEGMENT_CHUNK_OVERHEAD: u128 = 4;
 
+/// The pool allocator's own header at the start of each data segment.
+pub const SEGMENT_HEADER_BYTES: u128 = 150;
+
 /// tmpfs allocates shared memory a page at a time.
 const PAGE: u128 = 4096;
 
@@ -97,19 +123,19 @@ impl Segment {
     /// The data segments' size: what iceoryx2 reserves (the files in /dev/shm).
     pub fn bytes(&self) -> u128 {
         self.publishers as u128
-            * self.qos.samples() as u128
-            * (self.chunk_bytes as u128 + SEGMENT_CHUNK_OVERHEAD)
+            * (self.qos.samples() as u128 * (self.chunk_bytes as u128 + SEGMENT_CHUNK_OVERHEAD)
+                + SEGMENT_HEADER_BYTES)
     }
 
     /// What can become resident: the pool hands the most recently freed chunk out first, so
-    /// only the chunks in use at once are ever written: the history, what each connected
-    /// subscriber may buffer and borrow, and the publisher's loans; each to its written pages.
+    /// only the chunks in use at once are ever written: [`Qos::samples`] counted with the
+    /// connected subscribers instead of the most allowed; each to its written pages.
     pub fn resident_bytes(&self) -> u128 {
-        let q = self.qos;
-        let in_use = (q.history
-            + self.subscribers * (q.subscriber_buffer + q.subscriber_borrowed)
-            + q.publisher_loans)
-            .min(q.samples());
+        let q = Qos {
+            max_subscribers: self.subscribers,
+            ..self.qos
+        };
+        let in_use = q.samples().min(self.qos.samples());
         let (chunk, written) = (self.chunk_bytes as u128, self.written_bytes as u128);
         let pages = if written >= chunk {
             // Whole chunks, side by side.
@@ -153,17 +179,44 @@ pub fn total(parts: &[Part]) -> u128 {
     parts.iter().map(|p| p.bytes).sum()
 }
 
-/// Cells one capture measures at most: the footprint at the highest altitude, within the map.
+/// Measurements one capture yields at most, whatever the altitude (a MAVLink vehicle may report
+/// any): per resolution band, the footprint at the band's top (the whole map for the highest,
+/// unbounded band) tiled by the band's downsampling factor, as `SensorModel::capture_blocks`
+/// tiles it. Without downsampling this is the cells seen; it never exceeds the map's cells.
 pub fn cells_per_frame(cfg: &Config) -> u128 {
-    let n = cfg.cells() as u128;
-    let h = cfg.flight.altitude_max_m;
+    let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
     let res = cfg.grid.resolution_m;
-    let side = |fov_deg: f64, cells: usize| {
-        let metres = 2.0 * h * (fov_deg.to_radians() / 2.0).tan();
+    // `SensorModel::footprint_edges`: ceil(2 h tan(fov / 2) / res), made odd; clipped to the map.
+    let edge = |h: f64, fov_deg: f64, cells: u128| {
+        let e = (2.0 * h * (fov_deg.to_radians() / 2.0).tan() / res).ceil();
         // Saturating float-to-int: a huge footprint is capped by the map below.
-        ((metres / res).ceil() as u128 + 1).min(cells as u128)
+        let e = e.max(1.0) as u128;
+        let e = if e.is_multiple_of(2) {
+            e.saturating_add(1)
+        } else {
+            e
+        };
+        e.min(cells)
     };
-    (side(cfg.sensor.fov_x_deg, cfg.grid.cols) * side(cfg.sensor.fov_y_deg, cfg.grid.rows)).min(n)
+    let blocks = |top: Option<f64>, factor: usize| {
+        let f = factor.max(1) as u128;
+        let (r, c) = match top {
+            Some(h) => (
+                edge(h, cfg.sensor.fov_y_deg, rows),
+                edge(h, cfg.sensor.fov_x_deg, cols),
+            ),
+            None => (rows, cols),
+        };
+        r.div_ceil(f) * c.div_ceil(f)
+    };
+    let envelopes = &cfg.sensor.envelopes;
+    // Below the first envelope: full resolution up to its altitude (or at any altitude).
+    let mut most = blocks(envelopes.first().map(|e| e.above_altitude_m), 1);
+    for (i, e) in envelopes.iter().enumerate() {
+        let top = envelopes.get(i + 1).map(|next| next.above_altitude_m);
+        most = most.max(blocks(top, e.downsample));
+    }
+    most.min(rows * cols)
 }
 
 /// Captures of one mission: the budget at the camera rate (plus the first).
@@ -175,11 +228,21 @@ pub fn frames(cfg: &Config) -> u128 {
         + 1
 }
 
-/// One fused frame in fusion's journal (and the recorder's log): the mean and variances after
-/// it and its measurements (six f64 each).
+/// One fused frame in fusion's journal: the mean and variances after it and its measurements
+/// (six f64 each).
 pub fn journal_frame_bytes(cfg: &Config) -> u128 {
     (2 * cfg.cells() as u128 + 6 * cells_per_frame(cfg)) * F64 + 64
 }
+
+/// Frames behind the newest a compacted log may still hold: the ones since the last
+/// checkpoint, and the recorder's lag (it confirms every frame it records, so a few).
+pub fn journal_window(cfg: &Config) -> u128 {
+    2 * cfg.pipeline.checkpoint_every as u128 + 64
+}
+
+/// One frame in the recorder's journal (its metrics, pose, timings and where its measurement
+/// rows are) and in the executor's capture, status and tracking logs.
+pub const RECORD_FRAME_BYTES: u128 = 512;
 
 impl Footprint {
     /// The estimate of `cfg` under `workload`; `segments`: the shared memory the pipeline's
@@ -246,9 +309,16 @@ impl Footprint {
                     f.state_dir = vec![
                         // The checkpoint and the temporary file that replaces it.
                         part("fusion checkpoints", 2 * (cov + n * F64 + 256)),
+                        // Compacted at checkpoints: a window of frames, and its rewrite.
                         part(
-                            "fusion journal and recorder log",
-                            2 * frames_n * journal_frame_bytes(cfg),
+                            "fusion journal and ingest outbox",
+                            2 * frames_n.min(journal_window(cfg))
+                                * (journal_frame_bytes(cfg) + 6 * cells_per_frame(cfg) * F64),
+                        ),
+                        // The run's record: small per frame, plus two maps for the figure.
+                        part(
+                            "recorder and executor logs",
+                            frames_n * RECORD_FRAME_BYTES + 4 * n * F64,
                         ),
                     ];
                     f.run_dir = run_dir(1);
@@ -449,6 +519,7 @@ mod tests {
             subscriber_borrowed: 2,
             history: 1,
             publisher_loans: 2,
+            safe_overflow: true,
         };
         let chunk_bytes = (n + n * n) * 8 + 128;
         Segment {
@@ -469,15 +540,18 @@ mod tests {
             subscriber_borrowed: 2,
             history: 0,
             publisher_loans: 2,
+            safe_overflow: false,
         };
         assert_eq!(q.samples(), 4130);
-        assert_eq!(snapshot(1600).qos.samples(), 27);
-        // Of the 27 reserved, history 1 + 2 subscribers x 3 + 2 loans can be written.
         let s = snapshot(1600);
-        assert_eq!(s.bytes(), 27 * (s.chunk_bytes as u128 + 4));
+        assert_eq!(s.qos.worst_case_samples(), 27);
+        // Under safe overflow the buffers hold what the history holds: 1 + 8 x 2 borrowed + 2.
+        assert_eq!(s.qos.samples(), 19);
+        assert_eq!(s.bytes(), 19 * (s.chunk_bytes as u128 + 4) + 150);
+        // Of those, the newest 1 + 2 subscribers x 2 borrowed + 2 loans can be written.
         assert_eq!(
             s.resident_bytes(),
-            (9 * s.chunk_bytes as u128).div_ceil(4096) * 4096
+            (7 * s.chunk_bytes as u128).div_ceil(4096) * 4096
         );
     }
 
@@ -487,7 +561,7 @@ mod tests {
         let f = Footprint::estimate(&c, Workload::Mission, &[snapshot(1600)]);
         let cov = 1600u128 * 1600 * 8;
         let mem = total(&f.memory);
-        // Fusion 4, planner 5 + 4 boxes, recorder 1 covariance, plus 9 snapshot samples.
+        // Fusion 4, planner 5 + 4 boxes, recorder 1 covariance, plus 7 snapshot samples.
         assert_eq!(
             mem,
             14 * cov + 5 * PROCESS_BASE_BYTES + snapshot(1600).resident_bytes()
@@ -555,8 +629,27 @@ mod tests {
         assert_eq!(frames(&c), 36_001);
         let per_frame = journal_frame_bytes(&c);
         assert!((2 * 1600 * 8..=8 * 1600 * 8 + 64).contains(&per_frame));
+        // Compacted journals: an hour at 10 Hz needs a window of frames and the small record,
+        // not an hour of maps.
         let f = Footprint::estimate(&c, Workload::Mission, &[]);
-        assert!(total(&f.state_dir) > 2 * 36_001 * 2 * 1600 * 8);
+        let state = total(&f.state_dir);
+        assert!(state > 36_001 * RECORD_FRAME_BYTES, "{state}");
+        assert!(state < 200 << 20, "{state}");
+    }
+
+    #[test]
+    fn a_capture_measures_at_most_the_densest_band() {
+        let mut c = Config::paper_sim();
+        // Full resolution up to 10 m: 17 x 17 cells; above, 2 x 2 blocks of the whole map.
+        assert_eq!(cells_per_frame(&c), 400);
+        c.sensor.envelopes.clear();
+        assert_eq!(cells_per_frame(&c), 1600);
+        c.sensor.envelopes.push(crate::EnvelopeConfig {
+            above_altitude_m: 1.0,
+            downsample: 4,
+        });
+        // Below 1 m one cell (an odd edge of 1 or 3); above, 4 x 4 blocks: 10 x 10.
+        assert_eq!(cells_per_frame(&c), 100);
     }
 
     #[test]

@@ -56,6 +56,17 @@ pub struct PipelineConfig {
     /// a per-user folder in the temporary directory (see docs/ARCHITECTURE.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_root: Option<std::path::PathBuf>,
+    /// Ports every service has beyond its own readers in the contract: room for a watcher, or
+    /// for a restarted process while its dead predecessor is being cleaned up. Each spare port
+    /// reserves shared memory (docs/PERFORMANCE.md gives the formula).
+    #[serde(default = "default_spare_ports")]
+    pub spare_ports: usize,
+    /// Samples each reader of the streams of large samples, frame reports and plans, may have
+    /// waiting (the other streams hold 256). A full buffer makes the publisher wait (it retries
+    /// until delivered), it never loses a sample; the default holds every frame of a paper or
+    /// quick mission.
+    #[serde(default = "default_stream_buffer")]
+    pub stream_buffer: usize,
 }
 
 /// The launcher's answer to a dead process.
@@ -67,6 +78,19 @@ pub enum CrashPolicy {
     Restart,
     /// Stop the mission, naming the process.
     Abort,
+}
+
+/// Most spare ports per service.
+pub const MAX_SPARE_PORTS: usize = 64;
+/// Largest stream buffer per reader.
+pub const MAX_STREAM_BUFFER: usize = 4096;
+
+fn default_spare_ports() -> usize {
+    2
+}
+
+fn default_stream_buffer() -> usize {
+    32
 }
 
 fn default_max_restarts() -> u32 {
@@ -111,6 +135,8 @@ impl Default for PipelineConfig {
             gap_timeout_s: default_gap_timeout_s(),
             linger_s: default_linger_s(),
             state_root: None,
+            spare_ports: default_spare_ports(),
+            stream_buffer: default_stream_buffer(),
         }
     }
 }
@@ -144,6 +170,20 @@ impl PipelineConfig {
                 "pipeline.state_root",
                 root.display(),
                 "must be an absolute path (every process of a mission resolves it alike)",
+            ));
+        }
+        if self.spare_ports > MAX_SPARE_PORTS {
+            return Err(ConfigError::invalid(
+                "pipeline.spare_ports",
+                self.spare_ports,
+                format!("must be at most {MAX_SPARE_PORTS}"),
+            ));
+        }
+        if !(1..=MAX_STREAM_BUFFER).contains(&self.stream_buffer) {
+            return Err(ConfigError::invalid(
+                "pipeline.stream_buffer",
+                self.stream_buffer,
+                format!("must be in [1, {MAX_STREAM_BUFFER}] samples"),
             ));
         }
         for (role, cmd) in &self.commands {

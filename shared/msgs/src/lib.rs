@@ -30,10 +30,11 @@
 //! # Quality of service
 //!
 //! Every stream except `snapshot` loses nothing: safe overflow off, publishers retry until
-//! delivered, no history, 256 samples buffered per subscriber, at most 16 subscribers and 12
-//! publishers. `snapshot` keeps only the newest map: safe overflow on, history 1, a one-sample
-//! buffer, at most 8 subscribers and 2 publishers, so a slow planner always reads the newest map
-//! and never holds fusion back. iceoryx2 refuses to open a service whose settings differ from its
+//! delivered, no history, 256 samples buffered per subscriber (`pipeline.stream_buffer` for
+//! `frames` and `plan`), at most 12 publishers. `snapshot` keeps only the newest map: safe overflow on, history 1, a one-sample
+//! buffer, at most 2 publishers, so a slow planner always reads the newest map and never holds
+//! fusion back. Every service admits its readers in the table above plus
+//! `pipeline.spare_ports` subscribers (`terrain_node::bus::Sizing`). iceoryx2 refuses to open a service whose settings differ from its
 //! creator's, so a replacement must ask for exactly these (`terrain-node`'s bus does).
 //!
 //! # Timestamps

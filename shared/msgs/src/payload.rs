@@ -272,7 +272,9 @@ pub mod status {
     /// A process (re)started: `role` = its [`Role`](crate::Role) code, `incarnation` = how many
     /// times it was started before (0 first), `frames` = where it resumes (ingest: next capture
     /// it needs; fusion: next frame; recorder: next frame report; planner: plans on record;
-    /// executor: next frame). Peers answer by resending what it may have missed.
+    /// executor: next frame); a recorder's `plan` = the first plan whose plan or end it lacks
+    /// (0 from a recorder that does not say). Peers answer by resending what it may have
+    /// missed: frame reports from `frames`, plans and plan statuses from `plan`.
     pub const STARTED: u32 = 4;
     /// The recorder wrote the run directory: everyone may exit.
     pub const FINISHED: u32 = 5;
@@ -287,6 +289,9 @@ pub mod status {
     pub const PAUSED: u32 = 8;
     /// The mission resumed after a pause: `t_s` = mission time, `value` = seconds paused.
     pub const RESUMED: u32 = 9;
+    /// The recorder holds every frame report below `frames` durably: fusion need not keep
+    /// older ones for a replay (it compacts its journal at checkpoints).
+    pub const RECORDED: u32 = 10;
 }
 
 /// Why a mission ended: [`status::DONE`]'s `value` and [`ExecutorReport::ended`].

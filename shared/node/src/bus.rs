@@ -2,11 +2,14 @@
 //! process asks for exactly the same quality of service (iceoryx2 refuses to open a service
 //! whose settings disagree with its creator's).
 //!
-//! QoS: the streams that must not lose anything (captures, measurement batches, frame reports,
-//! plan requests, plans, acks, status) have safe overflow off, publishers that retry until delivered,
-//! and buffers far larger than one plan's worth of frames. The snapshot service has safe
-//! overflow on, history 1 and a one-sample buffer: a slow planner always gets the newest map and
-//! can never hold fusion back.
+//! QoS, all of it from [`Sizing`], which every process computes alike from the mission's config:
+//! the streams that must not lose anything (captures, measurement batches, frame reports, plan
+//! requests, plans, acks, status) have safe overflow off, publishers that retry until delivered
+//! and 256 samples per reader (`pipeline.stream_buffer` for the large frame reports and plans). The snapshot service has safe overflow on,
+//! history 1 and a one-sample buffer: a slow planner always gets the newest map and can never
+//! hold fusion back. Every service admits its readers in the contract plus
+//! `pipeline.spare_ports`; every slice publisher is sized for the longest sample the config can
+//! produce.
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -18,9 +21,10 @@ use iceoryx2::service::builder::publish_subscribe::{
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::fmt::Debug;
 use std::time::Duration;
+use terrain_config::footprint::{Qos, cells_per_frame};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, PlanHeader, PlanRequest,
-    Service, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
+    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, MEASUREMENT_F64S, PlanHeader,
+    PlanRequest, Service, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
 };
 
 pub type Svc = ipc::Service;
@@ -47,19 +51,193 @@ fn err<E: Debug>(context: impl Into<String>) -> impl FnOnce(E) -> BusError {
     }
 }
 
-/// Largest plan payload (f64 values): waypoints, lattice, durations and coefficients.
-pub const MAX_PLAN_VALUES: usize = 1 << 16;
-/// Frames a non-overflowing stream buffers per subscriber.
-pub const STREAM_BUFFER: usize = 256;
-/// Processes that may subscribe to one stream service.
-pub const MAX_SUBSCRIBERS: usize = 16;
 /// Publishers of one stream: every process announces itself on `status`; a restarted process
 /// opens new ports while its dead predecessor's are being cleaned up.
 pub const MAX_PUBLISHERS: usize = 12;
-/// Processes that may subscribe to the snapshot service. iceoryx2 preallocates a data segment of
-/// about subscribers x (buffer + borrowed) + history samples of n + n^2 f64 each (20.5 MB at
-/// n = 1600), virtual until touched; keep it small for companion computers with a small /dev/shm.
-pub const MAX_SNAPSHOT_SUBSCRIBERS: usize = 8;
+/// Publishers of the snapshot service: fusion, and a restarted fusion beside its predecessor.
+pub const MAX_SNAPSHOT_PUBLISHERS: usize = 2;
+/// Samples a subscriber may hold at once: the planner and the recorder keep the newest valid
+/// snapshot while they receive the next (iceoryx2's default, set explicitly).
+pub const SUBSCRIBER_BORROWED: usize = 2;
+/// Samples a publisher loans at once: every publisher here loans one, writes it and sends it.
+pub const PUBLISHER_LOANS: usize = 1;
+
+/// Samples per reader of every stream but frames and plans: their samples are small (a few
+/// hundred kB for all of them), and a publisher never waits seconds on a reader (the executor's
+/// setpoint-rate tracking on a restarting recorder). Batches too: ingest publishes a plan's
+/// batches, or resends every unacknowledged one, before it reads acknowledgements, while fusion
+/// waits on a full ack buffer, so these two buffers bound the batches ingest may send at once.
+pub const SMALL_STREAM_BUFFER: usize = 256;
+
+/// The processes of a mission, which open every service.
+const MISSION_PROCESSES: usize = 5;
+
+/// How big every service is, from the config: one value that every process of a mission
+/// computes alike (they all read the same config), so they all open the same services.
+/// `stress` adds its probes ([`Sizing::stress`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sizing {
+    /// `pipeline.spare_ports`: ports beyond the contract's readers.
+    pub spare_ports: usize,
+    /// `pipeline.stream_buffer`: samples per reader of `frames` and `plan`.
+    pub stream_buffer: usize,
+    /// Snapshot-holding probes of a stress run (0 in a mission).
+    pub probes: usize,
+    /// Map cells n.
+    pub cells: usize,
+    /// Measurements one capture yields at most (`footprint::cells_per_frame`).
+    pub frame_measurements: usize,
+    /// Values of the longest plan any planner of the config can send.
+    pub plan_values: usize,
+}
+
+impl Sizing {
+    /// A mission's sizing.
+    pub fn mission(cfg: &terrain_config::Config) -> Self {
+        let cells = cfg.cells();
+        Self {
+            spare_ports: cfg.pipeline.spare_ports,
+            stream_buffer: cfg.pipeline.stream_buffer,
+            probes: 0,
+            cells,
+            frame_measurements: usize::try_from(cells_per_frame(cfg)).unwrap_or(cells),
+            plan_values: plan_values(cfg),
+        }
+    }
+
+    /// A stress run's: room for `probes` more snapshot and status readers. Never smaller than
+    /// a mission's, so the processes under test, which size their services as in a mission,
+    /// open the services the stress tool created first.
+    pub fn stress(cfg: &terrain_config::Config, probes: usize) -> Self {
+        Self {
+            probes,
+            ..Self::mission(cfg)
+        }
+    }
+
+    /// The contract's readers of `service` (shared/msgs: the service table); in a stress run
+    /// the stress tool reads what the executor and recorder would, and the probes read
+    /// snapshots and status.
+    pub fn readers(&self, service: Service) -> usize {
+        let mission = match service {
+            // ingest
+            Service::Capture | Service::Ack => 1,
+            // fusion and recorder
+            Service::Measurements => 2,
+            // recorder
+            Service::Frames | Service::Tracking | Service::ExecutorReport => 1,
+            // planner, executor (while it waits for the prior) and recorder
+            Service::Snapshot => 3,
+            // planner
+            Service::PlanRequest => 1,
+            // executor and recorder
+            Service::Plan => 2,
+            Service::Status => MISSION_PROCESSES,
+            Service::Wake => 0,
+        };
+        let stress = match service {
+            // the planner, the stress tool waiting for the prior, the probes
+            Service::Snapshot => 2 + self.probes,
+            // fusion, ingest, planner, the probes
+            Service::Status => 3 + self.probes,
+            _ => 0,
+        };
+        if self.probes == 0 {
+            mission
+        } else {
+            mission.max(stress)
+        }
+    }
+
+    /// Subscribers a service admits: its readers and the spare ports.
+    pub fn max_subscribers(&self, service: Service) -> usize {
+        self.readers(service) + self.spare_ports
+    }
+
+    /// Nodes that may open a service: every process, one more (the launcher or a test) and the
+    /// spare ports.
+    pub fn max_nodes(&self) -> usize {
+        MISSION_PROCESSES.max(3 + self.probes) + 2 + self.spare_ports
+    }
+
+    /// Samples a reader of `service` may have waiting.
+    pub fn buffer(&self, service: Service) -> usize {
+        match service {
+            Service::Snapshot => 1,
+            Service::Frames | Service::Plan => self.stream_buffer,
+            _ => SMALL_STREAM_BUFFER,
+        }
+    }
+
+    /// The QoS of `service` as far as it sizes a publisher's data segment.
+    pub fn qos(&self, service: Service) -> Qos {
+        let snapshot = service == Service::Snapshot;
+        Qos {
+            max_subscribers: self.max_subscribers(service) as u64,
+            subscriber_buffer: self.buffer(service) as u64,
+            subscriber_borrowed: SUBSCRIBER_BORROWED as u64,
+            history: u64::from(snapshot),
+            publisher_loans: PUBLISHER_LOANS as u64,
+            safe_overflow: snapshot,
+        }
+    }
+
+    /// Elements of the longest sample a publisher of `service` sends (1 for the fixed-size
+    /// payloads).
+    pub fn max_len(&self, service: Service) -> usize {
+        let n = self.cells;
+        let m = self.frame_measurements;
+        match service {
+            Service::Snapshot => n + n * n,
+            // Mean and variances, then the batch's measurements: fusion reports any batch the
+            // decoder accepts, up to one block per cell (a swapped-in ingest is not bound by
+            // this sizing), so a frame holds n of them, not m.
+            Service::Frames => (2 + MEASUREMENT_F64S) * n,
+            Service::Measurements => m,
+            Service::Plan => self.plan_values,
+            _ => 1,
+        }
+    }
+}
+
+/// Values of the longest plan the config's planners can send: the refining planners' control
+/// points and lattice path (three values each), per segment its duration and three
+/// polynomials; RIG-tree's path of at most one node per iteration and the root; the coverage
+/// pattern's two end points and one segment per leg between its waypoints.
+pub fn plan_values(cfg: &terrain_config::Config) -> usize {
+    let c = cfg.planning.polynomial_coeffs;
+    let segment = 1 + 3 * c;
+    let refined = {
+        let k = cfg.planning.control_points;
+        6 * k + k.saturating_sub(1) * segment
+    };
+    let rig_tree = {
+        let nodes = cfg.rig_tree.iterations.saturating_add(1);
+        3 * nodes + (nodes - 1) * segment
+    };
+    let coverage = {
+        let waypoints = terrain_mission::coverage_waypoints(cfg).len();
+        6 + waypoints.saturating_sub(1) * segment
+    };
+    refined.max(rig_tree).max(coverage)
+}
+
+/// Samples a bus publisher reserves: iceoryx2's worst case, but only the samples that can be in
+/// use at once under safe overflow ([`Qos::samples`]).
+fn preallocation(
+    c: &iceoryx2::service::static_config::publish_subscribe::StaticConfig,
+) -> impl Fn(usize) -> usize + 'static {
+    let q = Qos {
+        max_subscribers: c.max_subscribers() as u64,
+        subscriber_buffer: c.subscriber_max_buffer_size() as u64,
+        subscriber_borrowed: c.subscriber_max_borrowed_samples() as u64,
+        history: c.history_size() as u64,
+        publisher_loans: PUBLISHER_LOANS as u64,
+        safe_overflow: c.has_safe_overflow(),
+    };
+    let samples = usize::try_from(q.samples()).unwrap_or(usize::MAX);
+    move |worst| samples.min(worst)
+}
 
 /// The iceoryx2 configuration of a domain: every file of the domain starts with its prefix, so
 /// missions and tests never see each other and their leftovers are easy to find.
@@ -145,6 +323,7 @@ fn is_permanent(e: &PublishSubscribeOpenOrCreateError) -> bool {
 /// Opens a non-overflowing stream service with the project's settings.
 macro_rules! stream {
     ($bus:expr, $payload:ty, $header:ty, $service:expr) => {{
+        let s = $bus.sizing;
         let name = $service.name();
         let name: &str = &name;
         let service_name: ServiceName =
@@ -156,24 +335,26 @@ macro_rules! stream {
                 .publish_subscribe::<$payload>()
                 .user_header::<$header>()
                 .enable_safe_overflow(false)
-                .subscriber_max_buffer_size(STREAM_BUFFER)
+                .subscriber_max_buffer_size(s.buffer($service))
+                .subscriber_max_borrowed_samples(SUBSCRIBER_BORROWED)
                 .history_size(0)
-                .max_subscribers(MAX_SUBSCRIBERS)
+                .max_subscribers(s.max_subscribers($service))
                 .max_publishers(MAX_PUBLISHERS)
-                .max_nodes(MAX_SUBSCRIBERS + 8)
+                .max_nodes(s.max_nodes())
                 .open_or_create()
         )
     }};
 }
 
-/// A process's node in a domain.
+/// A process's node in a domain, and how big the domain's services are.
 pub struct Bus {
     pub node: Node<Svc>,
     pub domain: String,
+    pub sizing: Sizing,
 }
 
 impl Bus {
-    pub fn new(domain: &str, name: &str) -> Result<Self, BusError> {
+    pub fn new(domain: &str, name: &str, sizing: Sizing) -> Result<Self, BusError> {
         let config = domain_config(domain)?;
         let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(err(format!("node name `{name}`")))?)
@@ -185,6 +366,7 @@ impl Bus {
         Ok(Self {
             node,
             domain: domain.to_string(),
+            sizing,
         })
     }
 
@@ -254,11 +436,11 @@ impl Bus {
                 .user_header::<SnapshotHeader>()
                 .enable_safe_overflow(true)
                 .subscriber_max_buffer_size(1)
-                .subscriber_max_borrowed_samples(2)
+                .subscriber_max_borrowed_samples(SUBSCRIBER_BORROWED)
                 .history_size(1)
-                .max_subscribers(MAX_SNAPSHOT_SUBSCRIBERS)
-                .max_publishers(2)
-                .max_nodes(MAX_SUBSCRIBERS + 8)
+                .max_subscribers(self.sizing.max_subscribers(Service::Snapshot))
+                .max_publishers(MAX_SNAPSHOT_PUBLISHERS)
+                .max_nodes(self.sizing.max_nodes())
                 .open_or_create()
         )
     }
@@ -271,6 +453,8 @@ pub fn stream_publisher<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend
 ) -> Result<Pub<P, H>, BusError> {
     factory
         .publisher_builder()
+        .max_loaned_samples(PUBLISHER_LOANS)
+        .override_sample_preallocation(preallocation(factory.static_config()))
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .create()
         .map_err(err(format!("{what} publisher")))
@@ -286,6 +470,8 @@ pub fn slice_publisher<P: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
 ) -> Result<Pub<[P], H>, BusError> {
     factory
         .publisher_builder()
+        .max_loaned_samples(PUBLISHER_LOANS)
+        .override_sample_preallocation(preallocation(factory.static_config()))
         .initial_max_slice_len(max_len)
         .allocation_strategy(AllocationStrategy::Static)
         .backpressure_strategy(if retry {
@@ -520,10 +706,46 @@ mod tests {
         assert_eq!(calls.get(), 1);
     }
 
+    /// A swapped-in process that opens the services without asking for any QoS connects to the
+    /// ones the bus sized; one that asks for more subscribers than the sizing gives is refused.
+    #[test]
+    fn a_peer_without_qos_opens_the_sized_services() {
+        let domain = format!("busnoqos{}", std::process::id());
+        let sizing = Sizing::mission(&terrain_config::Config::paper_sim());
+        let bus = Bus::new(&domain, "sized", sizing).unwrap();
+        let ours = (bus.captures().unwrap(), bus.snapshots().unwrap());
+        let theirs = Bus::new(&domain, "theirs", sizing).unwrap();
+        let name = |s: Service| -> ServiceName { s.name().as_str().try_into().unwrap() };
+        let capture = |n: &ServiceName| {
+            theirs
+                .node
+                .service_builder(n)
+                .publish_subscribe::<CaptureEvent>()
+        };
+        let captures = capture(&name(Service::Capture)).open().unwrap();
+        let snapshots = theirs
+            .node
+            .service_builder(&name(Service::Snapshot))
+            .publish_subscribe::<[f64]>()
+            .user_header::<SnapshotHeader>()
+            .open()
+            .unwrap();
+        let too_many = capture(&name(Service::Capture))
+            .max_subscribers(sizing.max_subscribers(Service::Capture) + 1)
+            .open();
+        assert!(matches!(
+            too_many,
+            Err(PublishSubscribeOpenError::DoesNotSupportRequestedAmountOfSubscribers)
+        ));
+        drop((captures, snapshots, theirs, ours, bus));
+        close_domain(&domain);
+    }
+
     #[test]
     fn a_peer_with_another_payload_type_is_refused_with_the_service_named() {
         let domain = format!("bustypes{}", std::process::id());
-        let bus = Bus::new(&domain, "mismatch").unwrap();
+        let sizing = Sizing::mission(&terrain_config::Config::paper_sim());
+        let bus = Bus::new(&domain, "mismatch", sizing).unwrap();
         // A swapped-in process that publishes captures as bare integers.
         let name: ServiceName = Service::Capture.name().as_str().try_into().unwrap();
         let theirs = bus

@@ -7,35 +7,14 @@ use std::path::{Path, PathBuf};
 
 use iceoryx2::service::header::publish_subscribe::Header;
 use terrain_config::Config;
-use terrain_config::footprint::{Disk, DoesNotFit, Footprint, Machine, Qos, Segment, Workload};
+use terrain_config::footprint::{Disk, DoesNotFit, Footprint, Machine, Segment, Workload};
 use terrain_msgs::{
     AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, MEASUREMENT_F64S, PlanHeader,
     PlanRequest, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
 };
 
-use crate::bus::{MAX_PLAN_VALUES, MAX_SNAPSHOT_SUBSCRIBERS, MAX_SUBSCRIBERS, STREAM_BUFFER};
-
-/// Samples a publisher may loan at once: iceoryx2's default, which no publisher here changes.
-const PUBLISHER_LOANS: u64 = 2;
-
-/// The non-overflowing streams' QoS (`bus::stream!`): subscribers keep iceoryx2's default of two
-/// borrowed samples.
-pub const STREAM_QOS: Qos = Qos {
-    max_subscribers: MAX_SUBSCRIBERS as u64,
-    subscriber_buffer: STREAM_BUFFER as u64,
-    subscriber_borrowed: 2,
-    history: 0,
-    publisher_loans: PUBLISHER_LOANS,
-};
-
-/// The snapshot service's QoS (`Bus::snapshots`).
-pub const SNAPSHOT_QOS: Qos = Qos {
-    max_subscribers: MAX_SNAPSHOT_SUBSCRIBERS as u64,
-    subscriber_buffer: 1,
-    subscriber_borrowed: 2,
-    history: 1,
-    publisher_loans: PUBLISHER_LOANS,
-};
+use crate::bus::Sizing;
+use terrain_msgs::Service;
 
 fn align(v: usize, a: usize) -> usize {
     v.div_ceil(a) * a
@@ -57,99 +36,107 @@ pub fn chunk_bytes<P, H>(len: usize) -> u64 {
     ) as u64
 }
 
-/// One service: `publishers` reserve chunks of `max_len` elements, of which they write `len`,
-/// read by `subscribers`.
+/// One service: `publishers` reserve chunks of the sizing's longest sample, of which they write
+/// `len`, read by `subscribers`.
 struct Spec {
-    service: &'static str,
+    service: Service,
     publishers: u64,
     subscribers: u64,
-    qos: Qos,
     chunk: fn(usize) -> u64,
-    max_len: usize,
     len: usize,
 }
 
-fn segment(s: Spec) -> Segment {
+fn segment(sizing: &Sizing, s: Spec) -> Segment {
+    let max_len = sizing.max_len(s.service);
     Segment {
-        service: s.service.to_string(),
+        service: s.service.leaf().to_string(),
         publishers: s.publishers,
-        qos: s.qos,
-        chunk_bytes: (s.chunk)(s.max_len),
+        qos: sizing.qos(s.service),
+        chunk_bytes: (s.chunk)(max_len),
         subscribers: s.subscribers,
-        written_bytes: (s.chunk)(s.len.min(s.max_len)),
+        written_bytes: (s.chunk)(s.len.min(max_len)),
     }
 }
 
-/// Values of the longest plan the config's planners send: waypoints and lattice waypoints
+/// Values of the plan the config's lattice planners send: waypoints and lattice waypoints
 /// (three each), then per segment its duration and three polynomials.
-fn plan_values(cfg: &Config) -> usize {
+fn lattice_plan_values(cfg: &Config) -> usize {
     let p = &cfg.planning;
     let segments = p.control_points.saturating_sub(1);
     6 * p.control_points + segments * (1 + 3 * p.polynomial_coeffs)
 }
 
-/// The data segments of a mission's publishers for `cfg`, as fusion, ingest, the planner, the
-/// executor and every process's status port create them; `snapshot_readers`: the processes
-/// that hold snapshots (the planner and the recorder in a mission).
-pub fn segments(cfg: &Config, snapshot_readers: u64) -> Vec<Segment> {
+/// The data segments of the publishers fusion, ingest, the planner, the executor and every
+/// process's status port create under `sizing`, the one the bus opens its services with;
+/// `snapshot_readers`: the processes that hold snapshots (the planner and the recorder in a
+/// mission).
+pub fn segments(cfg: &Config, sizing: &Sizing, snapshot_readers: u64) -> Vec<Segment> {
     let n = cfg.cells();
-    let m = terrain_config::footprint::cells_per_frame(cfg) as usize;
-    let s = STREAM_QOS;
+    let m = sizing.frame_measurements;
     let small = |service, publishers, subscribers, chunk: fn(usize) -> u64| {
-        segment(Spec {
-            service,
-            publishers,
-            subscribers,
-            qos: s,
-            chunk,
-            max_len: 1,
-            len: 1,
-        })
+        segment(
+            sizing,
+            Spec {
+                service,
+                publishers,
+                subscribers,
+                chunk,
+                len: 1,
+            },
+        )
     };
     vec![
-        segment(Spec {
-            service: "snapshot",
-            publishers: 1,
-            subscribers: snapshot_readers,
-            qos: SNAPSHOT_QOS,
-            chunk: chunk_bytes::<f64, SnapshotHeader>,
-            max_len: n + n * n,
-            len: n + n * n,
-        }),
-        segment(Spec {
-            service: "frames",
-            publishers: 1,
-            subscribers: 1,
-            qos: s,
-            chunk: chunk_bytes::<f64, FrameHeader>,
-            max_len: (2 + MEASUREMENT_F64S) * n,
-            // Mean and variances, then the frame's measurements.
-            len: 2 * n + MEASUREMENT_F64S * m,
-        }),
-        segment(Spec {
-            service: "measurements",
-            publishers: 1,
-            subscribers: 1,
-            qos: s,
-            chunk: chunk_bytes::<WireMeasurement, BatchHeader>,
-            max_len: n,
-            len: m,
-        }),
-        segment(Spec {
-            service: "plan",
-            publishers: 1,
-            subscribers: 2,
-            qos: s,
-            chunk: chunk_bytes::<f64, PlanHeader>,
-            max_len: MAX_PLAN_VALUES,
-            len: plan_values(cfg),
-        }),
-        small("capture", 1, 1, chunk_bytes::<CaptureEvent, ()>),
-        small("plan_request", 1, 1, chunk_bytes::<PlanRequest, ()>),
-        small("ack", 1, 2, chunk_bytes::<AckEvent, ()>),
-        small("status", 5, 6, chunk_bytes::<StatusEvent, ()>),
-        small("tracking", 1, 1, chunk_bytes::<TrackingSample, ()>),
-        small("executor_report", 1, 1, chunk_bytes::<ExecutorReport, ()>),
+        segment(
+            sizing,
+            Spec {
+                service: Service::Snapshot,
+                publishers: 1,
+                subscribers: snapshot_readers,
+                chunk: chunk_bytes::<f64, SnapshotHeader>,
+                len: n + n * n,
+            },
+        ),
+        segment(
+            sizing,
+            Spec {
+                service: Service::Frames,
+                publishers: 1,
+                subscribers: 1,
+                chunk: chunk_bytes::<f64, FrameHeader>,
+                len: 2 * n + MEASUREMENT_F64S * m,
+            },
+        ),
+        segment(
+            sizing,
+            Spec {
+                service: Service::Measurements,
+                publishers: 1,
+                subscribers: 1,
+                chunk: chunk_bytes::<WireMeasurement, BatchHeader>,
+                len: m,
+            },
+        ),
+        segment(
+            sizing,
+            Spec {
+                service: Service::Plan,
+                publishers: 1,
+                subscribers: 2,
+                chunk: chunk_bytes::<f64, PlanHeader>,
+                len: lattice_plan_values(cfg),
+            },
+        ),
+        small(Service::Capture, 1, 1, chunk_bytes::<CaptureEvent, ()>),
+        small(Service::PlanRequest, 1, 1, chunk_bytes::<PlanRequest, ()>),
+        small(Service::Ack, 1, 2, chunk_bytes::<AckEvent, ()>),
+        small(Service::Status, 5, 6, chunk_bytes::<StatusEvent, ()>),
+        small(Service::Tracking, 1, 1, chunk_bytes::<TrackingSample, ()>),
+        small(
+            Service::ExecutorReport,
+            1,
+            1,
+            chunk_bytes::<ExecutorReport, ()>,
+        ),
     ]
 }
 
@@ -253,8 +240,12 @@ pub fn check(
     state_dir: Option<&Path>,
 ) -> Result<Footprint, DoesNotFit> {
     let shm = match workload {
-        Workload::Mission => segments(cfg, 2),
-        Workload::Stress { probes } => segments(cfg, 1 + probes),
+        Workload::Mission => segments(cfg, &Sizing::mission(cfg), 2),
+        Workload::Stress { probes } => segments(
+            cfg,
+            &Sizing::stress(cfg, usize::try_from(probes).unwrap_or(usize::MAX)),
+            1 + probes,
+        ),
         _ => Vec::new(),
     };
     let f = Footprint::estimate(cfg, workload, &shm);
@@ -267,37 +258,148 @@ mod tests {
     use super::*;
     use crate::bus::Bus;
     use iceoryx2::prelude::PortFactory as _;
+    use terrain_config::footprint::Qos;
 
     use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
 
-    fn qos_of(c: &StaticConfig, loans: usize) -> Qos {
+    fn qos_of(c: &StaticConfig) -> Qos {
         Qos {
             max_subscribers: c.max_subscribers() as u64,
             subscriber_buffer: c.subscriber_max_buffer_size() as u64,
             subscriber_borrowed: c.subscriber_max_borrowed_samples() as u64,
             history: c.history_size() as u64,
-            publisher_loans: loans as u64,
+            publisher_loans: crate::bus::PUBLISHER_LOANS as u64,
+            safe_overflow: c.has_safe_overflow(),
         }
     }
 
-    /// The QoS mirrored here is the one the bus opens its services with.
+    /// The QoS the estimate uses is the one the bus opens every service with, for a mission and
+    /// for a stress run, and the data segments of real publishers are the estimate's size.
     #[test]
     fn mirrored_qos_matches_the_services_the_bus_opens() {
-        let domain = format!("fitqos{}", std::process::id());
-        let loans = crate::bus::domain_config(&domain)
-            .unwrap()
-            .defaults
-            .publish_subscribe
-            .publisher_max_loaned_samples;
-        let bus = Bus::new(&domain, "fit").unwrap();
-        let snap = bus.snapshots().unwrap();
-        assert_eq!(qos_of(snap.static_config(), loans), SNAPSHOT_QOS);
-        let frames = bus.frames().unwrap();
-        assert_eq!(qos_of(frames.static_config(), loans), STREAM_QOS);
-        let plans = bus.plans().unwrap();
-        assert_eq!(qos_of(plans.static_config(), loans), STREAM_QOS);
-        drop((snap, frames, plans, bus));
-        crate::bus::close_domain(&domain);
+        let mut cfg = Config::paper_sim();
+        cfg.pipeline.spare_ports = 1;
+        cfg.pipeline.stream_buffer = 7;
+        for (k, sizing) in [Sizing::mission(&cfg), Sizing::stress(&cfg, 4)]
+            .into_iter()
+            .enumerate()
+        {
+            let domain = format!("fitqos{}k{k}", std::process::id());
+            let bus = Bus::new(&domain, "fit", sizing).unwrap();
+            let mut seen = Vec::new();
+            macro_rules! check {
+                ($factory:expr, $service:expr) => {{
+                    let f = $factory.unwrap();
+                    assert_eq!(
+                        qos_of(f.static_config()),
+                        sizing.qos($service),
+                        "{:?}",
+                        $service
+                    );
+                    assert_eq!(f.static_config().max_nodes(), sizing.max_nodes());
+                    seen.push($service);
+                    f
+                }};
+            }
+            let snap = check!(bus.snapshots(), Service::Snapshot);
+            let frames = check!(bus.frames(), Service::Frames);
+            let plans = check!(bus.plans(), Service::Plan);
+            check!(bus.captures(), Service::Capture);
+            check!(bus.measurements(), Service::Measurements);
+            check!(bus.plan_requests(), Service::PlanRequest);
+            check!(bus.acks(), Service::Ack);
+            check!(bus.status(), Service::Status);
+            check!(bus.tracking(), Service::Tracking);
+            check!(bus.executor_reports(), Service::ExecutorReport);
+            assert_eq!(seen.len(), Service::ALL.len() - 1, "every stream checked");
+            // Real publishers reserve what the estimate says (the snapshot's override included).
+            let estimate = segments(&cfg, &sizing, 2);
+            let file_of = |service: Service| {
+                let leaf = service.leaf();
+                estimate.iter().find(|s| s.service == leaf).unwrap().clone()
+            };
+            let before = data_files(&domain);
+            let p =
+                crate::bus::slice_publisher(&snap, "t", sizing.max_len(Service::Snapshot), false)
+                    .unwrap();
+            let q = crate::bus::slice_publisher(&plans, "t", sizing.max_len(Service::Plan), true)
+                .unwrap();
+            let r =
+                crate::bus::slice_publisher(&frames, "t", sizing.max_len(Service::Frames), true)
+                    .unwrap();
+            let mut sizes: Vec<u128> = data_files(&domain)
+                .into_iter()
+                .filter(|(f, _)| !before.iter().any(|(b, _)| b == f))
+                .map(|(_, len)| len)
+                .collect();
+            sizes.sort();
+            let mut want: Vec<u128> = [Service::Snapshot, Service::Plan, Service::Frames]
+                .into_iter()
+                .map(|s| file_of(s).bytes())
+                .collect();
+            want.sort();
+            assert_eq!(sizes.len(), 3, "{sizes:?}");
+            for (a, e) in sizes.iter().zip(&want) {
+                assert!(
+                    a.abs_diff(*e) * 100 <= *e,
+                    "segment {a} bytes, estimated {e}"
+                );
+            }
+            drop((p, q, r, snap, frames, plans, bus));
+            crate::bus::close_domain(&domain);
+        }
+    }
+
+    /// The domain's data segments in /dev/shm and their sizes.
+    fn data_files(domain: &str) -> Vec<(PathBuf, u128)> {
+        crate::bus::domain_files(domain)
+            .into_iter()
+            .filter(|f| f.to_string_lossy().ends_with(".data"))
+            .filter_map(|f| Some((f.clone(), std::fs::metadata(&f).ok()?.len() as u128)))
+            .collect()
+    }
+
+    /// No capture at any altitude, anywhere over the map, yields more measurements than the
+    /// frames and measurements services are sized for, and some capture yields exactly that.
+    #[test]
+    fn no_capture_measures_more_than_the_sizing_allows() {
+        let mut quick = Config::paper_sim();
+        quick.grid.rows = 16;
+        quick.grid.cols = 16;
+        quick.grid.resolution_m = 1.0;
+        quick.sensor.envelopes[0].above_altitude_m = 6.0;
+        for cfg in [Config::paper_sim(), quick] {
+            let m = Sizing::mission(&cfg).frame_measurements;
+            let grid = terrain_mapping::Grid::from_config(&cfg.grid);
+            let sensor = terrain_mapping::SensorModel::from_config(&cfg.sensor);
+            let mut most = 0;
+            for step in 0..=800 {
+                let h = step as f64 * 0.125;
+                for (x, y) in [(0.0, 0.0), (grid.origin_x_m, grid.origin_y_m), (1.3, -2.1)] {
+                    let k = sensor.capture_blocks(&grid, x, y, h).len();
+                    assert!(k <= m, "{k} measurements at {h} m, sized for {m}");
+                    most = most.max(k);
+                }
+            }
+            assert_eq!(most, m);
+        }
+    }
+
+    /// The plan service holds the coverage pattern and the lattice planners' plans.
+    #[test]
+    fn the_longest_plans_fit_the_plan_service() {
+        let quick = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quick.toml");
+        for cfg in [Config::paper_sim(), Config::load(&quick).unwrap()] {
+            let sizing = Sizing::mission(&cfg);
+            let traj = terrain_mission::coverage_plan(&cfg).unwrap();
+            let coverage = 6 + traj.segment_durations().len() + traj.coefficients().len();
+            assert!(
+                coverage <= sizing.plan_values,
+                "{coverage} > {}",
+                sizing.plan_values
+            );
+            assert!(lattice_plan_values(&cfg) <= sizing.plan_values);
+        }
     }
 
     #[test]

@@ -29,6 +29,7 @@
 
 pub mod bus;
 pub mod fit;
+pub mod memory;
 mod wake;
 
 pub use wake::{Wake, open_wake, wake_peers};
@@ -273,14 +274,38 @@ pub fn init_tracing(process: &str, level: &str) {
     tracing::debug!(process, "logging started");
 }
 
+/// Exit code of a process that could not write its files: the disk is full, over quota,
+/// read-only, or the file too large. The launcher does not restart it (a restart cannot cure
+/// that) and stops the mission.
+pub const EXIT_STORAGE: u8 = 74;
+
+/// Whether an error is a file system refusing writes (no space, quota, read-only, file too
+/// large): from the I/O errors in its chain, or from their text where a library kept only that.
+pub fn is_storage_failure(e: &anyhow::Error) -> bool {
+    const CODES: [i32; 4] = [libc::ENOSPC, libc::EDQUOT, libc::EROFS, libc::EFBIG];
+    let io = e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .and_then(std::io::Error::raw_os_error)
+            .is_some_and(|code| CODES.contains(&code))
+    });
+    let text = format!("{e:#}");
+    io || CODES
+        .iter()
+        .any(|&c| text.contains(&std::io::Error::from_raw_os_error(c).to_string()))
+}
+
 /// Turns a process body's result into an exit code: 0 done, 1 failed (the error is logged), 130
-/// stopped by a signal before the mission ended.
+/// stopped by a signal before the mission ended, [`EXIT_STORAGE`] when it could not write.
 pub fn exit_code(process: &str, result: anyhow::Result<Outcome>) -> ExitCode {
     match result {
         Ok(Outcome::Done) => ExitCode::SUCCESS,
         Ok(Outcome::Interrupted) => {
             tracing::warn!("{process}: stopped by a signal");
             ExitCode::from(130)
+        }
+        Err(e) if is_storage_failure(&e) => {
+            tracing::error!("{process}: cannot write to disk: {e:#}");
+            ExitCode::from(EXIT_STORAGE)
         }
         Err(e) => {
             tracing::error!("{process}: {e:#}");
@@ -323,6 +348,8 @@ pub struct Node {
     pub refused_status: u64,
     status_pub: Option<Pub<StatusEvent>>,
     status_sub: Sub<StatusEvent>,
+    /// Status events taken off the subscriber by [`Node::send`], not yet handed out.
+    backlog: std::cell::RefCell<Vec<StatusEvent>>,
     done: Option<Done>,
     wake: Wake,
 }
@@ -331,7 +358,8 @@ impl Node {
     /// Joins the mission's domain as `role`: the node, the state folder, the status ports (a
     /// probe only listens).
     pub fn open(role: Role, common: &CommonArgs, config: &Config) -> anyhow::Result<Self> {
-        let bus = Bus::new(&common.domain, role.name())?;
+        memory::map_large_buffers();
+        let bus = Bus::new(&common.domain, role.name(), bus::Sizing::mission(config))?;
         let state = common.role_state(role)?;
         let status_sub = subscriber(&bus.status()?, "status")?;
         let status_pub = match role {
@@ -349,6 +377,7 @@ impl Node {
             refused_status: 0,
             status_pub,
             status_sub,
+            backlog: Default::default(),
             done: None,
             bus,
         })
@@ -370,6 +399,15 @@ impl Node {
         let Some(p) = &self.status_pub else {
             anyhow::bail!("{}: this role does not publish status", self.role);
         };
+        // This process's own subscriber is one of the stream's: a burst of sends (the status
+        // history resent to a restarted recorder) would fill it and the publisher, which
+        // waits until every subscriber has room, would wait on itself for ever.
+        {
+            let mut backlog = self.backlog.borrow_mut();
+            while let Some(s) = self.status_sub.receive()? {
+                backlog.push(*s.payload());
+            }
+        }
         p.send_copy(event)?;
         wake_peers();
         Ok(())
@@ -387,8 +425,11 @@ impl Node {
     /// another contract are counted in `refused_status` and dropped.
     pub fn statuses(&mut self) -> anyhow::Result<Vec<StatusEvent>> {
         let mut out = Vec::new();
+        let mut received = std::mem::take(self.backlog.get_mut());
         while let Some(s) = self.status_sub.receive()? {
-            let s = *s.payload();
+            received.push(*s.payload());
+        }
+        for s in received {
             if check_contract("status", s.contract).is_err() {
                 self.refused_status += 1;
                 continue;
@@ -508,6 +549,21 @@ pub fn run(node: &mut Node, process: &mut impl Process) -> anyhow::Result<Outcom
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_full_or_read_only_disk_is_told_apart_from_other_failures() {
+        let full = anyhow::Error::from(std::io::Error::from_raw_os_error(libc::ENOSPC))
+            .context("append to /x/journal.bin");
+        assert!(is_storage_failure(&full));
+        // A library that kept only the text (run-directory writers do).
+        let text = anyhow::anyhow!(
+            "write /x/map_cov.npy: {}",
+            std::io::Error::from_raw_os_error(libc::EROFS)
+        );
+        assert!(is_storage_failure(&text));
+        let other = anyhow::Error::from(std::io::Error::from_raw_os_error(libc::ENOENT));
+        assert!(!is_storage_failure(&other));
+    }
 
     fn config(linger_s: f64) -> Config {
         let mut c = Config::paper_sim();

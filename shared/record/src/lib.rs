@@ -45,6 +45,9 @@ pub mod testing;
 pub mod write;
 
 pub use executor::{ExecutorRecord, FlightReport, Pause};
-pub use outcome::{FrameSnapshot, MissionOutcome, MissionRecord, PlanRecord};
+pub use outcome::{
+    EvolutionPicks, FrameEntry, FrameSnapshot, KeptSnapshot, MissionOutcome, MissionRecord,
+    PlanRecord,
+};
 pub use rundir::{RunDir, RunDirError, RunLog};
 pub use write::{RecordError, write_outcome};

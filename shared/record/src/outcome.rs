@@ -36,6 +36,48 @@ pub struct FrameSnapshot {
     pub variances: Vec<f64>,
 }
 
+/// One fused frame as a mission records it: when and where it was taken, the metrics after it,
+/// how long the fusion took, and the map after it when [`MissionRecord::wants_map`] asked for it.
+#[derive(Debug, Clone)]
+pub struct FrameEntry {
+    pub t_s: f64,
+    pub pose: [f64; 3],
+    pub metrics: MapMetrics,
+    pub fusion_s: f64,
+    pub map: Option<FrameSnapshot>,
+}
+
+/// A frame's map kept for the evolution figure, with the capture's place in the log.
+#[derive(Debug, Clone)]
+pub struct KeptSnapshot {
+    /// Index of the capture in [`RunLog::captures`].
+    pub capture: usize,
+    /// First or middle.
+    pub which: &'static str,
+    pub map: FrameSnapshot,
+}
+
+/// Which frames' maps the evolution figure shows, decided frame by frame so a mission of any
+/// length keeps two maps, not one per frame: the first capture, and the middle one (the first
+/// at or after half the budget).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvolutionPicks {
+    pub half_t_s: f64,
+}
+
+impl EvolutionPicks {
+    pub fn new(budget_s: f64) -> Self {
+        Self {
+            half_t_s: budget_s / 2.0,
+        }
+    }
+
+    /// Whether a frame at `t_s` is the middle capture's candidate.
+    pub fn is_middle(&self, t_s: f64) -> bool {
+        t_s >= self.half_t_s
+    }
+}
+
 /// Everything a mission produced.
 pub struct MissionOutcome {
     pub planner: PlannerChoice,
@@ -47,7 +89,8 @@ pub struct MissionOutcome {
     /// The flown path at 10 Hz: (t, position).
     pub trajectory: Vec<(f64, [f64; 3])>,
     pub plans: Vec<PlanRecord>,
-    pub frames: Vec<FrameSnapshot>,
+    /// The maps of the evolution figure (first and middle capture), in time order.
+    pub frames: Vec<KeptSnapshot>,
     pub prior_build_s: f64,
     pub fusion_s: Vec<f64>,
     pub mission_time_s: f64,
@@ -65,7 +108,8 @@ pub struct MissionRecord {
     log: RunLog,
     path: PathSampler,
     plans: Vec<PlanRecord>,
-    frames: Vec<FrameSnapshot>,
+    picks: EvolutionPicks,
+    frames: Vec<KeptSnapshot>,
     fusion_s: Vec<f64>,
     executor: Option<ExecutorRecord>,
 }
@@ -77,6 +121,8 @@ impl MissionRecord {
         truth: GroundTruth,
         prior_metrics: MapMetrics,
         prior_build_s: f64,
+        picks: EvolutionPicks,
+        log: RunLog,
     ) -> Self {
         Self {
             planner,
@@ -84,31 +130,54 @@ impl MissionRecord {
             truth,
             prior_metrics,
             prior_build_s,
-            log: RunLog::new(),
+            log,
             path: PathSampler::new(),
             plans: Vec::new(),
+            picks,
             frames: Vec::new(),
             fusion_s: Vec::new(),
             executor: None,
         }
     }
 
-    /// Records one fused frame: its measurements and metrics, the map after it and how long the
-    /// fusion took.
-    pub fn frame(
-        &mut self,
-        frame: u64,
-        pose: [f64; 3],
-        batch: &[Measurement],
-        metrics: MapMetrics,
-        snapshot: FrameSnapshot,
-        fusion_s: f64,
-    ) {
-        let t_s = snapshot.t_s;
+    /// Which map the next frame, at `t_s`, should come with (None: no map is kept for it).
+    pub fn wants_map(&self, t_s: f64) -> Option<&'static str> {
+        if self.log.captures.is_empty() {
+            Some("first")
+        } else if self.picks.is_middle(t_s) && !self.frames.iter().any(|k| k.which == "middle") {
+            Some("middle")
+        } else {
+            None
+        }
+    }
+
+    /// Records one fused frame and its measurements.
+    pub fn frame(&mut self, frame: u64, batch: &[Measurement], e: FrameEntry) {
+        self.keep_map(e.t_s, e.map);
+        let p = e.pose;
         self.log
-            .frame(frame, t_s, (pose[0], pose[1], pose[2]), batch, metrics);
-        self.fusion_s.push(fusion_s);
-        self.frames.push(snapshot);
+            .frame(frame, e.t_s, (p[0], p[1], p[2]), batch, e.metrics);
+        self.fusion_s.push(e.fusion_s);
+    }
+
+    /// As [`MissionRecord::frame`] for a frame whose `rows` measurement rows were streamed
+    /// into the run's `measurements.csv`.
+    pub fn frame_streamed(&mut self, rows: usize, e: FrameEntry) {
+        self.keep_map(e.t_s, e.map);
+        let p = e.pose;
+        self.log
+            .frame_streamed(e.t_s, (p[0], p[1], p[2]), rows, e.metrics);
+        self.fusion_s.push(e.fusion_s);
+    }
+
+    fn keep_map(&mut self, t_s: f64, map: Option<FrameSnapshot>) {
+        if let (Some(which), Some(map)) = (self.wants_map(t_s), map) {
+            self.frames.push(KeptSnapshot {
+                capture: self.log.captures.len(),
+                which,
+                map,
+            });
+        }
     }
 
     /// Records a flown plan; the flown path is sampled along it up to mission time `end_s`. A
@@ -147,5 +216,69 @@ impl MissionRecord {
             mission_time_s,
             executor: self.executor,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn metrics() -> MapMetrics {
+        MapMetrics {
+            trace: 1.0,
+            trace_interesting: 0.5,
+            rmse: 0.1,
+            wrmse: 0.1,
+            mll: 0.0,
+            wmll: 0.0,
+        }
+    }
+
+    /// However long the mission, two maps are kept: the first capture's and the first at or
+    /// after half the budget.
+    #[test]
+    fn a_long_mission_keeps_the_first_and_the_middle_map_only() {
+        let truth = GroundTruth {
+            rows: 1,
+            cols: 2,
+            values: vec![0.0, 1.0],
+            cluster_radius_cells: None,
+            description: "test".into(),
+        };
+        let mut r = MissionRecord::new(
+            PlannerChoice::Cmaes,
+            1,
+            truth,
+            metrics(),
+            0.0,
+            EvolutionPicks::new(100.0),
+            RunLog::streamed(),
+        );
+        for k in 0..1000u64 {
+            let t_s = k as f64 * 0.1;
+            let map = r.wants_map(t_s).map(|_| FrameSnapshot {
+                t_s,
+                mean: vec![t_s; 2],
+                variances: vec![1.0; 2],
+            });
+            r.frame_streamed(
+                3,
+                FrameEntry {
+                    t_s,
+                    pose: [0.0, 0.0, 5.0],
+                    metrics: metrics(),
+                    fusion_s: 0.01,
+                    map,
+                },
+            );
+        }
+        let kept: Vec<(usize, &str, f64)> = r
+            .frames
+            .iter()
+            .map(|k| (k.capture, k.which, k.map.t_s))
+            .collect();
+        assert_eq!(kept, vec![(0, "first", 0.0), (500, "middle", 50.0)]);
+        assert_eq!(r.log.measurement_rows, 3000);
+        assert_eq!(r.log.captures.len(), 1000);
     }
 }

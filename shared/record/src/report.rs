@@ -399,18 +399,12 @@ fn map_evolution(
             .collect()
     };
     let mut columns: Vec<Snapshot<'_>> = Vec::new();
-    let n = o.frames.len();
-    // The first and the middle capture (one column when they coincide), then the end.
-    let mut picked = if n == 0 {
-        Vec::new()
-    } else {
-        vec![0, (n - 1) / 2]
-    };
-    picked.dedup();
-    for k in picked {
-        let frame = &o.frames[k];
-        let here = o.log.captures.get(k).map(|c| (c.1, c.2));
-        let which = if k == 0 { "first" } else { "middle" };
+    let n = o.log.captures.len();
+    // The first and the middle capture, then the end.
+    for kept in &o.frames {
+        let frame = &kept.map;
+        let here = o.log.captures.get(kept.capture).map(|c| (c.1, c.2));
+        let which = kept.which;
         columns.push(Snapshot {
             title: format!("t = {:.1} s, after the {which} capture", frame.t_s),
             mean: &frame.mean,

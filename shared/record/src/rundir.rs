@@ -34,6 +34,13 @@ impl RunDir {
     /// Starts a run directory at `target`. An existing previous run there (it has a summary.json)
     /// is replaced when the new one finishes; any other non-empty folder is refused.
     pub fn create(target: &Path) -> Result<Self, RunDirError> {
+        Self::create_keyed(target, &std::process::id().to_string(), false)
+    }
+
+    /// Like [`RunDir::create`], with a staging folder named by `key` instead of the process:
+    /// `resume` keeps what an earlier process with the same key staged (a restarted recorder
+    /// carries on with the measurement rows it wrote), otherwise it starts empty.
+    pub fn create_keyed(target: &Path, key: &str, resume: bool) -> Result<Self, RunDirError> {
         if target.exists() {
             let empty = std::fs::read_dir(target)
                 .map(|mut d| d.next().is_none())
@@ -54,14 +61,16 @@ impl RunDir {
             path: parent.to_path_buf(),
             reason: e.to_string(),
         })?;
-        let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
-        if staging.exists() {
+        let staging = parent.join(format!(".{name}.partial-{key}"));
+        if staging.exists() && !resume {
             let _ = std::fs::remove_dir_all(&staging);
         }
-        std::fs::create_dir(&staging).map_err(|e| IoError::Io {
-            path: staging.clone(),
-            reason: e.to_string(),
-        })?;
+        if !staging.is_dir() {
+            std::fs::create_dir(&staging).map_err(|e| IoError::Io {
+                path: staging.clone(),
+                reason: e.to_string(),
+            })?;
+        }
         Ok(Self {
             target: target.to_path_buf(),
             staging,
@@ -100,30 +109,82 @@ impl RunDir {
         Ok(self.target.clone())
     }
 
+    /// Flushes every staged file and the staging folder to disk, so the run survives a power
+    /// cut once [`RunDir::finish`] has renamed it (`pipeline.fsync`).
+    pub fn sync(&self) -> Result<(), IoError> {
+        let err = |p: &Path, e: std::io::Error| IoError::Io {
+            path: p.to_path_buf(),
+            reason: e.to_string(),
+        };
+        let entries = std::fs::read_dir(&self.staging).map_err(|e| err(&self.staging, e))?;
+        for e in entries.flatten() {
+            let path = e.path();
+            if path.is_file() {
+                std::fs::File::open(&path)
+                    .and_then(|f| f.sync_all())
+                    .map_err(|e| err(&path, e))?;
+            }
+        }
+        let parent = self.staging.parent().unwrap_or(Path::new("."));
+        for dir in [&self.staging, parent] {
+            std::fs::File::open(dir)
+                .and_then(|f| f.sync_all())
+                .map_err(|e| err(dir, e))?;
+        }
+        Ok(())
+    }
+
     /// Abandons the run, removing what was written.
     pub fn discard(self) {
         let _ = std::fs::remove_dir_all(&self.staging);
     }
 }
 
-/// What a run logs frame by frame: the CSV bodies and capture positions.
+/// What a run logs frame by frame: the measurement rows, the metrics and capture positions.
 #[derive(Debug, Clone, Default)]
 pub struct RunLog {
-    pub measurements_csv: String,
-    pub metrics_csv: String,
+    /// The body of `measurements.csv`; None when its rows went straight into the run's file as
+    /// the frames arrived (the pipeline's recorder, whose missions can last hours).
+    measurements_csv: Option<String>,
+    /// Rows of `measurements.csv`.
+    pub measurement_rows: usize,
     /// (t_s, x, y, altitude) of each fused capture.
     pub captures: Vec<(f64, f64, f64, f64)>,
     /// Metrics after each fused frame, with its time.
     pub metrics: Vec<(f64, MapMetrics)>,
 }
 
+/// The rows of `measurements.csv` for one frame (no header).
+pub fn measurement_rows(
+    frame: u64,
+    t_s: f64,
+    pose: (f64, f64, f64),
+    batch: &[Measurement],
+) -> String {
+    let (x, y, h) = pose;
+    // `{}` prints the shortest string that parses back to the same f64: lossless.
+    let mut prefix = vec![frame.to_string()];
+    prefix.extend([t_s, x, y, h].map(|v| v.to_string()));
+    csv_rows(batch.iter().map(|meas| {
+        let b = meas.block;
+        let block = [b.row, b.col, b.rows, b.cols].map(|v| v.to_string());
+        let values = [meas.value, meas.variance].map(|v| v.to_string());
+        prefix.iter().cloned().chain(block).chain(values).collect()
+    }))
+}
+
 impl RunLog {
+    /// A log that keeps `measurements.csv` in memory.
     pub fn new() -> Self {
         Self {
-            measurements_csv: format!("{MEASUREMENTS_HEADER}\n"),
-            metrics_csv: format!("{METRICS_HEADER}\n"),
+            measurements_csv: Some(format!("{MEASUREMENTS_HEADER}\n")),
             ..Self::default()
         }
+    }
+
+    /// A log whose measurement rows are written to the run's `measurements.csv` by the caller.
+    pub fn streamed() -> Self {
+        Self::default()
     }
 
     /// Logs one fused frame.
@@ -135,39 +196,60 @@ impl RunLog {
         batch: &[Measurement],
         m: MapMetrics,
     ) {
+        if let Some(text) = &mut self.measurements_csv {
+            text.push_str(&measurement_rows(frame, t_s, pose, batch));
+        }
+        self.frame_streamed(t_s, pose, batch.len(), m);
+    }
+
+    /// Logs one fused frame whose `rows` measurement rows are in the run's file already.
+    pub fn frame_streamed(&mut self, t_s: f64, pose: (f64, f64, f64), rows: usize, m: MapMetrics) {
         let (x, y, h) = pose;
-        // `{}` prints the shortest string that parses back to the same f64: lossless.
-        let mut prefix = vec![frame.to_string()];
-        prefix.extend([t_s, x, y, h].map(|v| v.to_string()));
-        append_rows(
-            &mut self.measurements_csv,
-            batch.iter().map(|meas| {
-                let b = meas.block;
-                let block = [b.row, b.col, b.rows, b.cols].map(|v| v.to_string());
-                let values = [meas.value, meas.variance].map(|v| v.to_string());
-                prefix.iter().cloned().chain(block).chain(values).collect()
-            }),
-        );
-        let metrics = [
-            t_s,
-            m.trace,
-            m.trace_interesting,
-            m.rmse,
-            m.wrmse,
-            m.mll,
-            m.wmll,
-        ];
-        append_rows(
-            &mut self.metrics_csv,
-            [metrics.map(|v| v.to_string()).to_vec()],
-        );
+        self.measurement_rows += rows;
         self.captures.push((t_s, x, y, h));
         self.metrics.push((t_s, m));
     }
+
+    /// The text of `metrics.csv`.
+    pub fn metrics_csv(&self) -> String {
+        let mut text = format!("{METRICS_HEADER}\n");
+        text.push_str(&csv_rows(self.metrics.iter().map(|(t_s, m)| {
+            [
+                t_s,
+                &m.trace,
+                &m.trace_interesting,
+                &m.rmse,
+                &m.wrmse,
+                &m.mll,
+                &m.wmll,
+            ]
+            .map(|v| v.to_string())
+            .to_vec()
+        })));
+        text
+    }
+
+    /// Writes `measurements.csv` (unless it was streamed there, which is then checked) and
+    /// `metrics.csv`.
+    pub fn write_csvs(&self, run: &RunDir) -> Result<(), IoError> {
+        match &self.measurements_csv {
+            Some(text) => run.write_text("measurements.csv", text)?,
+            None => {
+                let path = run.file("measurements.csv");
+                if !path.is_file() {
+                    return Err(IoError::Io {
+                        path,
+                        reason: "the streamed measurement rows are missing".into(),
+                    });
+                }
+            }
+        }
+        run.write_text("metrics.csv", &self.metrics_csv())
+    }
 }
 
-/// Appends CSV rows (no header) to `text`.
-fn append_rows(text: &mut String, rows: impl IntoIterator<Item = Vec<String>>) {
+/// CSV rows (no header) as text.
+fn csv_rows(rows: impl IntoIterator<Item = Vec<String>>) -> String {
     let mut w = csv::WriterBuilder::new()
         .has_headers(false)
         .from_writer(Vec::new());
@@ -175,9 +257,9 @@ fn append_rows(text: &mut String, rows: impl IntoIterator<Item = Vec<String>>) {
         // Writing to memory cannot fail.
         let _ = w.write_record(&row);
     }
-    if let Ok(bytes) = w.into_inner() {
-        text.push_str(&String::from_utf8_lossy(&bytes));
-    }
+    w.into_inner()
+        .map(|bytes| String::from_utf8_lossy(&bytes).into_owned())
+        .unwrap_or_default()
 }
 
 /// One row of `metrics.csv`.

@@ -175,8 +175,7 @@ pub fn write_outcome<E: Serialize>(
     run.write_npy("ground_truth.npy", grid.rows, grid.cols, &o.truth.values)?;
     run.write_npy("map_mean.npy", grid.rows, grid.cols, &o.map.mean)?;
     run.write_npy("map_cov.npy", n, n, o.map.covariance())?;
-    run.write_text("measurements.csv", &o.log.measurements_csv)?;
-    run.write_text("metrics.csv", &o.log.metrics_csv)?;
+    o.log.write_csvs(run)?;
     run.write_text("trajectory.csv", &trajectory_csv(&o.trajectory)?)?;
     run.write_text("plans.csv", &plans_csv(&o.plans)?)?;
     run.write_text("plan_points.csv", &plan_points_csv(&o.plans)?)?;
@@ -220,7 +219,7 @@ pub fn write_outcome<E: Serialize>(
         budget_s: config.flight.budget_s,
         mission_time_s: o.mission_time_s,
         frames: o.log.metrics.len(),
-        measurements: o.log.measurements_csv.lines().count() - 1,
+        measurements: o.log.measurement_rows,
         plans: o.plans.len(),
         prior: o.prior_metrics,
         final_metrics,
@@ -302,7 +301,15 @@ mod tests {
             cluster_radius_cells: None,
             description: "test field".into(),
         };
-        let mut record = MissionRecord::new(PlannerChoice::Cmaes, 3, truth, METRICS, 0.1);
+        let mut record = MissionRecord::new(
+            PlannerChoice::Cmaes,
+            3,
+            truth,
+            METRICS,
+            0.1,
+            crate::EvolutionPicks::new(config.flight.budget_s),
+            crate::RunLog::new(),
+        );
         let flown = step(&[[0.0, 0.0, 5.0], [4.0, 3.0, 6.0]], 1.5);
         let duration = flown.trajectory.duration();
         let plan = |index, t_start_s, step, flown_s, time_scale, refused| PlanRecord {

@@ -10,9 +10,12 @@
 //! Subscribes `frames`, `snapshot`, `plan`, `status`, `tracking`, `executor_report`; publishes
 //! `status`.
 
+mod measurements;
+
 use crate::convert::{measurement, shape};
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
+use measurements::{MeasurementsFile, Rows};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -22,17 +25,18 @@ use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{GaussianMap, Grid, Measurement};
 use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
-    ExecutorReport, FrameHeader, MEASUREMENT_F64S, MapShape, PlanHeader, PlanParts, Role,
-    SnapshotHeader, StatusEvent, TrackingSample, check_contract, decode_frame, decode_plan,
-    decode_snapshot, executor_kind, measurement_f64s, measurement_from_f64s, status,
+    ExecutorReport, FrameHeader, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
+    StatusEvent, TrackingSample, check_contract, decode_frame, decode_plan, decode_snapshot,
+    executor_kind, status,
 };
 use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
 use terrain_planning::trajectory::Trajectory;
 // Mission records and run-directory writing, shared with `terrain-ipp sim`.
+use terrain_record::rundir::measurement_rows;
 use terrain_record::{
-    ExecutorRecord, FlightReport, FrameSnapshot, MissionRecord, Pause, PlanRecord, RunDir,
-    write_outcome,
+    EvolutionPicks, ExecutorRecord, FlightReport, FrameEntry, FrameSnapshot, MissionRecord, Pause,
+    PlanRecord, RunDir, RunLog, write_outcome,
 };
 use terrain_sim::ground_truth::GroundTruth;
 
@@ -66,16 +70,39 @@ pub const JOURNAL_KIND: &[u8; 4] = b"RJRN";
 /// service).
 const REPORT_GRACE: Duration = Duration::from_secs(2);
 
-/// A frame report as the recorder journals and keeps it (the measurements apart: they are
-/// journaled as plain numbers and kept decoded).
+/// A fused frame as the recorder journals and keeps it: what `metrics.csv`, the figures and the
+/// summary need. Its measurement rows are in the run's `measurements.csv` (`rows`), and the map
+/// after it only travels along for the two frames the evolution figure shows: an hour-long
+/// mission keeps a few hundred bytes per frame, not the map.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FrameReport {
+pub struct FrameRow {
     pub plan: u64,
     pub t_s: f64,
     pub pose: [f64; 3],
     pub update_s: f64,
-    pub mean: Vec<f64>,
-    pub variances: Vec<f64>,
+    /// Trace, thresholded trace, RMSE, WRMSE, MLL, WMLL after the frame.
+    pub metrics: [f64; 6],
+    pub measurements: u64,
+    pub rows: Rows,
+    /// Monotonic clock: the camera fired, fusion published the report, the recorder got it.
+    pub capture_ns: u64,
+    pub fused_ns: u64,
+    pub received_ns: u64,
+}
+
+fn metrics_words(m: &MapMetrics) -> [f64; 6] {
+    [m.trace, m.trace_interesting, m.rmse, m.wrmse, m.mll, m.wmll]
+}
+
+fn metrics_from_words(w: &[f64; 6]) -> MapMetrics {
+    MapMetrics {
+        trace: w[0],
+        trace_interesting: w[1],
+        rmse: w[2],
+        wrmse: w[3],
+        mll: w[4],
+        wmll: w[5],
+    }
 }
 
 /// What the recorder journals.
@@ -83,8 +110,9 @@ pub struct FrameReport {
 pub enum Received {
     Frame {
         frame: u64,
-        report: FrameReport,
-        measurements: Vec<[f64; MEASUREMENT_F64S]>,
+        row: FrameRow,
+        /// Mean and variances after it, for the frames the evolution figure may show.
+        map: Option<(Vec<f64>, Vec<f64>)>,
     },
     Plan {
         header: Vec<u64>,
@@ -124,15 +152,18 @@ struct Flown {
     flown_s: f64,
 }
 
-struct FrameData {
-    report: FrameReport,
-    measurements: Vec<Measurement>,
-    metrics: MapMetrics,
-}
+/// A map kept for the evolution figure: its frame, time, mean and variances.
+type KeptMap = (u64, f64, Vec<f64>, Vec<f64>);
 
 #[derive(Default)]
 struct Record {
-    frames: BTreeMap<u64, FrameData>,
+    frames: BTreeMap<u64, FrameRow>,
+    /// Frames 0..contiguous are all on record.
+    contiguous: u64,
+    picks: Option<EvolutionPicks>,
+    /// The lowest frame's map, and the lowest frame's at or after half the budget.
+    first_map: Option<KeptMap>,
+    middle_map: Option<KeptMap>,
     plans: BTreeMap<u64, (PlanHeader, PlanParts)>,
     flown: BTreeMap<u64, Flown>,
     /// Hover time by the plan waited for (a resent event counts once).
@@ -159,39 +190,38 @@ struct Record {
 
 impl Record {
     /// Takes one received item; false if it was known already (a resend).
-    fn take(&mut self, item: &Received, truth: &[f64], threshold: f64) -> bool {
+    fn take(&mut self, item: &Received) -> bool {
         match item {
-            Received::Frame {
-                frame,
-                report,
-                measurements,
-            } => {
+            Received::Frame { frame, row, map } => {
                 if self.frames.contains_key(frame) {
                     return false;
                 }
-                let m = metrics::compute(&report.mean, &report.variances, truth, threshold);
-                let FrameReport { t_s, pose, .. } = report;
+                let m = metrics_from_words(&row.metrics);
                 tracing::info!(
                     "t = {:6.1} s  capture {:>3} at ({:6.2}, {:6.2}, {:5.2}) m  Tr(P) = {:9.4}  RMSE = {:.4}",
-                    t_s,
+                    row.t_s,
                     frame,
-                    pose[0],
-                    pose[1],
-                    pose[2],
+                    row.pose[0],
+                    row.pose[1],
+                    row.pose[2],
                     m.trace,
                     m.rmse
                 );
-                self.frames.insert(
-                    *frame,
-                    FrameData {
-                        report: report.clone(),
-                        measurements: measurements
-                            .iter()
-                            .map(|m| measurement(&measurement_from_f64s(m)))
-                            .collect(),
-                        metrics: m,
-                    },
-                );
+                if let Some((mean, variances)) = map {
+                    let kept = || Some((*frame, row.t_s, mean.clone(), variances.clone()));
+                    if self.first_map.as_ref().is_none_or(|k| *frame < k.0) {
+                        self.first_map = kept();
+                    }
+                    if self.is_middle(row.t_s)
+                        && self.middle_map.as_ref().is_none_or(|k| *frame < k.0)
+                    {
+                        self.middle_map = kept();
+                    }
+                }
+                self.frames.insert(*frame, row.clone());
+                while self.frames.contains_key(&self.contiguous) {
+                    self.contiguous += 1;
+                }
                 true
             }
             Received::Plan { header, payload } => {
@@ -302,14 +332,29 @@ impl Record {
 
     /// The lowest frame not on record: where a restarted recorder asks fusion to replay from.
     fn first_missing(&self) -> u64 {
+        self.contiguous
+    }
+
+    /// The lowest plan index missing from the plans on record, or whose end (flown or
+    /// refused) is not on record.
+    fn first_plan_missing(&self) -> u64 {
         let mut k = 0;
-        for f in self.frames.keys() {
-            if *f != k {
-                break;
-            }
+        while self.plans.contains_key(&k)
+            && (self.flown.contains_key(&k) || self.plans_refused.contains_key(&k))
+        {
             k += 1;
         }
         k
+    }
+
+    fn is_middle(&self, t_s: f64) -> bool {
+        self.picks.is_some_and(|p| p.is_middle(t_s))
+    }
+
+    /// Whether a new frame should bring its map along: it may be the first or the middle one.
+    fn wants_map(&self, frame: u64, t_s: f64) -> bool {
+        self.first_map.as_ref().is_none_or(|k| frame < k.0)
+            || (self.is_middle(t_s) && self.middle_map.as_ref().is_none_or(|k| frame < k.0))
     }
 }
 
@@ -357,6 +402,10 @@ struct Recorder<'a> {
     reports: Sub<ExecutorReport>,
     r: Record,
     journal: Option<LogWriter>,
+    /// The run's measurements.csv, written as frames arrive.
+    csv: Option<MeasurementsFile>,
+    /// The watermark last announced (RECORDED).
+    recorded_sent: u64,
     waited_final: Duration,
 }
 
@@ -364,6 +413,8 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
     let mut node = Node::open(Role::Recorder, &args.common, config)?;
     let grid = Grid::from_config(&config.grid);
     let bus = &node.bus;
+    // Keyed by the mission, so a restarted recorder finds the rows it streamed.
+    let run_dir = RunDir::create_keyed(&args.out, &args.common.domain, node.state.is_some())?;
     let mut rec = Recorder {
         args,
         config,
@@ -371,20 +422,33 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         shape: shape(&grid),
         truth: GroundTruth::from_config(config, args.common.seed)?,
         threshold: config.metrics.interesting_threshold,
-        run_dir: Some(RunDir::create(&args.out)?),
+        run_dir: Some(run_dir),
         frames: subscriber(&bus.frames()?, "frames")?,
         snapshots: subscriber(&bus.snapshots()?, "snapshot")?,
         plans: subscriber(&bus.plans()?, "plan")?,
         tracking: subscriber(&bus.tracking()?, "tracking")?,
         reports: subscriber(&bus.executor_reports()?, "executor_report")?,
-        r: Record::default(),
+        r: Record {
+            picks: Some(EvolutionPicks::new(config.flight.budget_s)),
+            ..Record::default()
+        },
         journal: None,
+        csv: None,
+        recorded_sent: 0,
         waited_final: Duration::ZERO,
     };
-    if let Some(dir) = &node.state {
-        rec.restore(&dir.join("journal.bin"))?;
-    }
-    node.announce(rec.r.first_missing())?;
+    let csv_path = rec.csv_path();
+    let valid_end = match &node.state {
+        Some(dir) => rec.restore(&dir.join("journal.bin"), &csv_path)?,
+        None => 0,
+    };
+    rec.csv = Some(MeasurementsFile::open(
+        &csv_path,
+        valid_end,
+        config.pipeline.fsync,
+    )?);
+    rec.recorded_sent = rec.r.first_missing();
+    rec.announce(&node)?;
     let outcome = terrain_node::run(&mut node, &mut rec)?;
     if outcome == Outcome::Interrupted
         && let Some(d) = rec.run_dir.take()
@@ -395,12 +459,49 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
 }
 
 impl Recorder<'_> {
-    fn restore(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
-        let (w, c) = LogWriter::open::<Received>(path, JOURNAL_KIND, self.config.pipeline.fsync)?;
-        for item in &c.records {
-            self.r.take(item, &self.truth.values, self.threshold);
+    /// STARTED with where the record resumes: `frames` the first frame report it lacks, `plan`
+    /// the first plan it lacks or whose status it lacks (so peers resend only from there).
+    fn announce(&self, node: &Node) -> anyhow::Result<()> {
+        node.send(StatusEvent {
+            frames: self.r.first_missing(),
+            plan: self.r.first_plan_missing(),
+            ..node.event(status::STARTED)
+        })
+    }
+
+    fn csv_path(&self) -> PathBuf {
+        self.run_dir
+            .as_ref()
+            .map(|d| d.file("measurements.csv"))
+            .unwrap_or_default()
+    }
+
+    /// Restores the record from the journal; returns where the streamed rows of the frames on
+    /// record end. A frame whose rows are not all in the file (a power cut took them) is
+    /// dropped from the journal, to be replayed by fusion.
+    fn restore(&mut self, path: &std::path::Path, csv: &std::path::Path) -> anyhow::Result<u64> {
+        let (mut w, c) =
+            LogWriter::open::<Received>(path, JOURNAL_KIND, self.config.pipeline.fsync)?;
+        let csv_len = MeasurementsFile::existing_len(csv);
+        let (kept, lost): (Vec<Received>, Vec<Received>) = c.records.into_iter().partition(
+            |item| !matches!(item, Received::Frame { row, .. } if row.rows.end() > csv_len),
+        );
+        if !lost.is_empty() {
+            tracing::warn!(
+                "recorder: {} frames on record lost their measurement rows ({} holds {csv_len} bytes): asking for them again",
+                lost.len(),
+                csv.display()
+            );
+            w.compact(&kept)?;
         }
-        if !c.records.is_empty() {
+        let mut valid_end = 0;
+        for item in &kept {
+            if let Received::Frame { row, .. } = item {
+                valid_end = valid_end.max(row.rows.end());
+            }
+            self.r.take(item);
+        }
+        if !kept.is_empty() {
             tracing::info!(
                 "recorder: restored {} frames, {} plans from its journal",
                 self.r.frames.len(),
@@ -408,12 +509,12 @@ impl Recorder<'_> {
             );
         }
         self.journal = Some(w);
-        Ok(())
+        Ok(valid_end)
     }
 
     /// Records an item (journaled first) unless it is known already.
     fn keep(&mut self, item: Received) -> anyhow::Result<()> {
-        if self.r.take(&item, &self.truth.values, self.threshold)
+        if self.r.take(&item)
             && let Some(w) = &mut self.journal
         {
             w.append(&item)?;
@@ -424,19 +525,47 @@ impl Recorder<'_> {
     fn take_inputs(&mut self) -> anyhow::Result<()> {
         while let Some(s) = self.frames.receive()? {
             let h = *s.user_header();
+            if self.r.frames.contains_key(&h.frame) {
+                continue; // a replay of a frame on record
+            }
             match decode_frame(&h, s.payload(), &self.shape) {
-                Ok(parts) => self.keep(Received::Frame {
-                    frame: h.frame,
-                    report: FrameReport {
-                        plan: h.plan,
-                        t_s: h.t_s,
-                        pose: h.pose,
-                        update_s: h.update_s,
-                        mean: parts.mean.to_vec(),
-                        variances: parts.variances.to_vec(),
-                    },
-                    measurements: parts.measurements.iter().map(measurement_f64s).collect(),
-                })?,
+                Ok(parts) => {
+                    let m = metrics::compute(
+                        parts.mean,
+                        parts.variances,
+                        &self.truth.values,
+                        self.threshold,
+                    );
+                    let batch: Vec<Measurement> =
+                        parts.measurements.iter().map(measurement).collect();
+                    let pose = (h.pose[0], h.pose[1], h.pose[2]);
+                    let text = measurement_rows(h.frame, h.t_s, pose, &batch);
+                    let Some(csv) = &mut self.csv else {
+                        anyhow::bail!("recorder: measurements.csv is not open");
+                    };
+                    // The rows first: a journaled frame always has its rows in the file.
+                    let rows = csv.append(&text)?;
+                    let map = self
+                        .r
+                        .wants_map(h.frame, h.t_s)
+                        .then(|| (parts.mean.to_vec(), parts.variances.to_vec()));
+                    self.keep(Received::Frame {
+                        frame: h.frame,
+                        row: FrameRow {
+                            plan: h.plan,
+                            t_s: h.t_s,
+                            pose: h.pose,
+                            update_s: h.update_s,
+                            metrics: metrics_words(&m),
+                            measurements: batch.len() as u64,
+                            rows,
+                            capture_ns: h.capture_ns,
+                            fused_ns: h.fused_ns,
+                            received_ns: terrain_node::monotonic_ns(),
+                        },
+                        map,
+                    })?;
+                }
                 Err(e) => {
                     self.r.refused += 1;
                     tracing::error!("recorder: refused frame report: {e}");
@@ -525,7 +654,7 @@ impl Process for Recorder<'_> {
         if s.kind == status::STARTED && s.sender() == Some(Role::Fusion) && s.incarnation > 0 {
             let from = self.r.first_missing();
             tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
-            node.announce(from)?;
+            self.announce(node)?;
         }
         if matches!(
             s.kind,
@@ -555,13 +684,29 @@ impl Process for Recorder<'_> {
 
     fn step(&mut self, node: &mut Node) -> anyhow::Result<Flow> {
         self.take_inputs()?;
+        let recorded = self.r.first_missing();
+        // Every half checkpoint: fusion compacts only at checkpoints, and every event goes to
+        // every process.
+        let step = (self.config.pipeline.checkpoint_every / 2).max(1);
+        if recorded >= self.recorded_sent + step {
+            // Fusion keeps frame reports for a replay only down to this.
+            node.send(StatusEvent {
+                frames: recorded,
+                ..node.event(status::RECORDED)
+            })?;
+            self.recorded_sent = recorded;
+        }
         if self.complete()
             && let Some(run_dir) = self.run_dir.take()
         {
             let mut r = std::mem::take(&mut self.r);
             r.refused += node.refused_status;
             let truth = self.truth.clone();
-            let outcome = finish(self.args, self.config, run_dir, r, truth, self.grid)?;
+            let csv = self
+                .csv
+                .take()
+                .ok_or_else(|| anyhow::anyhow!("recorder: measurements.csv is not open"))?;
+            let outcome = finish(self.args, self.config, run_dir, csv, r, truth, self.grid)?;
             node.send(node.event(status::FINISHED))?;
             // A dropped publisher takes its unread samples along: stay until the others, who
             // leave on FINISHED, have read it (or a few seconds).
@@ -592,11 +737,12 @@ fn finish(
     args: &RecorderArgs,
     config: &Config,
     run_dir: RunDir,
+    csv: MeasurementsFile,
     mut r: Record,
     truth: GroundTruth,
     grid: Grid,
 ) -> anyhow::Result<Outcome> {
-    let (mission_time_s, _, ended) = r.done.expect("finish after DONE");
+    let (mission_time_s, frames_total, ended) = r.done.expect("finish after DONE");
     let snapshot = r.final_map.take().expect("finish with the final map");
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
@@ -621,33 +767,40 @@ fn finish(
         }
     };
     let opts_coeffs = config.planning.polynomial_coeffs;
+    let ranges: Vec<Rows> = r.frames.values().map(|f| f.rows).collect();
+    csv.finish(&ranges)?;
     let mut record = MissionRecord::new(
         args.planner,
         args.common.seed,
         truth,
         prior_metrics,
         prior_build_s,
+        EvolutionPicks::new(config.flight.budget_s),
+        RunLog::streamed(),
     );
-    let frame_plans: Vec<(u64, f64)> = r
-        .frames
-        .values()
-        .map(|f| (f.report.plan, f.report.t_s))
-        .collect();
+    let frame_plans: Vec<(u64, f64)> = r.frames.values().map(|f| (f.plan, f.t_s)).collect();
+    let latency_ms = latencies(&r);
+    let maps = [r.first_map.take(), r.middle_map.take()];
     for (frame, f) in std::mem::take(&mut r.frames) {
-        let FrameReport {
-            t_s,
-            pose,
-            update_s,
-            mean,
-            variances,
-            ..
-        } = f.report;
-        let snapshot = FrameSnapshot {
-            t_s,
-            mean,
-            variances,
-        };
-        record.frame(frame, pose, &f.measurements, f.metrics, snapshot, update_s);
+        let map = maps
+            .iter()
+            .flatten()
+            .find(|k| k.0 == frame)
+            .map(|(_, t_s, mean, variances)| FrameSnapshot {
+                t_s: *t_s,
+                mean: mean.clone(),
+                variances: variances.clone(),
+            });
+        record.frame_streamed(
+            f.measurements as usize,
+            FrameEntry {
+                t_s: f.t_s,
+                pose: f.pose,
+                metrics: metrics_from_words(&f.metrics),
+                fusion_s: f.update_s,
+                map,
+            },
+        );
     }
     let mut planning_s = Vec::new();
     for (index, (h, parts)) in &r.plans {
@@ -712,7 +865,9 @@ fn finish(
         "clock": args.common.clock.name(),
         "speed": args.common.speed,
         "domain": args.common.domain,
+        "latency_ms": latency_ms,
         "pipeline": {
+            "captures": frames_total,
             "batches_refused_by_fusion": rejected,
             "frames_skipped_by_fusion": final_header.skipped_frames,
             "duplicate_batches_dropped_by_fusion": final_header.duplicate_batches,
@@ -730,7 +885,15 @@ fn finish(
     let result = write_outcome(&run_dir, config, &mut outcome, "mission", extra);
     match result {
         Ok((final_metrics, averaged)) => {
+            if config.pipeline.fsync {
+                run_dir.sync()?;
+            }
             let out = run_dir.finish()?;
+            if config.pipeline.fsync
+                && let Some(parent) = out.parent()
+            {
+                std::fs::File::open(parent).and_then(|d| d.sync_all()).ok();
+            }
             tracing::info!(
                 "recorder: final Tr(P) = {:.4}, RMSE = {:.4}; time-averaged Tr(P) = {:.4}; run directory {}",
                 final_metrics.trace,
@@ -741,10 +904,37 @@ fn finish(
             Ok(Outcome::Done)
         }
         Err(e) => {
-            run_dir.discard();
-            Err(e.into())
+            let e = anyhow::Error::from(e);
+            if terrain_node::is_storage_failure(&e) {
+                // Keep what was written (measurement rows, figures so far) for the user.
+                tracing::error!(
+                    "recorder: the run directory could not be finished; what was written is in {}",
+                    run_dir.file("").display()
+                );
+            } else {
+                run_dir.discard();
+            }
+            Err(e)
         }
     }
+}
+
+/// Per hop, from the camera's trigger on the machine's monotonic clock: p50, p99 and max in
+/// milliseconds, and how many were measured. `fused_to_recorded` includes a restarted
+/// recorder's wait for the replay.
+fn latencies(r: &Record) -> serde_json::Value {
+    let hop = |mut ms: Vec<f64>| {
+        ms.sort_by(f64::total_cmp);
+        let q = |p: f64| (!ms.is_empty()).then(|| ms[((ms.len() - 1) as f64 * p).round() as usize]);
+        serde_json::json!({"p50": q(0.5), "p99": q(0.99), "max": ms.last(), "count": ms.len()})
+    };
+    let span = |from: u64, to: u64| (to >= from && from > 0).then(|| (to - from) as f64 / 1e6);
+    let frames = r.frames.values();
+    serde_json::json!({
+        "capture_to_fused": hop(frames.clone().filter_map(|f| span(f.capture_ns, f.fused_ns)).collect()),
+        "fused_to_recorded": hop(frames.filter_map(|f| span(f.fused_ns, f.received_ns)).collect()),
+        "capture_to_plan": hop(r.plans.values().filter_map(|(h, _)| span(h.snapshot_capture_ns, h.published_ns)).collect()),
+    })
 }
 
 /// What the executor reported; without its report (an executor that sent none), the kind from
@@ -850,11 +1040,11 @@ mod tests {
     fn resent_tracking_samples_reports_and_events_are_kept_once() {
         let mut r = Record::default();
         for item in executor_history() {
-            assert!(r.take(&item, &[], 0.5), "{item:?}");
+            assert!(r.take(&item), "{item:?}");
         }
         // The executor resends everything to a restarted recorder: nothing is new.
         for item in executor_history() {
-            assert!(!r.take(&item, &[], 0.5), "{item:?}");
+            assert!(!r.take(&item), "{item:?}");
         }
         assert_eq!(r.tracking.len(), 5);
         assert_eq!(r.slowed, [(0, 1.25)].into());
@@ -862,10 +1052,10 @@ mod tests {
         assert_eq!(r.paused.len(), 2);
         assert_eq!(r.resumed.len(), 1);
         // A newer report replaces the old one.
-        assert!(r.take(&report(6), &[], 0.5));
+        assert!(r.take(&report(6)));
         assert_eq!(r.report.unwrap().link.tracking_samples, 6);
         // A different factor for the same plan is news too.
-        assert!(r.take(&status(status::PLAN_SLOWED, 0, 0.0, 1.5), &[], 0.5));
+        assert!(r.take(&status(status::PLAN_SLOWED, 0, 0.0, 1.5)));
         assert_eq!(r.slowed[&0], 1.5);
     }
 
@@ -873,10 +1063,10 @@ mod tests {
     fn tracking_is_complete_once_every_counted_sample_is_in() {
         let mut r = Record::default();
         assert!(r.tracking_complete(), "no report: nothing to wait for");
-        r.take(&report(3), &[], 0.5);
+        r.take(&report(3));
         assert!(!r.tracking_complete());
         for k in 0..3 {
-            r.take(&sample(k, k as f64), &[], 0.5);
+            r.take(&sample(k, k as f64));
         }
         assert!(r.tracking_complete());
     }
@@ -885,11 +1075,11 @@ mod tests {
     fn each_pause_is_paired_with_the_resumption_after_it() {
         let mut r = Record::default();
         for item in executor_history() {
-            r.take(&item, &[], 0.5);
+            r.take(&item);
         }
         // Resumed at the very time it paused (mission time frozen while paused).
-        r.take(&status(status::PAUSED, 0, 25.0, 1.0), &[], 0.5);
-        r.take(&status(status::RESUMED, 0, 25.0, 4.0), &[], 0.5);
+        r.take(&status(status::PAUSED, 0, 25.0, 1.0));
+        r.take(&status(status::RESUMED, 0, 25.0, 4.0));
         let pauses = r.pauses();
         let expected = [
             (12.0, terrain_msgs::ending::PILOT, Some(3.0)),
@@ -902,7 +1092,7 @@ mod tests {
         }
         // A resumption without a pause is ignored.
         let mut lone = Record::default();
-        lone.take(&status(status::RESUMED, 0, 5.0, 1.0), &[], 0.5);
+        lone.take(&status(status::RESUMED, 0, 5.0, 1.0));
         assert!(lone.pauses().is_empty());
     }
 
@@ -910,7 +1100,7 @@ mod tests {
     fn refused_plans_are_waited_for_like_flown_ones() {
         let mut r = Record::default();
         for item in executor_history() {
-            r.take(&item, &[], 0.5);
+            r.take(&item);
         }
         assert_eq!(r.plans_missing(), vec![0, 1]);
     }
@@ -920,7 +1110,7 @@ mod tests {
         let config = Config::paper_sim();
         let mut r = Record::default();
         for item in executor_history() {
-            r.take(&item, &[], 0.5);
+            r.take(&item);
         }
         let e = executor_record(&config, &r, 30.0, 2.0);
         assert_eq!(e.report.kind, executor_kind::MAVLINK);
@@ -952,7 +1142,7 @@ mod tests {
         assert!(c.records.is_empty());
         let mut before = Record::default();
         for item in executor_history() {
-            if before.take(&item, &[], 0.5) {
+            if before.take(&item) {
                 w.append(&item).unwrap();
             }
         }
@@ -960,7 +1150,7 @@ mod tests {
         let (_, c) = LogWriter::open::<Received>(&path, JOURNAL_KIND, false).unwrap();
         let mut after = Record::default();
         for item in &c.records {
-            after.take(item, &[], 0.5);
+            after.take(item);
         }
         let _ = std::fs::remove_dir_all(&dir);
         assert_eq!(after.tracking, before.tracking);
