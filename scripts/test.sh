@@ -25,13 +25,25 @@ if ! "$venv/bin/python3" -c "" 2>/dev/null; then
     python3 -m venv "$venv"
 fi
 
-if ! "$venv/bin/python3" -c 'import numpy' 2>/dev/null; then
-    echo "test.sh: installing numpy into $venv (the run-directory tests load every file with it)" >&2
-    "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check --no-input numpy </dev/null
+# numpy (the run-directory tests load every file with it) and iceoryx2 (the Python processes),
+# pinned in python/requirements.txt; installed again whenever that file changes.
+requirements=python/requirements.txt
+if ! cmp -s "$requirements" "$venv/.requirements" \
+    || ! "$venv/bin/python3" -c 'import numpy, iceoryx2' 2>/dev/null; then
+    echo "test.sh: installing $requirements into $venv" >&2
+    "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check --no-input \
+        -r "$requirements" </dev/null
+    cp "$requirements" "$venv/.requirements"
 fi
 
-# The tests call `python3`: the venv's, with numpy.
+# The tests call `python3`: the venv's, with numpy and iceoryx2.
 PATH="$PWD/$venv/bin:$PATH"
 export PATH
 
 cargo test --workspace "$@"
+
+# The whole suite (no arguments) ends with a one-minute soak: a realtime mission through the
+# pipeline while random processes are SIGKILLed (scripts/soak.sh; an hour without --quick).
+if [ $# -eq 0 ]; then
+    scripts/soak.sh --quick
+fi

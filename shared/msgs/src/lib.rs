@@ -70,6 +70,7 @@
 //! plain data; nothing is accepted unless every check holds.
 
 mod decode;
+pub mod layout;
 mod payload;
 
 pub use decode::*;
