@@ -176,12 +176,13 @@ impl Fusion {
             duplicate_batches: self.seq.duplicates,
             epoch: self.epoch,
             capture_ns: self.seq.last_capture_ns,
-            published_ns: monotonic_ns(),
+            published_ns: 0,
             prior_build_s: self.prior_build_s,
         };
-        sample
-            .write_from_fn(|i| if i < n { mean[i] } else { cov[i - n] })
-            .send()?;
+        let mut sample = sample.write_from_fn(|i| if i < n { mean[i] } else { cov[i - n] });
+        // Stamped once the payload is written: readers measure the hand-over alone.
+        sample.user_header_mut().published_ns = monotonic_ns();
+        sample.send()?;
         terrain_node::wake_peers();
         self.version += 1;
         Ok(())
@@ -455,7 +456,7 @@ fn restore(
     }
     let (mut seq, version, from) = match checkpoint {
         Some(c) => {
-            let mut m = GaussianMap::new(grid, 0.0, c.cov);
+            let mut m = GaussianMap::new(grid, 0.0, c.cov).with_threads(config.mapping.threads);
             m.mean = c.mean;
             m.frames_fused = c.frames_fused;
             m.measurements_fused = c.measurements_fused;

@@ -20,6 +20,7 @@ mod gp;
 mod grid;
 mod ground_truth;
 mod ip;
+mod mapping;
 mod metrics;
 mod pipeline;
 mod planning;
@@ -39,6 +40,7 @@ pub use gp::{GpConfig, KernelKind};
 pub use grid::GridConfig;
 pub use ground_truth::{GroundTruthConfig, GroundTruthSource};
 pub use ip::IpConfig;
+pub use mapping::MappingConfig;
 pub use metrics::MetricsConfig;
 pub use pipeline::{CrashPolicy, PROCESS_ROLES, PipelineConfig};
 pub use planning::{ObjectiveForm, PlanningConfig, Precision};
@@ -60,6 +62,9 @@ pub struct Config {
     pub ground_truth: GroundTruthConfig,
     pub flight: FlightConfig,
     pub metrics: MetricsConfig,
+    /// How the map is computed; all keys optional.
+    #[serde(default)]
+    pub mapping: MappingConfig,
     pub planning: PlanningConfig,
     pub cmaes: CmaesConfig,
     pub coverage: CoverageConfig,
@@ -97,6 +102,22 @@ impl Config {
             // The preset is compiled in and covered by tests; failing here is a build defect.
             Err(e) => panic!("built-in paper-sim preset is invalid: {e}"),
         }
+    }
+
+    /// The paper preset on a `side` x `side` map of the same cells, centred, with the flight
+    /// bounds at the map's edges (side 40 is the paper's map): what the benchmarks grow.
+    pub fn paper_sim_square(side: usize) -> Self {
+        let mut c = Self::paper_sim();
+        let half = side as f64 * c.grid.resolution_m / 2.0;
+        c.grid.rows = side;
+        c.grid.cols = side;
+        c.grid.origin_x_m = -half + c.grid.resolution_m;
+        c.grid.origin_y_m = -half + c.grid.resolution_m;
+        c.flight.x_min_m = -half;
+        c.flight.x_max_m = half;
+        c.flight.y_min_m = -half;
+        c.flight.y_max_m = half;
+        c
     }
 
     /// Reads, parses and validates a config file. Relative ground-truth paths resolve against the
@@ -157,6 +178,7 @@ impl Config {
         self.ground_truth.validate()?;
         self.flight.validate()?;
         self.metrics.validate()?;
+        self.mapping.validate()?;
         self.planning.validate()?;
         let f = &self.flight;
         for (i, &h) in self.planning.lattice_altitudes_m.iter().enumerate() {

@@ -7,11 +7,16 @@
 //!
 //! The downdate touches only the lower triangle (then mirrors it), so P stays exactly symmetric,
 //! and the work per frame is O(n^2 m) whatever came before.
+//!
+//! The two dense stages, the triangular solve and the downdate, split into pieces that share no
+//! output (row chunks of W, column panels of P) and run on up to `threads` threads. Every piece is
+//! computed by the same single-threaded kernel whatever the thread count, so a map is bit for bit
+//! the same on one thread or many.
 
 use crate::grid::Grid;
 use crate::sensor::{Block, Measurement};
-use faer::linalg::matmul::triangular::BlockStructure;
 use faer::{Accum, MatMut, MatRef, Par, Side};
+use terrain_optim::parallel::for_each;
 
 /// Why a batch was refused. The map is unchanged whenever one of these is returned.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -35,7 +40,6 @@ pub enum FusionError {
 #[derive(Debug, Default, Clone)]
 pub struct Workspace {
     pht: Vec<f64>,
-    tile: Vec<f64>,
     s: Vec<f64>,
     innov: Vec<f64>,
 }
@@ -111,14 +115,14 @@ enum Storage {
 /// One KF update of `cov` (n x n, symmetric, dense) and optionally `mean` with a batch.
 /// `values` is Some exactly when `mean` is. Validation happens first; on any error nothing changes.
 /// `input` says what `cov` holds; `output` what it must hold afterwards (`Lower` skips the
-/// mirroring pass, for owners that mirror lazily).
+/// mirroring pass, for owners that mirror lazily). `threads`: 0 means every core.
 fn kalman_update<O: Observation>(
     grid: &Grid,
     cov: &mut [f64],
     mean: Option<(&mut [f64], &[f64])>,
     obs: &[O],
     ws: &mut Workspace,
-    par: Par,
+    threads: usize,
     (input, output): (Storage, Storage),
 ) -> Result<(), FusionError> {
     let n = grid.cells();
@@ -158,17 +162,19 @@ fn kalman_update<O: Observation>(
     // S = H P H^T + R, column-major m x m.
     ws.s.clear();
     ws.s.resize(m * m, 0.0);
-    for (i, o) in obs.iter().enumerate() {
-        let b = o.block();
-        let w = 1.0 / b.cells() as f64;
-        for j in 0..m {
-            let col = &ws.pht[j * n..(j + 1) * n];
+    // Column by column of P H^T, so each column is read while it is in cache.
+    for j in 0..m {
+        let col = &ws.pht[j * n..(j + 1) * n];
+        for (i, o) in obs.iter().enumerate() {
+            let b = o.block();
             let mut acc = 0.0;
             for c in b.indices(grid) {
                 acc += col[c];
             }
-            ws.s[i + j * m] = w * acc;
+            ws.s[i + j * m] = (1.0 / b.cells() as f64) * acc;
         }
+    }
+    for (i, o) in obs.iter().enumerate() {
         ws.s[i + i * m] += o.variance();
     }
     // Average the two triangles so S is symmetric to the last bit before factorising.
@@ -187,10 +193,17 @@ fn kalman_update<O: Observation>(
     )?;
     let l = llt.L();
 
-    // W^T = L^-1 (P H^T)^T, in place: afterwards ws.pht holds W (n x m, column-major).
+    // W^T = L^-1 (P H^T)^T, in place: afterwards ws.pht holds W (n x m, column-major). Rows of W
+    // are independent right-hand sides, solved in chunks.
     {
-        let wt = MatMut::from_column_major_slice_mut(&mut ws.pht, n, m).transpose_mut();
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, wt, par);
+        let g = MatMut::from_column_major_slice_mut(&mut ws.pht, n, m);
+        for_each(threads, row_chunks(g, SOLVE_ROWS), |chunk| {
+            faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+                l,
+                chunk.transpose_mut(),
+                Par::Seq,
+            )
+        });
     }
     let w = MatRef::from_column_major_slice(&ws.pht, n, m);
 
@@ -203,96 +216,64 @@ fn kalman_update<O: Observation>(
             ws.innov.push(z - hm);
         }
         let y = MatMut::from_column_major_slice_mut(&mut ws.innov, m, 1);
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, y, par);
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, y, Par::Seq);
         let y = MatRef::from_column_major_slice(&ws.innov, m, 1);
         let mu = MatMut::from_column_major_slice_mut(mean, n, 1);
-        faer::linalg::matmul::matmul(mu, Accum::Add, w, y, 1.0, par);
+        faer::linalg::matmul::matmul(mu, Accum::Add, w, y, 1.0, Par::Seq);
     }
 
-    match output {
-        Storage::Full => symmetric_downdate(cov, n, w, &mut ws.tile, par),
-        Storage::Lower => faer::linalg::matmul::triangular::matmul(
-            MatMut::from_column_major_slice_mut(cov, n, n),
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            w,
-            BlockStructure::Rectangular,
-            w.transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            par,
-        ),
+    lower_downdate(cov, n, w, threads);
+    if output == Storage::Full {
+        mirror_lower(cov, n);
     }
     Ok(())
 }
 
-/// Tile edge of the symmetric downdate: a tile of W W^T (TILE^2 f64) stays in L2 while it is
-/// subtracted from both of its mirror positions.
-const TILE: usize = 192;
+/// Rows of W per solve chunk: enough right-hand sides for the solve's inner products to run at
+/// GEMM speed, few enough that two threads share a 1600-cell map evenly.
+const SOLVE_ROWS: usize = 192;
 
-/// P <- P - W W^T, keeping P exactly symmetric. Each off-diagonal tile of W W^T is computed once
-/// and subtracted from (I, J) and, transposed, from (J, I) while still in cache; diagonal tiles use
-/// faer's lower-triangular product and are mirrored. Half the flops of a full product and no
-/// separate pass over the matrix to mirror it.
-pub fn symmetric_downdate(
-    cov: &mut [f64],
-    n: usize,
-    w: MatRef<'_, f64>,
-    tile: &mut Vec<f64>,
-    par: Par,
-) {
-    tile.clear();
-    tile.resize(TILE * TILE, 0.0);
-    for jb in (0..n).step_by(TILE) {
-        let nj = TILE.min(n - jb);
-        let wj = w.subrows(jb, nj);
-        for ib in (jb..n).step_by(TILE) {
-            let ni = TILE.min(n - ib);
-            let wi = w.subrows(ib, ni);
-            let c = MatMut::from_column_major_slice_mut(&mut tile[..ni * nj], ni, nj);
-            if ib == jb {
-                faer::linalg::matmul::triangular::matmul(
-                    c,
-                    BlockStructure::TriangularLower,
-                    Accum::Replace,
-                    wi,
-                    BlockStructure::Rectangular,
-                    wj.transpose(),
-                    BlockStructure::Rectangular,
-                    1.0,
-                    par,
-                );
-                for jj in 0..nj {
-                    for ii in jj..ni {
-                        let v = tile[ii + jj * ni];
-                        let (gi, gj) = (ib + ii, jb + jj);
-                        cov[gi + gj * n] -= v;
-                        if gi != gj {
-                            cov[gj + gi * n] = cov[gi + gj * n];
-                        }
-                    }
-                }
-            } else {
-                faer::linalg::matmul::matmul(c, Accum::Replace, wi, wj.transpose(), 1.0, par);
-                for jj in 0..nj {
-                    let col = &tile[jj * ni..(jj + 1) * ni];
-                    let gj = jb + jj;
-                    let dst = &mut cov[ib + gj * n..ib + ni + gj * n];
-                    for (d, v) in dst.iter_mut().zip(col) {
-                        *d -= v;
-                    }
-                }
-                for ii in 0..ni {
-                    let gi = ib + ii;
-                    for jj in 0..nj {
-                        let gj = jb + jj;
-                        // (gj, gi) mirrors (gi, gj), which now holds the updated value.
-                        cov[gj + gi * n] = cov[gi + gj * n];
-                    }
-                }
-            }
-        }
+/// Column width of a downdate panel: the panel's rows of W (PANEL x m) stay in cache while the
+/// rows below stream past them.
+const PANEL: usize = 128;
+
+/// Splits a matrix into row chunks of at most `rows` rows (disjoint views, so threads may own one
+/// each).
+fn row_chunks(mut a: MatMut<'_, f64>, rows: usize) -> Vec<MatMut<'_, f64>> {
+    let mut out = Vec::with_capacity(a.nrows().div_ceil(rows));
+    while a.nrows() > rows {
+        let (top, rest) = a.split_at_row_mut(rows);
+        out.push(top);
+        a = rest;
     }
+    out.push(a);
+    out
+}
+
+/// P <- P - W W^T on the lower triangle (with the diagonal) of a column-major n x n buffer; the
+/// strict upper triangle is left stale. Column panel [j, j + PANEL) takes rows j.. in one GEMM, so
+/// only a PANEL-wide strip above the diagonal is computed twice. Panels own disjoint columns, and
+/// the first (tallest) are handed out first.
+pub fn lower_downdate(cov: &mut [f64], n: usize, w: MatRef<'_, f64>, threads: usize) {
+    assert_eq!(cov.len(), n * n, "covariance is not n x n");
+    let panels: Vec<(usize, &mut [f64])> = cov
+        .chunks_mut(PANEL * n)
+        .enumerate()
+        .map(|(p, cols)| (p * PANEL, cols))
+        .collect();
+    for_each(threads, panels, |(j, cols)| {
+        let width = cols.len() / n;
+        let rows = n - j;
+        let dst = MatMut::from_column_major_slice_with_stride_mut(&mut cols[j..], rows, width, n);
+        faer::linalg::matmul::matmul(
+            dst,
+            Accum::Add,
+            w.subrows(j, rows),
+            w.subrows(j, width).transpose(),
+            -1.0,
+            Par::Seq,
+        );
+    });
 }
 
 /// Copies the strict lower triangle of a column-major n x n matrix onto its upper triangle, in
@@ -328,7 +309,8 @@ pub struct GaussianMap {
     pub frames_fused: u64,
     /// Measurements fused so far.
     pub measurements_fused: u64,
-    par: Par,
+    /// Threads of the dense kernels (0: every core). The result does not depend on it.
+    threads: usize,
     ws: Workspace,
 }
 
@@ -344,15 +326,20 @@ impl GaussianMap {
             upper_stale: false,
             frames_fused: 0,
             measurements_fused: 0,
-            par: Par::Seq,
+            threads: 1,
             ws: Workspace::default(),
         }
     }
 
-    /// Threads for the dense kernels (default: single-threaded).
-    pub fn with_parallelism(mut self, par: Par) -> Self {
-        self.par = par;
+    /// Threads for the dense kernels (default 1; 0 means every core). The map is the same bit for
+    /// bit whatever the count.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads;
         self
+    }
+
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads;
     }
 
     pub fn cells(&self) -> usize {
@@ -406,7 +393,7 @@ impl GaussianMap {
             Some((&mut self.mean, &values)),
             batch,
             &mut self.ws,
-            self.par,
+            self.threads,
             (input, output),
         )?;
         self.upper_stale = output == Storage::Lower;
@@ -425,33 +412,30 @@ impl GaussianMap {
             None,
             obs,
             &mut self.ws,
-            self.par,
+            self.threads,
             (input, output),
         )?;
         self.upper_stale = output == Storage::Lower;
         Ok(())
     }
 
-    /// Small batches (under a quarter of the map's cells) read a stale upper triangle directly
-    /// and update only the lower one: no mirroring pass at all. Large batches touch almost every
-    /// column, so the map is mirrored first and updated in full by the tiled symmetric downdate,
-    /// which is faster than faer's triangular product at that size (measured in the benchmarks).
+    /// The downdate always leaves the upper triangle stale (it is mirrored when someone asks
+    /// for the whole matrix). Small batches (under a quarter of the map's cells) read a stale
+    /// upper triangle through the lower one; large ones touch almost every column, so the map is
+    /// mirrored first and their gather reads whole columns.
     fn plan_storage<O: Observation>(&mut self, obs: &[O]) -> (Storage, Storage) {
         let n = self.grid.cells();
         let cells: usize = obs.iter().map(|o| o.block().cells()).sum();
-        if cells * 4 <= n {
-            let input = if self.upper_stale {
-                Storage::Lower
-            } else {
-                Storage::Full
-            };
-            return (input, Storage::Lower);
-        }
-        if self.upper_stale {
+        if self.upper_stale && cells * 4 > n {
             mirror_lower(&mut self.cov, n);
             self.upper_stale = false;
         }
-        (Storage::Full, Storage::Full)
+        let input = if self.upper_stale {
+            Storage::Lower
+        } else {
+            Storage::Full
+        };
+        (input, Storage::Lower)
     }
 }
 
@@ -466,7 +450,7 @@ pub fn predict_covariance_in_place<O: Observation>(
     cov: &mut [f64],
     obs: &[O],
     ws: &mut Workspace,
-    par: Par,
+    threads: usize,
 ) -> Result<(), FusionError> {
     kalman_update(
         grid,
@@ -474,7 +458,7 @@ pub fn predict_covariance_in_place<O: Observation>(
         None,
         obs,
         ws,
-        par,
+        threads,
         (Storage::Full, Storage::Full),
     )
 }
@@ -607,6 +591,29 @@ mod tests {
         batch.fuse(&all).unwrap();
         assert!(max_diff(&seq.mean, &batch.mean) < 1e-9);
         assert!(max_diff(seq.covariance(), batch.covariance()) < 1e-9);
+    }
+
+    #[test]
+    fn thread_count_does_not_change_a_bit() {
+        let (map0, s) = paper_map();
+        // A small batch into the lazily mirrored map, a whole-map one at 25 m, then a low one.
+        let frames = [
+            capture(&map0, &s, 7.5, 7.5, 8.66, 0.8),
+            capture(&map0, &s, -3.0, 4.0, 25.0, 0.2),
+            capture(&map0, &s, 0.0, -9.0, 4.0, 0.5),
+        ];
+        let fused = |threads: usize| {
+            let mut map = map0.clone().with_threads(threads);
+            for f in &frames {
+                map.fuse(f).unwrap();
+            }
+            (map.mean.clone(), map.covariance().to_vec())
+        };
+        let one = fused(1);
+        assert_ne!(one.1, map0.clone().covariance().to_vec());
+        for threads in [2, 3, 0] {
+            assert!(fused(threads) == one, "{threads} threads");
+        }
     }
 
     #[test]

@@ -16,7 +16,8 @@ pub use sensor::{Block, Measurement, SensorModel};
 /// Re-exported so callers can choose threading without depending on faer themselves.
 pub use faer::Par;
 
-/// The prior map of a config: constant mean, covariance of Eq. (gp_cov) over the config's grid.
+/// The prior map of a config: constant mean, covariance of Eq. (gp_cov) over the config's grid
+/// (built with `par`), fusing on `mapping.threads` threads.
 pub fn prior_map(config: &terrain_config::Config, par: Par) -> Result<GaussianMap, PriorError> {
     let grid = Grid::from_config(&config.grid);
     let cov = prior_covariance(
@@ -26,5 +27,5 @@ pub fn prior_map(config: &terrain_config::Config, par: Par) -> Result<GaussianMa
         config.gp.training_resolution_m,
         par,
     )?;
-    Ok(GaussianMap::new(grid, config.gp.prior_mean, cov).with_parallelism(par))
+    Ok(GaussianMap::new(grid, config.gp.prior_mean, cov).with_threads(config.mapping.threads))
 }

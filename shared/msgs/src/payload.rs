@@ -111,7 +111,7 @@ pub struct SnapshotHeader {
     pub epoch: u64,
     /// Capture time of the newest fused frame (0 for the prior).
     pub capture_ns: u64,
-    /// When the snapshot was published (monotonic ns).
+    /// When the snapshot was sent, its payload already written (monotonic ns).
     pub published_ns: u64,
     /// Wall time fusion took to build the prior (s).
     pub prior_build_s: f64,

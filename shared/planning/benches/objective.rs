@@ -19,21 +19,6 @@ use terrain_planning::objective::{Evaluator, GainMethod, MapView, ObjectiveOptio
 use terrain_planning::planner::{Refiner, ReplanSettings, replan};
 use terrain_planning::trajectory::{Trajectory, TrajectoryOptions};
 
-fn config(side: usize) -> Config {
-    let mut c = Config::paper_sim();
-    // Same cells, a bigger field for n = 6400.
-    let half = side as f64 * 0.75 / 2.0;
-    c.grid.rows = side;
-    c.grid.cols = side;
-    c.grid.origin_x_m = -half + 0.75;
-    c.grid.origin_y_m = -half + 0.75;
-    c.flight.x_min_m = -half;
-    c.flight.x_max_m = half;
-    c.flight.y_min_m = -half;
-    c.flight.y_max_m = half;
-    c
-}
-
 fn options(c: &Config, precision: Precision) -> ObjectiveOptions {
     ObjectiveOptions::paper_rate(&c.flight, precision)
 }
@@ -68,7 +53,7 @@ fn objective(c: &mut Criterion) {
     let mut g = c.benchmark_group("objective");
     g.sample_size(10);
     for side in [40usize, 80] {
-        let cfg = config(side);
+        let cfg = Config::paper_sim_square(side);
         let mut map = prior_map(&cfg, Par::Seq).unwrap();
         let cov = map.covariance().to_vec();
         let sensor = SensorModel::from_config(&cfg.sensor);

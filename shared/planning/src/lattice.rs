@@ -3,7 +3,7 @@
 use crate::objective::{Bounds, batch_gain};
 use terrain_config::{ObjectiveForm, Precision};
 use terrain_mapping::fusion::{Workspace, predict_covariance_in_place};
-use terrain_mapping::{FusionError, Grid, Par, SensorModel};
+use terrain_mapping::{FusionError, Grid, SensorModel};
 
 /// Lattice levels: at each altitude a regular k x k grid of points spread over the bounds shrunk
 /// by that altitude's half footprint, with point counts falling linearly from `points_at_lowest`
@@ -122,7 +122,7 @@ pub fn greedy_search(
         let Some((i, _)) = best else { break };
         // The last choice needs no prediction after it.
         if round + 1 < count {
-            predict_covariance_in_place(&inputs.grid, &mut cov, &obs[i], &mut ws, Par::Seq)?;
+            predict_covariance_in_place(&inputs.grid, &mut cov, &obs[i], &mut ws, 1)?;
             if let Some(c) = &mut cov32 {
                 rounded(c, &cov);
             }
@@ -185,7 +185,7 @@ mod tests {
     #[test]
     fn greedy_picks_the_best_rate_point_first() {
         let c = Config::paper_sim();
-        let mut map = prior_map(&c, Par::Seq).unwrap();
+        let mut map = prior_map(&c, terrain_mapping::Par::Seq).unwrap();
         let cov = map.covariance().to_vec();
         let (g, s, b) = paper();
         let lattice = build_lattice(&g, &s, &b, &[1.0, 9.0, 17.0, 25.0], 16);
@@ -226,8 +226,7 @@ mod tests {
                 .into_iter()
                 .map(|bl| (bl, var))
                 .collect();
-            predict_covariance_in_place(&g, &mut cov2, &obs, &mut Workspace::default(), Par::Seq)
-                .unwrap();
+            predict_covariance_in_place(&g, &mut cov2, &obs, &mut Workspace::default(), 1).unwrap();
             let gain: f64 = (0..n).map(|i| cov[i * n + i] - cov2[i * n + i]).sum();
             let v = gain / (dist(start, *p) / 5.0).max(1.0 / 0.15);
             if v > best.0 {

@@ -222,7 +222,7 @@ impl<'a> Evaluator<'a> {
         let n = ev.grid.cells();
         let mut p1 = ev.cov.to_vec();
         let obs = ev.observations(start);
-        predict_covariance_in_place(&ev.grid, &mut p1, &obs, &mut Workspace::default(), Par::Seq)?;
+        predict_covariance_in_place(&ev.grid, &mut p1, &obs, &mut Workspace::default(), 1)?;
         let gain0 = ev
             .interesting
             .iter()
@@ -337,7 +337,7 @@ impl<'a> Evaluator<'a> {
         let mut ws = Workspace::default();
         for &s in sites {
             let obs = self.observations(s);
-            if predict_covariance_in_place(&self.grid, &mut p, &obs, &mut ws, Par::Seq).is_err() {
+            if predict_covariance_in_place(&self.grid, &mut p, &obs, &mut ws, 1).is_err() {
                 return f64::NAN;
             }
         }
