@@ -168,6 +168,10 @@ enum Command {
         /// How long each probe holds a snapshot (ms).
         #[arg(long, default_value_t = 500.0)]
         hold_ms: f64,
+        /// Probes poll for snapshots without sleeping (one busy core each): the hand-over
+        /// without the wake-up of a sleeping reader.
+        #[arg(long)]
+        spin_probes: bool,
         /// Seconds of captures per point.
         #[arg(long, default_value_t = 20.0, allow_negative_numbers = true)]
         duration_s: f64,
@@ -421,6 +425,7 @@ fn run(cli: Cli) -> Result<()> {
             map_cells,
             planners,
             hold_ms,
+            spin_probes,
             duration_s,
             background_load,
             sweep,
@@ -448,6 +453,7 @@ fn run(cli: Cli) -> Result<()> {
                 points,
                 planners,
                 hold_ms,
+                spin: spin_probes,
                 duration_s,
                 background_load,
                 out: out.clone(),

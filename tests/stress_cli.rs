@@ -57,6 +57,7 @@ fn stress_reports_every_hop_and_the_processes() {
         "capture_fused",
         "capture_snapshot",
         "capture_plan",
+        "snapshot_handover",
     ] {
         let (p50, p99, max) = (
             get(&format!("{hop}_p50_ms")),
@@ -69,8 +70,10 @@ fn stress_reports_every_hop_and_the_processes() {
         );
         assert!(get(&format!("{hop}_count")) >= 1.0, "{hop}");
     }
-    // Each hop ends later than the one before it, at the median.
+    // Each hop ends later than the one before it, at the median; a hand-over is part of the way
+    // from capture to snapshot.
     assert!(get("capture_batch_p50_ms") <= get("capture_fused_p50_ms"));
+    assert!(get("snapshot_handover_p50_ms") <= get("capture_snapshot_p50_ms"));
     for role in ["fusion", "ingest", "planner", "probes"] {
         assert!(get(&format!("{role}_cpu_s")) >= 0.0, "{role}");
         assert!(get(&format!("{role}_peak_rss_mb")) > 1.0, "{role}");

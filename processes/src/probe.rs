@@ -26,6 +26,10 @@ pub struct ProbeArgs {
     /// How long each snapshot is held (ms).
     #[arg(long, default_value_t = 500.0)]
     pub hold_ms: f64,
+    /// Poll for snapshots without sleeping (a busy core): measures when a snapshot becomes
+    /// visible, without the operating system's wake-up of a sleeping reader.
+    #[arg(long)]
+    pub spin: bool,
     /// CSV to write: version,capture_ns,published_ns,received_ns.
     #[arg(long)]
     pub out: PathBuf,
@@ -38,6 +42,7 @@ pub const PROBE_HEADER: &str = "version,capture_ns,published_ns,received_ns";
 struct Probe {
     snapshots: Sub<[f64], SnapshotHeader>,
     hold: Duration,
+    spin: bool,
     /// version, capture_ns, published_ns, received_ns of every snapshot seen.
     seen: Vec<[u64; 4]>,
     checksum: f64,
@@ -51,6 +56,7 @@ pub fn run(args: &ProbeArgs, config: &Config) -> anyhow::Result<Outcome> {
     let mut probe = Probe {
         snapshots: subscriber(&node.bus.snapshots()?, "snapshot")?,
         hold: Duration::from_secs_f64(args.hold_ms / 1000.0),
+        spin: args.spin,
         seen: Vec::new(),
         checksum: 0.0,
     };
@@ -85,7 +91,7 @@ impl Process for Probe {
             newest = Some(s);
         }
         let Some(s) = newest else {
-            return Ok(Flow::Wait);
+            return Ok(if self.spin { Flow::Again } else { Flow::Wait });
         };
         // Read the map in place while holding it, as an objective evaluation would.
         let t0 = Instant::now();

@@ -36,6 +36,8 @@ pub struct StressArgs {
     pub points: Vec<Point>,
     pub planners: usize,
     pub hold_ms: f64,
+    /// Probes poll without sleeping (`terrain-probe --spin`).
+    pub spin: bool,
     pub duration_s: f64,
     pub background_load: bool,
     pub out: PathBuf,
@@ -50,11 +52,15 @@ pub const MAX_PROBES: usize = 7;
 /// The camera altitude of the synthetic load (m); no downsampling.
 const ALTITUDE_M: f64 = 8.0;
 
-pub const HOPS: [&str; 4] = [
+/// Latencies measured, each from the first event to the second. `snapshot_handover` is fusion's
+/// send of a written snapshot to a probe holding it: the shared-memory hand-over alone (a probe
+/// busy holding the previous map adds its hold, so measure it with `--hold-ms 0`).
+pub const HOPS: [&str; 5] = [
     "capture_batch",
     "capture_fused",
     "capture_snapshot",
     "capture_plan",
+    "snapshot_handover",
 ];
 
 /// A config for one point: a square map of about `map_cells` cells of the base resolution, a
@@ -104,13 +110,13 @@ pub fn point_config(base: &Config, p: &Point) -> anyhow::Result<(Config, usize)>
 }
 
 fn histogram() -> Histogram<u64> {
-    // 1 us .. 1 h, 3 significant digits.
-    Histogram::new_with_bounds(1_000, 3_600_000_000_000, 3).expect("valid bounds")
+    // 100 ns .. 1 h, 3 significant digits.
+    Histogram::new_with_bounds(100, 3_600_000_000_000, 3).expect("valid bounds")
 }
 
 fn record(h: &mut Histogram<u64>, from_ns: u64, to_ns: u64) {
     if from_ns > 0 && to_ns >= from_ns {
-        h.saturating_record((to_ns - from_ns).max(1_000));
+        h.saturating_record((to_ns - from_ns).max(100));
     }
 }
 
@@ -310,17 +316,21 @@ fn drive(
     ];
     for k in 0..args.planners {
         let out = work.join(format!("probe{k}.csv"));
+        let mut probe_args = vec![
+            "--hold-ms".into(),
+            args.hold_ms.to_string(),
+            "--out".into(),
+            out.display().to_string(),
+        ];
+        if args.spin {
+            probe_args.push("--spin".into());
+        }
         procs.push(spawn_role(
             args,
             Role::Probe,
             config_path,
             domain,
-            &[
-                "--hold-ms".into(),
-                args.hold_ms.to_string(),
-                "--out".into(),
-                out.display().to_string(),
-            ],
+            &probe_args,
         )?);
     }
     let result = measure(
@@ -520,6 +530,7 @@ fn measure(
         std::thread::sleep(Duration::from_millis(5));
     }
     let mut h_snapshot = histogram();
+    let mut h_handover = histogram();
     let mut seen = 0u64;
     let mut superseded = 0u64;
     for k in 0..args.planners {
@@ -533,10 +544,15 @@ fn measure(
                 .map(|x| x.parse())
                 .collect::<Result<_, _>>()
                 .with_context(|| format!("{}: bad line `{line}`", path.display()))?;
-            let [version, capture_ns, _published, received] = v[..] else {
+            let [version, capture_ns, published, received] = v[..] else {
                 bail!("{}: bad line `{line}`", path.display());
             };
             record(&mut h_snapshot, capture_ns, received);
+            // Not the prior's (capture_ns 0): its first receive also maps the publisher's
+            // segment into the probe, once per reader.
+            if capture_ns > 0 {
+                record(&mut h_handover, published, received);
+            }
             seen += 1;
             if let Some(l) = last_version {
                 superseded += version.saturating_sub(l + 1);
@@ -565,6 +581,7 @@ fn measure(
             (HOPS[1].into(), h_fused),
             (HOPS[2].into(), h_snapshot),
             (HOPS[3].into(), h_plan),
+            (HOPS[4].into(), h_handover),
         ],
         processes: procs
             .iter()
@@ -590,8 +607,10 @@ fn quantile_ms(h: &Histogram<u64>, q: f64) -> f64 {
 pub fn summary_line(r: &PointResult) -> String {
     let snap = &r.hops[2].1;
     let fused = &r.hops[1].1;
+    let handover = &r.hops[4].1;
+    let us = |q: f64| quantile_ms(handover, q) * 1e3;
     format!(
-        "stress: {:.2} Hz, {} cells/batch, n = {}: {} captures, {} fused ({:.2} Hz), backlog {}, capture->fused p50 {:.1} ms p99 {:.1} ms, capture->snapshot p50 {:.1} ms p99 {:.1} ms, fusion keeps up: {}",
+        "stress: {:.2} Hz, {} cells/batch, n = {}: {} captures, {} fused ({:.2} Hz), backlog {}, capture->fused p50 {:.1} ms p99 {:.1} ms, capture->snapshot p50 {:.1} ms p99 {:.1} ms, snapshot hand-over p50 {:.1} us p99 {:.1} us max {:.1} us, fusion keeps up: {}",
         r.point.camera_hz,
         r.actual_batch_cells,
         r.actual_map_cells,
@@ -603,6 +622,13 @@ pub fn summary_line(r: &PointResult) -> String {
         quantile_ms(fused, 0.99),
         quantile_ms(snap, 0.5),
         quantile_ms(snap, 0.99),
+        us(0.5),
+        us(0.99),
+        if handover.is_empty() {
+            f64::NAN
+        } else {
+            ms(handover.max()) * 1e3
+        },
         if r.keeps_up { "yes" } else { "no" }
     )
 }
@@ -665,12 +691,12 @@ fn write_csv(path: &Path, results: &[PointResult], args: &StressArgs) -> anyhow:
         ];
         for (_, h) in &r.hops {
             for (_, q) in QUANTILES {
-                row.push(format!("{:.3}", quantile_ms(h, q)));
+                row.push(format!("{:.4}", quantile_ms(h, q)));
             }
             row.push(if h.is_empty() {
                 "NaN".into()
             } else {
-                format!("{:.3}", ms(h.max()))
+                format!("{:.4}", ms(h.max()))
             });
             row.push(h.len().to_string());
         }
