@@ -182,6 +182,8 @@ fn main() {
         })
     };
     let mut objective = Vec::new();
+    // Ours naive, kept for the peer to check its gains against.
+    let mut gains: Vec<Vec<f64>> = Vec::new();
     for (set, sites) in sets.iter().zip(&sites) {
         let fast = per_plan(
             time(a.repeats, || {
@@ -189,9 +191,10 @@ fn main() {
             }),
             set.len(),
         );
+        let mut last = Vec::new();
         let naive = per_plan(
             time(a.repeats.min(3), || {
-                std::hint::black_box(sites.iter().map(|s| ev.gain_naive(s)).sum::<f64>());
+                last = sites.iter().map(|s| ev.gain_naive(s)).collect();
             }),
             set.len(),
         );
@@ -199,11 +202,8 @@ fn main() {
         objective.push(
             json!({"fast_per_plan": fast, "naive_per_plan": naive, "captures_per_plan": captures}),
         );
+        gains.push(last);
     }
-    let gains: Vec<Vec<f64>> = sites
-        .iter()
-        .map(|set| set.iter().map(|s| ev.gain_naive(s)).collect())
-        .collect();
 
     let settings = ReplanSettings::paper_cmaes(&grid, &sensor, &cfg.flight, precision, 2);
     let start = [

@@ -338,10 +338,6 @@ impl GaussianMap {
         self
     }
 
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads;
-    }
-
     pub fn cells(&self) -> usize {
         self.grid.cells()
     }
