@@ -3,6 +3,7 @@
 //! libraries end to end (policy, simulated world, record) and nothing else calls them.
 
 pub mod bench;
+pub mod imagery;
 pub mod sim;
 pub mod survey;
 
@@ -28,6 +29,8 @@ pub enum RunError {
     Fusion { t_s: f64, source: FusionError },
     #[error("capture {frame}: {source}")]
     SurveyFusion { frame: usize, source: FusionError },
+    #[error("capture {frame}: its image was refused")]
+    ImageFrame { frame: usize },
     #[error("{path} line {line}: {field} = {value} is outside the flight bounds [{lo}, {hi}]")]
     PoseOutOfBounds {
         path: PathBuf,

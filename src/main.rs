@@ -79,19 +79,43 @@ enum Command {
         /// The config file.
         file: PathBuf,
     },
-    /// Fuse your own flight plan (a CSV of capture poses) over a simulated field.
+    /// Fuse your own flight plan (a CSV of capture poses) over a simulated field, or a folder
+    /// of real images with their poses (`--images`).
     Survey {
         #[command(flatten)]
         config: ConfigArg,
-        /// CSV with header `x,y,altitude` (metres, config frame) and optionally `t_s`.
-        #[arg(long)]
-        poses: PathBuf,
+        /// CSV with header `x,y,altitude` (metres, config frame) and optionally `t_s`; with
+        /// `--images`, the folder's poses file (default DIR/poses.csv).
+        #[arg(long, required_unless_present = "images")]
+        poses: Option<PathBuf>,
+        /// A folder of images (PNG, JPEG, TIFF) and a poses.csv with the columns `image, t_s,
+        /// x_m, y_m, altitude_m, yaw_deg[, roll_deg, pitch_deg]`, imaged by the config's
+        /// `[camera]`; fused in the file's order.
+        #[arg(long, value_name = "DIR")]
+        images: Option<PathBuf>,
         /// Seed of the ground truth and the camera noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Run directory to write. Default: runs/survey-<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Render the images the config's `[camera]` would take of the seed's ground truth from
+    /// each pose, with a poses.csv, the calibration and the field: a folder `survey --images`
+    /// reads.
+    Render {
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Seed of the ground truth.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Poses CSV (`x_m, y_m, altitude_m` and optionally `image, t_s, yaw_deg, roll_deg,
+        /// pitch_deg`).
+        #[arg(long)]
+        poses: PathBuf,
+        /// Folder to write.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Fly a simulated mission in one process: replan, fly, capture, fuse until the budget is spent.
     Sim {
@@ -278,24 +302,49 @@ fn run(cli: Cli) -> Result<()> {
         Command::Survey {
             config,
             poses,
+            images,
             seed,
             out,
         } => {
             let cfg = config.load()?;
-            let pose_list = terrain_record::poses::read_poses(&poses)?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/survey-{seed}")));
-            let frames = pose_list.len() as u64;
-            fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
-            let report =
+            let report = if let Some(dir) = images {
+                let poses_file = poses.clone().unwrap_or_else(|| dir.join("poses.csv"));
+                let frames = terrain_imaging::dataset::read_poses(&poses_file)?.len() as u64;
+                fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
+                terrain_ipp::imagery::survey(&cfg, &dir, poses.as_deref(), seed, &out, &mut |l| {
+                    tracing::info!("{l}")
+                })?
+            } else {
+                let poses = poses.context("--poses is required without --images")?;
+                let pose_list = terrain_record::poses::read_poses(&poses)?;
+                let frames = pose_list.len() as u64;
+                fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
                 terrain_ipp::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
                     tracing::info!("{line}")
-                })?;
+                })?
+            };
             let m = report.final_metrics;
             println!(
                 "survey: {} captures, {} measurements fused; Tr(P) = {:.4}, RMSE = {:.4}, WRMSE = {:.4}, MLL = {:.4}, WMLL = {:.4}",
                 report.frames, report.measurements, m.trace, m.rmse, m.wrmse, m.mll, m.wmll
             );
             println!("run directory: {}", report.out.display());
+            Ok(())
+        }
+        Command::Render {
+            config,
+            seed,
+            poses,
+            out,
+        } => {
+            let cfg = config.load()?;
+            let report = terrain_ipp::imagery::render(&cfg, seed, &poses, &out)?;
+            println!(
+                "render: {} images of seed {seed} in {}",
+                report.images,
+                report.out.display()
+            );
             Ok(())
         }
         Command::Sim {

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
-use terrain_mapping::{GaussianMap, Par, SensorModel, metrics, prior_map};
+use terrain_mapping::{GaussianMap, Measurement, Par, SensorModel, metrics, prior_map};
 use terrain_record::poses::Pose;
 use terrain_record::rundir::{RunDir, RunLog};
 use terrain_record::summary::{GridSummary, SurveySummary, SurveyTimings, to_json_text};
@@ -48,6 +48,13 @@ pub fn check_poses(config: &Config, poses: &[Pose], path: &Path) -> Result<(), S
     Ok(())
 }
 
+/// One capture of a survey: when and where, and its measurements.
+pub struct Frame {
+    pub t_s: f64,
+    pub pose: (f64, f64, f64),
+    pub batch: Vec<Measurement>,
+}
+
 /// Runs a survey. Inputs are validated first; the run directory appears only when complete.
 pub fn run(
     config: &Config,
@@ -59,8 +66,32 @@ pub fn run(
 ) -> Result<SurveyReport, SurveyError> {
     check_poses(config, poses, poses_path)?;
     let truth = GroundTruth::from_config(config, seed)?;
+    let grid = terrain_mapping::Grid::from_config(&config.grid);
+    let mut camera = Camera::new(
+        SensorModel::from_config(&config.sensor),
+        config.sensor.noise_model,
+        seed,
+    );
+    let mut next = |k: usize| -> Result<Frame, SurveyError> {
+        let p = &poses[k];
+        Ok(Frame {
+            t_s: p.t_s.unwrap_or(k as f64 / config.flight.camera_rate_hz),
+            pose: (p.x_m, p.y_m, p.altitude_m),
+            batch: camera.capture(&grid, &truth.values, p.x_m, p.y_m, p.altitude_m),
+        })
+    };
+    into_run_dir(out, |run| {
+        survey_into(config, poses.len(), seed, &truth, run, progress, &mut next)
+    })
+}
+
+/// Writes a survey into a new run directory: the directory appears only when complete.
+pub(crate) fn into_run_dir(
+    out: &Path,
+    body: impl FnOnce(&RunDir) -> Result<SurveyReport, SurveyError>,
+) -> Result<SurveyReport, SurveyError> {
     let run = RunDir::create(out)?;
-    match survey_into(config, poses, seed, &truth, &run, progress) {
+    match body(&run) {
         Ok(mut report) => {
             report.out = run.finish()?;
             Ok(report)
@@ -72,13 +103,15 @@ pub fn run(
     }
 }
 
-fn survey_into(
+/// Fuses `frames` captures from `next` into the prior and writes the run's files.
+pub(crate) fn survey_into(
     config: &Config,
-    poses: &[Pose],
+    frames: usize,
     seed: u64,
     truth: &GroundTruth,
     run: &RunDir,
     progress: &mut dyn FnMut(&str),
+    next: &mut dyn FnMut(usize) -> Result<Frame, SurveyError>,
 ) -> Result<SurveyReport, SurveyError> {
     let t0 = Instant::now();
     let mut map: GaussianMap = prior_map(config, Par::Seq)?;
@@ -92,29 +125,21 @@ fn survey_into(
         prior_metrics.trace
     ));
 
-    let mut camera = Camera::new(
-        SensorModel::from_config(&config.sensor),
-        config.sensor.noise_model,
-        seed,
-    );
     let mut log = RunLog::new();
-    let mut fusion_s = Vec::with_capacity(poses.len());
+    let mut fusion_s = Vec::with_capacity(frames);
     let mut measurements = 0;
-    for (k, p) in poses.iter().enumerate() {
-        let t_s = p.t_s.unwrap_or(k as f64 / config.flight.camera_rate_hz);
-        let batch = camera.capture(&grid, &truth.values, p.x_m, p.y_m, p.altitude_m);
+    for k in 0..frames {
+        let Frame { t_s, pose, batch } = next(k)?;
         let t = Instant::now();
         map.fuse(&batch)
             .map_err(|source| SurveyError::SurveyFusion { frame: k, source })?;
         fusion_s.push(t.elapsed().as_secs_f64());
         measurements += batch.len();
         let m = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
-        log.frame(k as u64, t_s, (p.x_m, p.y_m, p.altitude_m), &batch, m);
+        log.frame(k as u64, t_s, pose, &batch, m);
+        let (x, y, h) = pose;
         progress(&format!(
-            "capture {k:>3} at ({:6.2}, {:6.2}, {:5.2}) m, t = {t_s:6.1} s: {:>3} measurements, Tr(P) = {:9.4}, RMSE = {:.4}",
-            p.x_m,
-            p.y_m,
-            p.altitude_m,
+            "capture {k:>3} at ({x:6.2}, {y:6.2}, {h:5.2}) m, t = {t_s:6.1} s: {:>3} measurements, Tr(P) = {:9.4}, RMSE = {:.4}",
             batch.len(),
             m.trace,
             m.rmse
@@ -137,7 +162,7 @@ fn survey_into(
         ground_truth: truth.description.clone(),
         cluster_radius_cells: truth.cluster_radius_cells,
         grid: GridSummary::from(&grid),
-        frames: poses.len(),
+        frames,
         measurements,
         prior: prior_metrics,
         final_metrics,
@@ -157,7 +182,7 @@ fn survey_into(
     run.write_text("summary.json", &text)?;
     Ok(SurveyReport {
         out: PathBuf::new(),
-        frames: poses.len(),
+        frames,
         measurements,
         final_metrics,
         prior_build_s,

@@ -9,6 +9,8 @@
 //! time), so there is exactly one place where the paper's constants live.
 
 mod bo;
+pub mod calibration;
+mod camera;
 mod check;
 mod cmaes;
 mod coverage;
@@ -31,6 +33,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 pub use bo::{BoConfig, BoCost};
+pub use camera::{CameraConfig, Distortion, IndexConfig, IndexKind, Intrinsics};
 pub use cmaes::{CmaesConfig, CmaesResult};
 pub use coverage::{CoverageConfig, CoverageLayout};
 pub use error::ConfigError;
@@ -86,6 +89,10 @@ pub struct Config {
     /// The autopilot link of the MAVLink executor; all keys optional.
     #[serde(default)]
     pub mavlink: MavlinkConfig,
+    /// The real camera of image ingest and `render`; absent: only the simulated camera, whose
+    /// field of view `[sensor]` gives.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraConfig>,
 }
 
 impl Default for Config {
@@ -127,7 +134,7 @@ impl Config {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-        let mut config = Self::from_toml_str(&text, &path.display().to_string())?;
+        let mut config = Self::from_toml_str_in(&text, &path.display().to_string(), path.parent())?;
         if let Some(p) = config.ground_truth.path.as_mut()
             && p.is_relative()
             && let Some(dir) = path.parent()
@@ -139,9 +146,83 @@ impl Config {
 
     /// Parses and validates TOML text; `origin` names the text in error messages.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let config: Config = toml::from_str(text).map_err(|e| parse_error(&e, text, origin))?;
+        Self::from_toml_str_in(text, origin, None)
+    }
+
+    /// As [`Config::from_toml_str`], with the folder a camera calibration file resolves
+    /// against.
+    pub fn from_toml_str_in(
+        text: &str,
+        origin: &str,
+        base: Option<&Path>,
+    ) -> Result<Self, ConfigError> {
+        let mut config: Config = toml::from_str(text).map_err(|e| parse_error(&e, text, origin))?;
+        // Which fields of view the text gives (the typed config cannot tell a left-out key).
+        let table: toml::Table = toml::from_str(text).map_err(|e| parse_error(&e, text, origin))?;
+        let sensor = table.get("sensor").and_then(|s| s.as_table());
+        let given = |key: &str| sensor.is_some_and(|s| s.contains_key(key));
+        let fov_given = [given("fov_x_deg"), given("fov_y_deg")];
+        config.resolve_camera(base, fov_given)?;
         config.validate()?;
         Ok(config)
+    }
+
+    /// Reads the camera's calibration file and gives `[sensor]` the camera's field of view:
+    /// filled in where `[sensor]` leaves it out, refused where it disagrees.
+    fn resolve_camera(
+        &mut self,
+        base: Option<&Path>,
+        fov_given: [bool; 2],
+    ) -> Result<(), ConfigError> {
+        let Some(camera) = self.camera.as_mut() else {
+            for (key, given) in [
+                ("sensor.fov_x_deg", fov_given[0]),
+                ("sensor.fov_y_deg", fov_given[1]),
+            ] {
+                if !given {
+                    return Err(ConfigError::invalid(
+                        key,
+                        "missing",
+                        "give the field of view, or a [camera] it follows from",
+                    ));
+                }
+            }
+            return Ok(());
+        };
+        camera.resolve(base)?;
+        camera.validate()?;
+        let Some(intrinsics) = camera.intrinsics() else {
+            return Ok(());
+        };
+        let (fov_x, fov_y) = intrinsics.fov_deg();
+        for (key, value, given, derived) in [
+            (
+                "sensor.fov_x_deg",
+                &mut self.sensor.fov_x_deg,
+                fov_given[0],
+                fov_x,
+            ),
+            (
+                "sensor.fov_y_deg",
+                &mut self.sensor.fov_y_deg,
+                fov_given[1],
+                fov_y,
+            ),
+        ] {
+            if !given {
+                *value = derived;
+            } else if (*value - derived).abs() > 0.01 {
+                return Err(ConfigError::invalid(
+                    key,
+                    *value,
+                    format!(
+                        "the camera's intrinsics give {derived:.4} degrees: leave the key out \
+                         to take it from [camera], or make them agree"
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The resolved config as TOML (every key, defaults filled in).
@@ -175,6 +256,9 @@ impl Config {
             }
         }
         self.sensor.validate()?;
+        if let Some(c) = &self.camera {
+            c.validate()?;
+        }
         self.ground_truth.validate()?;
         self.flight.validate()?;
         self.metrics.validate()?;

@@ -23,14 +23,21 @@ pub struct SensorConfig {
     /// sigma^2(h) = noise_a * (1 - exp(-noise_b_per_m * h)).
     pub noise_a: f64,
     pub noise_b_per_m: f64,
-    /// Full field-of-view angle along x (columns).
+    /// Full field-of-view angle along x (columns); may be left out when `[camera]` gives it.
+    #[serde(default = "unset")]
     pub fov_x_deg: f64,
-    /// Full field-of-view angle along y (rows).
+    /// Full field-of-view angle along y (rows); may be left out when `[camera]` gives it.
+    #[serde(default = "unset")]
     pub fov_y_deg: f64,
     pub noise_model: NoiseModel,
     /// Resolution envelopes, lowest altitude first. Empty: full resolution at every altitude.
     #[serde(default)]
     pub envelopes: Vec<EnvelopeConfig>,
+}
+
+/// A field of view left out: filled in from `[camera]`, else refused (`Config::from_toml_str`).
+fn unset() -> f64 {
+    f64::NAN
 }
 
 /// Above `above_altitude_m` one measurement averages a `downsample` x `downsample` block.
