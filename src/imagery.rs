@@ -8,7 +8,7 @@ use terrain_imaging::dataset::{self, DatasetError, ImagePose, POSES_FILE};
 use terrain_record::rundir::RunDir;
 use terrain_sim::ground_truth::GroundTruth;
 
-use crate::survey::{Frame, SurveyError, SurveyReport, into_run_dir, survey_into};
+use crate::survey::{Frame, Source, SurveyError, SurveyReport, into_run_dir, survey_into};
 
 /// The calibration `render` writes beside its images (ROS `camera_calibration` YAML).
 pub const CALIBRATION_FILE: &str = "camera.yaml";
@@ -33,6 +33,8 @@ pub enum ImageryError {
         "this command needs a [camera] section in the config (intrinsics or a calibration file); see docs/IMAGERY.md"
     )]
     NoCamera,
+    #[error("replay: {0}")]
+    Replay(String),
 }
 
 impl From<terrain_record::RunDirError> for ImageryError {
@@ -162,6 +164,27 @@ pub fn survey(
     out: &Path,
     progress: &mut dyn FnMut(&str),
 ) -> Result<SurveyReport, ImageryError> {
+    survey_as(
+        config,
+        dir,
+        poses_path,
+        seed,
+        out,
+        ("survey", None),
+        progress,
+    )
+}
+
+/// [`survey`], with the command and the replayed run its summary names.
+pub(crate) fn survey_as(
+    config: &Config,
+    dir: &Path,
+    poses_path: Option<&Path>,
+    seed: u64,
+    out: &Path,
+    (command, replay_of): (&'static str, Option<&Path>),
+    progress: &mut dyn FnMut(&str),
+) -> Result<SurveyReport, ImageryError> {
     let m = measurer(config)?;
     let poses_path = poses_path.map_or_else(|| dir.join(POSES_FILE), Path::to_path_buf);
     let rows = dataset::read_poses(&poses_path)?;
@@ -179,8 +202,22 @@ pub fn survey(
                 }
             }
         };
+        let source = Source {
+            command,
+            images: Some(std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf())),
+            replay_of: replay_of.map(Path::to_path_buf),
+        };
         into_run_dir(out, |run| {
-            survey_into(config, rows.len(), seed, &truth, run, progress, &mut next)
+            survey_into(
+                config,
+                &source,
+                rows.len(),
+                seed,
+                &truth,
+                run,
+                progress,
+                &mut next,
+            )
         })
     };
     match (result, failure) {

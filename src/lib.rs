@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod imagery;
+pub mod replay;
 pub mod sim;
 pub mod survey;
 

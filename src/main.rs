@@ -117,6 +117,22 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Fuse a finished run's measurements again under another config (prior, sensor model), or
+    /// with `--from-images` the images of an image survey (another camera or index), into a
+    /// new run directory.
+    Replay {
+        /// The run directory of a `sim`, `mission` or `survey`.
+        run: PathBuf,
+        /// The config to fuse under (default: the run's own config.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Measure the run's images afresh (a run of `survey --images`).
+        #[arg(long)]
+        from_images: bool,
+        /// Run directory to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Fly a simulated mission in one process: replan, fly, capture, fuse until the budget is spent.
     Sim {
         #[command(flatten)]
@@ -328,6 +344,30 @@ fn run(cli: Cli) -> Result<()> {
             println!(
                 "survey: {} captures, {} measurements fused; Tr(P) = {:.4}, RMSE = {:.4}, WRMSE = {:.4}, MLL = {:.4}, WMLL = {:.4}",
                 report.frames, report.measurements, m.trace, m.rmse, m.wrmse, m.mll, m.wmll
+            );
+            println!("run directory: {}", report.out.display());
+            Ok(())
+        }
+        Command::Replay {
+            run,
+            config,
+            from_images,
+            out,
+        } => {
+            let cfg = match config {
+                Some(p) => Config::load(&p)?,
+                None => terrain_ipp::replay::run_config(&run)?,
+            };
+            let frames = std::fs::read_to_string(run.join("measurements.csv"))
+                .map_or(0, |t| t.lines().count() as u64);
+            fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
+            let report = terrain_ipp::replay::replay(&run, &cfg, from_images, &out, &mut |l| {
+                tracing::info!("{l}")
+            })?;
+            let m = report.final_metrics;
+            println!(
+                "replay: {} captures, {} measurements fused; Tr(P) = {:.4}, RMSE = {:.4}",
+                report.frames, report.measurements, m.trace, m.rmse
             );
             println!("run directory: {}", report.out.display());
             Ok(())

@@ -81,7 +81,20 @@ pub fn run(
         })
     };
     into_run_dir(out, |run| {
-        survey_into(config, poses.len(), seed, &truth, run, progress, &mut next)
+        let source = Source {
+            command: "survey",
+            ..Source::default()
+        };
+        survey_into(
+            config,
+            &source,
+            poses.len(),
+            seed,
+            &truth,
+            run,
+            progress,
+            &mut next,
+        )
     })
 }
 
@@ -103,9 +116,22 @@ pub(crate) fn into_run_dir(
     }
 }
 
+/// What a survey's summary says it fused.
+#[derive(Debug, Clone, Default)]
+pub struct Source {
+    /// `survey`, or `replay`.
+    pub command: &'static str,
+    /// The image folder, for an image survey.
+    pub images: Option<PathBuf>,
+    /// The run directory a replay re-fuses.
+    pub replay_of: Option<PathBuf>,
+}
+
 /// Fuses `frames` captures from `next` into the prior and writes the run's files.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn survey_into(
     config: &Config,
+    source: &Source,
     frames: usize,
     seed: u64,
     truth: &GroundTruth,
@@ -157,7 +183,9 @@ pub(crate) fn survey_into(
 
     let total: f64 = fusion_s.iter().sum();
     let summary = SurveySummary {
-        command: "survey".to_string(),
+        command: source.command.to_string(),
+        images: source.images.as_ref().map(|p| p.display().to_string()),
+        replay_of: source.replay_of.as_ref().map(|p| p.display().to_string()),
         seed,
         ground_truth: truth.description.clone(),
         cluster_radius_cells: truth.cluster_radius_cells,

@@ -173,6 +173,82 @@ pub fn measurement_rows(
     }))
 }
 
+/// One frame of a recorded `measurements.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFrame {
+    pub frame: u64,
+    pub t_s: f64,
+    pub pose: (f64, f64, f64),
+    pub batch: Vec<Measurement>,
+}
+
+/// Reads a run's `measurements.csv` back into frames, in file order (frames with no
+/// measurement have no rows, so they are not there). Every error names the file and line.
+pub fn read_measurements(path: &Path) -> Result<Vec<RecordedFrame>, IoError> {
+    let bad = |line: u64, reason: String| IoError::Format {
+        path: path.to_path_buf(),
+        reason: format!("line {line}: {reason}"),
+    };
+    let mut reader = csv::Reader::from_path(path).map_err(|e| IoError::Io {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let header = reader
+        .headers()
+        .map_err(|e| bad(1, e.to_string()))?
+        .iter()
+        .collect::<Vec<_>>()
+        .join(",");
+    if header != MEASUREMENTS_HEADER {
+        return Err(bad(
+            1,
+            format!("header `{header}`, expected `{MEASUREMENTS_HEADER}`"),
+        ));
+    }
+    let names: Vec<&str> = MEASUREMENTS_HEADER.split(',').collect();
+    let mut frames: Vec<RecordedFrame> = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| bad(0, e.to_string()))?;
+        let line = record.position().map_or(0, |p| p.line());
+        let number = |i: usize| -> Result<f64, IoError> {
+            let text = &record[i];
+            let v: f64 = text
+                .parse()
+                .map_err(|_| bad(line, format!("{} = `{text}`: not a number", names[i])))?;
+            if !v.is_finite() {
+                return Err(bad(line, format!("{} = {v}: not finite", names[i])));
+            }
+            Ok(v)
+        };
+        let count = |i: usize| -> Result<usize, IoError> {
+            let text = &record[i];
+            text.parse()
+                .map_err(|_| bad(line, format!("{} = `{text}`: not a count", names[i])))
+        };
+        let frame = count(0)? as u64;
+        let measurement = Measurement {
+            block: terrain_mapping::Block {
+                row: count(5)?,
+                col: count(6)?,
+                rows: count(7)?,
+                cols: count(8)?,
+            },
+            value: number(9)?,
+            variance: number(10)?,
+        };
+        match frames.last_mut() {
+            Some(f) if f.frame == frame => f.batch.push(measurement),
+            _ => frames.push(RecordedFrame {
+                frame,
+                t_s: number(1)?,
+                pose: (number(2)?, number(3)?, number(4)?),
+                batch: vec![measurement],
+            }),
+        }
+    }
+    Ok(frames)
+}
+
 impl RunLog {
     /// A log that keeps `measurements.csv` in memory.
     pub fn new() -> Self {

@@ -209,6 +209,12 @@ pub struct SurveyTimings {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SurveySummary {
     pub command: String,
+    /// The image folder of `survey --images` (absolute), which `replay --from-images` reads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images: Option<String>,
+    /// The run directory a `replay` re-fused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay_of: Option<String>,
     pub seed: u64,
     pub ground_truth: String,
     pub cluster_radius_cells: Option<usize>,
