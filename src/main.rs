@@ -285,15 +285,48 @@ fn main() {
     }
 }
 
+/// Runs a command that writes the run directory `out`, its log lines also going, timestamped,
+/// to `out/logs/COMMAND.log` (written beside `out` while it runs, moved in once `out` is whole).
+fn logged<T>(out: &Path, command: &str, body: impl FnOnce() -> Result<T>) -> Result<T> {
+    let name = out.file_name().unwrap_or_default().to_string_lossy();
+    let staged = out.with_file_name(format!(".{name}.log-{}", std::process::id()));
+    if let Err(e) = terrain_node::logs::attach(&staged) {
+        tracing::warn!("no log file: {}: {e}", staged.display());
+    }
+    let result = body();
+    terrain_node::logs::detach();
+    if result.is_ok() && out.join("summary.json").is_file() {
+        let logs = out.join("logs");
+        let moved = std::fs::create_dir_all(&logs)
+            .and_then(|()| std::fs::rename(&staged, logs.join(format!("{command}.log"))));
+        if let Err(e) = moved {
+            tracing::warn!("cannot move the log into {}: {e}", logs.display());
+        }
+    }
+    let _ = std::fs::remove_file(&staged);
+    result
+}
+
 fn init_tracing(level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .or_else(|_| tracing_subscriber::EnvFilter::try_new(level))
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .without_time()
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    // The terminal gets short lines; a run's log file (once attached) gets them timestamped.
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_target(false)
+                .without_time(),
+        )
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(terrain_node::logs::FileSink)
+                .with_target(false),
+        )
         .init();
 }
 
@@ -328,16 +361,30 @@ fn run(cli: Cli) -> Result<()> {
                 let poses_file = poses.clone().unwrap_or_else(|| dir.join("poses.csv"));
                 let frames = terrain_imaging::dataset::read_poses(&poses_file)?.len() as u64;
                 fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
-                terrain_ipp::imagery::survey(&cfg, &dir, poses.as_deref(), seed, &out, &mut |l| {
-                    tracing::info!("{l}")
+                logged(&out, "survey", || {
+                    Ok(terrain_ipp::imagery::survey(
+                        &cfg,
+                        &dir,
+                        poses.as_deref(),
+                        seed,
+                        &out,
+                        &mut |l| tracing::info!("{l}"),
+                    )?)
                 })?
             } else {
                 let poses = poses.context("--poses is required without --images")?;
                 let pose_list = terrain_record::poses::read_poses(&poses)?;
                 let frames = pose_list.len() as u64;
                 fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
-                terrain_ipp::survey::run(&cfg, &pose_list, &poses, seed, &out, &mut |line| {
-                    tracing::info!("{line}")
+                logged(&out, "survey", || {
+                    Ok(terrain_ipp::survey::run(
+                        &cfg,
+                        &pose_list,
+                        &poses,
+                        seed,
+                        &out,
+                        &mut |line| tracing::info!("{line}"),
+                    )?)
                 })?
             };
             let m = report.final_metrics;
@@ -361,8 +408,14 @@ fn run(cli: Cli) -> Result<()> {
             let frames = std::fs::read_to_string(run.join("measurements.csv"))
                 .map_or(0, |t| t.lines().count() as u64);
             fits(&cfg, Workload::Survey { frames }, Some(&out), None)?;
-            let report = terrain_ipp::replay::replay(&run, &cfg, from_images, &out, &mut |l| {
-                tracing::info!("{l}")
+            let report = logged(&out, "replay", || {
+                Ok(terrain_ipp::replay::replay(
+                    &run,
+                    &cfg,
+                    from_images,
+                    &out,
+                    &mut |l| tracing::info!("{l}"),
+                )?)
             })?;
             let m = report.final_metrics;
             println!(
@@ -414,8 +467,14 @@ fn run(cli: Cli) -> Result<()> {
             let out =
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/sim-{}-{seed}", planner.name())));
             fits(&cfg, Workload::Sim, Some(&out), None)?;
-            let report = terrain_ipp::sim::run(&cfg, planner, seed, &out, &mut |line| {
-                tracing::info!("{line}")
+            let report = logged(&out, "sim", || {
+                Ok(terrain_ipp::sim::run(
+                    &cfg,
+                    planner,
+                    seed,
+                    &out,
+                    &mut |line| tracing::info!("{line}"),
+                )?)
             })?;
             print_sim_report(&report);
             Ok(())

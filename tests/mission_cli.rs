@@ -164,8 +164,43 @@ fn lockstep_mission_equals_sim_and_leaves_no_shared_memory() {
         let summary = json(&m.join("summary.json"));
         assert_eq!(summary["command"], "mission");
         assert_eq!(summary["pipeline"]["batches_refused_by_fusion"], 0);
+        assert_timestamped_logs(&m, planner);
     }
     std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// Every process and the launcher logged into the run directory, each line stamped with its
+/// UTC wall-clock time; the sim beside it logged there too.
+fn assert_timestamped_logs(m: &Path, planner: &str) {
+    let stamped = |line: &str| {
+        let t = line.split(' ').next().unwrap_or("");
+        t.len() == "2026-12-18T16:30:00.123456Z".len()
+            && t.ends_with('Z')
+            && t.as_bytes()[10] == b'T'
+    };
+    for (file, says) in [
+        ("launcher", "mission: started executor"),
+        ("ingest", "batches published"),
+        ("fusion", "frames fused"),
+        ("planner", "plan 0:"),
+        ("executor", "mission over"),
+        ("recorder", "capture   0 at"),
+    ] {
+        let path = m.join(format!("logs/{file}.log"));
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("{planner}: {}: {e}", path.display()));
+        assert!(
+            text.contains(says),
+            "{planner}: {file}.log lacks {says:?}:\n{text}"
+        );
+        assert!(text.lines().all(stamped), "{planner}: {file}.log:\n{text}");
+    }
+    let sim = m.with_file_name(m.file_name().unwrap().to_string_lossy().replace("m-", "s-"));
+    let text = std::fs::read_to_string(sim.join("logs/sim.log")).unwrap();
+    assert!(
+        text.lines().count() > 3 && text.lines().all(stamped),
+        "{text}"
+    );
 }
 
 #[test]
@@ -215,6 +250,10 @@ fn a_dying_process_stops_the_mission_naming_it() {
         !d.join("m").exists(),
         "no run directory from a failed mission"
     );
+    // Its logs are kept beside where it would have been, and the error says where.
+    assert!(err.contains("logs are in"), "{err}");
+    let launcher = std::fs::read_to_string(d.join("m.logs/launcher.log")).unwrap();
+    assert!(launcher.contains("the planner process"), "{launcher}");
     let domain = err
         .split("domain ")
         .nth(1)

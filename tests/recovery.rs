@@ -195,6 +195,14 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
             procs["stale_files_removed"].as_array().unwrap().is_empty(),
             "{procs}"
         );
+        // Both incarnations log into the same file, each opened by the launcher's line.
+        let text = std::fs::read_to_string(out.join(format!("logs/{role}.log"))).unwrap();
+        for n in [0, 1] {
+            assert!(
+                text.contains(&format!("launcher: incarnation {n}, pid")),
+                "{text}"
+            );
+        }
     }
 
     // The narrowest window: fusion dies after journaling a frame but before its report goes

@@ -49,6 +49,8 @@ struct Proc {
     crashes: Vec<(u32, String, f64)>,
     /// When a restart is due.
     restart_at: Option<Instant>,
+    /// The threads copying each incarnation's stderr into its log.
+    tees: Vec<std::thread::JoinHandle<()>>,
 }
 
 fn status_text(s: &ExitStatus) -> String {
@@ -499,16 +501,76 @@ fn command_for(
     cmd
 }
 
-fn spawn(command: &[String], incarnation: u32) -> std::io::Result<Child> {
+/// Starts one incarnation of a process; its stderr goes on to the terminal and, stamped, into
+/// `log` (appended: a restarted process continues its predecessor's file).
+fn spawn(
+    command: &[String],
+    incarnation: u32,
+    log: &Path,
+) -> std::io::Result<(Child, std::thread::JoinHandle<()>)> {
+    use std::io::Write as _;
     use std::os::unix::process::CommandExt;
-    Command::new(&command[0])
+    // A log that cannot be opened (a full disk) leaves the terminal's copy; it never stops a
+    // process from starting.
+    let mut file = terrain_node::logs::open_append(log).ok();
+    let mut child = Command::new(&command[0])
         .args(&command[1..])
         .args(["--incarnation", &incarnation.to_string()])
         .stdin(Stdio::null())
+        .stderr(Stdio::piped())
         // Its own process group: a Ctrl-C at the terminal reaches the launcher only, which
         // lets the executor end the mission first.
         .process_group(0)
-        .spawn()
+        .spawn()?;
+    if let Some(f) = file.as_mut() {
+        let _ = writeln!(
+            f,
+            "{} launcher: incarnation {incarnation}, pid {}: {}",
+            terrain_node::logs::timestamp(),
+            child.id(),
+            command.join(" ")
+        );
+    }
+    let stderr = child.stderr.take().expect("stderr is piped");
+    let tee = std::thread::spawn(move || terrain_node::logs::tee_lines(stderr, file));
+    Ok((child, tee))
+}
+
+/// Where a mission's logs are written while it runs: beside the run directory's staging
+/// folder, on the same disk, never in the (possibly RAM-backed) state folder.
+fn log_staging(out: &Path, domain: &str) -> PathBuf {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    parent.join(format!(".{name}.logs-{domain}"))
+}
+
+/// The mission's logs go into the finished run directory, `<out>/logs/`; without one (the
+/// mission failed) into `<out>.logs/` beside where it would have been. Returns where.
+fn keep_logs(logs: &Path, out: &Path) -> Option<PathBuf> {
+    let target = if out.join("summary.json").is_file() {
+        out.join("logs")
+    } else {
+        let mut name = out.file_name().unwrap_or_default().to_os_string();
+        name.push(".logs");
+        out.with_file_name(name)
+    };
+    match terrain_node::logs::move_folder(logs, &target) {
+        Ok(()) => Some(target),
+        Err(e) => {
+            tracing::warn!(
+                "mission: cannot move the logs from {} to {}: {e}",
+                logs.display(),
+                target.display()
+            );
+            None
+        }
+    }
 }
 
 /// How long an interrupted mission may take to fly its last hold and write its run directory.
@@ -534,13 +596,39 @@ fn launch(
         Ok(_) => {}
         Err(e) => tracing::warn!("mission: cannot restrict the domain's files: {e}"),
     }
+    let logs = log_staging(&args.out, domain);
+    if let Err(e) = terrain_node::logs::attach(&logs.join("launcher.log")) {
+        tracing::warn!("mission: no log files: {}: {e}", logs.display());
+    }
+    let result = supervise(args, domain, config, state, bus, &logs);
+    terrain_node::logs::detach();
+    let kept = keep_logs(&logs, &args.out);
+    match (result, kept) {
+        (Err(e), Some(at)) => Err(anyhow::anyhow!(
+            "{e:#}; the processes' logs are in {}",
+            at.display()
+        )),
+        (r, _) => r,
+    }
+}
+
+/// Starts the processes, supervises them to the end of the mission, and writes what it saw.
+fn supervise(
+    args: &MissionArgs,
+    domain: &str,
+    config: &Path,
+    state: &Path,
+    bus: Bus,
+    logs: &Path,
+) -> anyhow::Result<MissionReport> {
     let pipeline = &args.config.pipeline;
     let t0 = Instant::now();
     let mut procs: Vec<Proc> = Vec::new();
+    let log_of = |role: Role| logs.join(format!("{role}.log"));
     for role in ORDER {
         let command = command_for(args, role, domain, config, state);
-        match spawn(&command, 0) {
-            Ok(child) => {
+        match spawn(&command, 0, &log_of(role)) {
+            Ok((child, tee)) => {
                 tracing::info!("mission: started {role} (pid {})", child.id());
                 procs.push(Proc {
                     role,
@@ -550,6 +638,7 @@ fn launch(
                     restarts: 0,
                     crashes: Vec::new(),
                     restart_at: None,
+                    tees: vec![tee],
                 });
             }
             Err(e) => {
@@ -627,8 +716,9 @@ fn launch(
                 // What the dead process left in shared memory goes before its successor comes.
                 let cleaned = cleanup_domain(domain).unwrap_or(0);
                 p.restarts += 1;
-                match spawn(&p.command, p.restarts) {
-                    Ok(child) => {
+                match spawn(&p.command, p.restarts, &log_of(p.role)) {
+                    Ok((child, tee)) => {
+                        p.tees.push(tee);
                         tracing::info!(
                             "mission: restarted {} (pid {}, incarnation {}; {cleaned} dead nodes cleaned)",
                             p.role,
@@ -682,6 +772,13 @@ fn launch(
         }
     }
     terminate(&mut procs);
+    // Every process has ended, so its stderr is closed and its log complete.
+    for p in procs.iter_mut() {
+        for tee in p.tees.drain(..) {
+            let _ = tee.join();
+        }
+    }
+    // The launcher's own node goes before the domain is checked for what is left.
     drop(bus);
     let cleaned = cleanup_domain(domain).unwrap_or(0);
     let leftovers = close_domain(domain);

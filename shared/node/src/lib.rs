@@ -29,6 +29,7 @@
 
 pub mod bus;
 pub mod fit;
+pub mod logs;
 pub mod memory;
 mod wake;
 
