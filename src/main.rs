@@ -172,6 +172,11 @@ enum Command {
         /// Realtime speed factor (mission seconds per wall second).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
+        /// Show the mission in the Rerun viewer and record it (`recording.rrd` in the run
+        /// directory): runs python/viewer.py with the project's .venv (docs/IMAGERY.md,
+        /// "Seeing it"). `pipeline.viewer` names another viewer command.
+        #[arg(long)]
+        viewer: bool,
         /// Run directory to write. Default: runs/mission-<planner>-<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -283,6 +288,19 @@ fn main() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+/// The shipped viewer of this checkout: python/viewer.py under the project's .venv (which
+/// `scripts/test.sh` makes with rerun-sdk), else the system's python3.
+fn default_viewer() -> Vec<String> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = root.join(".venv/bin/python3");
+    let python = if venv.is_file() {
+        venv.display().to_string()
+    } else {
+        "python3".to_string()
+    };
+    vec![python, root.join("python/viewer.py").display().to_string()]
 }
 
 /// Runs a command that writes the run directory `out`, its log lines also going, timestamped,
@@ -486,6 +504,7 @@ fn run(cli: Cli) -> Result<()> {
             mavlink,
             take_control,
             speed,
+            viewer,
             out,
         } => {
             use terrain_config::ExecutorKind;
@@ -505,6 +524,9 @@ fn run(cli: Cli) -> Result<()> {
                 cfg.executor.kind = kind;
             }
             cfg.mavlink.take_control |= take_control;
+            if viewer && cfg.pipeline.viewer.is_empty() {
+                cfg.pipeline.viewer = default_viewer();
+            }
             let clock = match (cfg.executor.kind, clock) {
                 (ExecutorKind::Mavlink, Some(terrain_node::Clock::Lockstep)) => {
                     bail!("--clock lockstep: the MAVLink executor flies on the wall clock")

@@ -508,6 +508,16 @@ fn spawn(
     incarnation: u32,
     log: &Path,
 ) -> std::io::Result<(Child, std::thread::JoinHandle<()>)> {
+    spawn_watched(command, incarnation, log, |_| {})
+}
+
+/// [`spawn`], with `on_line` seeing every line of the process's stderr.
+fn spawn_watched(
+    command: &[String],
+    incarnation: u32,
+    log: &Path,
+    on_line: impl FnMut(&[u8]) + Send + 'static,
+) -> std::io::Result<(Child, std::thread::JoinHandle<()>)> {
     use std::io::Write as _;
     use std::os::unix::process::CommandExt;
     // A log that cannot be opened (a full disk) leaves the terminal's copy; it never stops a
@@ -532,22 +542,14 @@ fn spawn(
         );
     }
     let stderr = child.stderr.take().expect("stderr is piped");
-    let tee = std::thread::spawn(move || terrain_node::logs::tee_lines(stderr, file));
+    let tee = std::thread::spawn(move || terrain_node::logs::tee_lines(stderr, file, on_line));
     Ok((child, tee))
 }
 
 /// Where a mission's logs are written while it runs: beside the run directory's staging
 /// folder, on the same disk, never in the (possibly RAM-backed) state folder.
 fn log_staging(out: &Path, domain: &str) -> PathBuf {
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "run".into());
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    parent.join(format!(".{name}.logs-{domain}"))
+    terrain_record::rundir::hidden_sibling(out, &format!("logs-{domain}"))
 }
 
 /// The mission's logs go into the finished run directory, `<out>/logs/`; without one (the
@@ -570,6 +572,126 @@ fn keep_logs(logs: &Path, out: &Path) -> Option<PathBuf> {
             );
             None
         }
+    }
+}
+
+/// The optional viewer process: started before the executor, never restarted, its recording
+/// moved into the run directory at the end.
+struct Viewer {
+    child: Child,
+    tee: std::thread::JoinHandle<()>,
+    /// Where it writes `recording.rrd` while the mission runs.
+    dir: PathBuf,
+    reaped: bool,
+}
+
+/// What a viewer prints once it reads every service it shows.
+const VIEWER_READY: &[u8] = b"viewer: ready";
+
+/// Starts the viewer of `pipeline.viewer` and waits (up to the start-up timeout) until it reads
+/// the mission's services, so that it misses no frame. A viewer that cannot start is logged and
+/// left out: it never stops a mission.
+fn start_viewer(args: &MissionArgs, domain: &str, config: &Path, logs: &Path) -> Option<Viewer> {
+    let base = &args.config.pipeline.viewer;
+    if base.is_empty() {
+        return None;
+    }
+    let dir = terrain_record::rundir::hidden_sibling(&args.out, &format!("viewer-{domain}"));
+    let mut command = base.clone();
+    command.extend([
+        "--domain".into(),
+        domain.into(),
+        "--config".into(),
+        config.display().to_string(),
+        "--out".into(),
+        dir.display().to_string(),
+    ]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let watch = move |line: &[u8]| {
+        if line.starts_with(VIEWER_READY) {
+            let _ = tx.send(());
+        }
+    };
+    match spawn_watched(&command, 0, &logs.join("viewer.log"), watch) {
+        Ok((mut child, tee)) => {
+            let timeout = Duration::from_secs_f64(args.config.pipeline.startup_timeout_s);
+            let t0 = Instant::now();
+            let mut reaped = false;
+            loop {
+                if rx.recv_timeout(Duration::from_millis(20)).is_ok() {
+                    tracing::info!("mission: started viewer (pid {})", child.id());
+                    break;
+                }
+                if let Ok(Some(status)) = child.try_wait() {
+                    tracing::warn!(
+                        "mission: the viewer (`{}`) exited before it was ready ({}); flying \
+                         without it (logs/viewer.log)",
+                        base.join(" "),
+                        status_text(&status)
+                    );
+                    reaped = true;
+                    break;
+                }
+                if t0.elapsed() > timeout {
+                    tracing::warn!(
+                        "mission: the viewer (`{}`) did not say it was ready within \
+                         {timeout:?}; flying without waiting for it (logs/viewer.log)",
+                        base.join(" ")
+                    );
+                    break;
+                }
+            }
+            Some(Viewer {
+                child,
+                tee,
+                dir,
+                reaped,
+            })
+        }
+        Err(e) => {
+            tracing::warn!("mission: cannot start the viewer `{}`: {e}", base.join(" "));
+            None
+        }
+    }
+}
+
+impl Viewer {
+    /// True once it has exited (checked without waiting).
+    fn exited(&mut self) -> bool {
+        if !self.reaped && matches!(self.child.try_wait(), Ok(Some(_))) {
+            self.reaped = true;
+            return true;
+        }
+        false
+    }
+
+    /// Asks it to finish (SIGTERM), waits up to 10 s for its recording, then moves the
+    /// recording into `out` if the run directory exists.
+    fn finish(mut self, out: &Path) {
+        if !self.reaped {
+            // SAFETY: signalling a child we started and have not yet reaped.
+            unsafe {
+                libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+            }
+            let t0 = Instant::now();
+            while !matches!(self.child.try_wait(), Ok(Some(_))) {
+                if t0.elapsed() > Duration::from_secs(10) {
+                    let _ = self.child.kill();
+                    let _ = self.child.wait();
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        let _ = self.tee.join();
+        let recording = self.dir.join("recording.rrd");
+        if out.join("summary.json").is_file()
+            && recording.is_file()
+            && let Err(e) = std::fs::rename(&recording, out.join("recording.rrd"))
+        {
+            tracing::warn!("mission: cannot move {}: {e}", recording.display());
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
@@ -625,7 +747,11 @@ fn supervise(
     let t0 = Instant::now();
     let mut procs: Vec<Proc> = Vec::new();
     let log_of = |role: Role| logs.join(format!("{role}.log"));
+    let mut viewer = None;
     for role in ORDER {
+        if role == Role::Executor {
+            viewer = start_viewer(args, domain, config, logs);
+        }
         let command = command_for(args, role, domain, config, state);
         match spawn(&command, 0, &log_of(role)) {
             Ok((child, tee)) => {
@@ -643,6 +769,9 @@ fn supervise(
             }
             Err(e) => {
                 terminate(&mut procs);
+                if let Some(v) = viewer.take() {
+                    v.finish(&args.out);
+                }
                 drop(bus);
                 let _ = cleanup_domain(domain);
                 anyhow::bail!(
@@ -664,6 +793,14 @@ fn supervise(
     let mut draining: Option<Instant> = None;
     let mut recorder_done: Option<Instant> = None;
     loop {
+        if viewer.as_mut().is_some_and(Viewer::exited) && recorder_done.is_none() {
+            // Its ports go now: a stream waits for every reader it has.
+            let cleaned = cleanup_domain(domain).unwrap_or(0);
+            tracing::warn!(
+                "mission: the viewer exited before the mission's end ({cleaned} dead nodes \
+                 cleaned); flying on (logs/viewer.log)"
+            );
+        }
         for p in procs.iter_mut().filter(|p| p.status.is_none()) {
             let Some(s) = p.child.try_wait()? else {
                 continue;
@@ -772,6 +909,9 @@ fn supervise(
         }
     }
     terminate(&mut procs);
+    if let Some(v) = viewer.take() {
+        v.finish(&args.out);
+    }
     // Every process has ended, so its stderr is closed and its log complete.
     for p in procs.iter_mut() {
         for tee in p.tees.drain(..) {

@@ -67,6 +67,12 @@ pub struct PipelineConfig {
     /// quick mission.
     #[serde(default = "default_stream_buffer")]
     pub stream_buffer: usize,
+    /// A viewer process's command line (`python/viewer.py` streams to Rerun); the launcher
+    /// appends `--domain`, `--config` and `--out`, starts it before the executor and moves its
+    /// `recording.rrd` into the run directory. Empty: no viewer. It is not supervised: its
+    /// death is logged, never fatal.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub viewer: Vec<String>,
 }
 
 /// The launcher's answer to a dead process.
@@ -127,6 +133,7 @@ impl Default for PipelineConfig {
             poll_ms: default_poll_ms(),
             startup_timeout_s: default_startup_timeout_s(),
             commands: Default::default(),
+            viewer: Vec::new(),
             on_crash: CrashPolicy::default(),
             max_restarts: default_max_restarts(),
             restart_backoff_ms: default_restart_backoff_ms(),
@@ -201,6 +208,13 @@ impl PipelineConfig {
                     "must name a program",
                 ));
             }
+        }
+        if self.viewer.first().is_some_and(|c| c.trim().is_empty()) {
+            return Err(ConfigError::invalid(
+                "pipeline.viewer",
+                format!("{:?}", self.viewer),
+                "must name a program (or be left out for no viewer)",
+            ));
         }
         Ok(())
     }

@@ -80,8 +80,9 @@ impl<'a> MakeWriter<'a> for FileSink {
 }
 
 /// Copies `from` line by line to this process's stderr, and with a timestamp in front to
-/// `file` (if any), until it ends. Write errors are ignored: logging never stops a mission.
-pub fn tee_lines(from: impl Read, mut file: Option<File>) {
+/// `file` (if any), until it ends; `on_line` sees each line. Write errors are ignored: logging
+/// never stops a mission.
+pub fn tee_lines(from: impl Read, mut file: Option<File>, mut on_line: impl FnMut(&[u8])) {
     let mut reader = BufReader::new(from);
     let mut line = Vec::new();
     loop {
@@ -90,6 +91,7 @@ pub fn tee_lines(from: impl Read, mut file: Option<File>) {
             Ok(0) | Err(_) => break,
             Ok(_) => {
                 let _ = std::io::stderr().write_all(&line);
+                on_line(&line);
                 let Some(file) = file.as_mut() else { continue };
                 if !line.ends_with(b"\n") {
                     line.push(b'\n');
@@ -133,7 +135,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("terrain-logs-{}", std::process::id()));
         let path = dir.join("p.log");
         let _ = std::fs::remove_dir_all(&dir);
-        tee_lines(&b"one\ntwo"[..], Some(open_append(&path).unwrap()));
+        tee_lines(&b"one\ntwo"[..], Some(open_append(&path).unwrap()), |_| {});
         let text = std::fs::read_to_string(&path).unwrap();
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines.len(), 2);

@@ -23,6 +23,20 @@ pub enum RunDirError {
     Io(#[from] IoError),
 }
 
+/// `.<name>.<tag>` beside `target`: where what belongs to a run directory is written before
+/// the run is whole (its staging folder, a mission's logs).
+pub fn hidden_sibling(target: &Path, tag: &str) -> PathBuf {
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
+    let parent = target
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    parent.join(format!(".{name}.{tag}"))
+}
+
 /// A run directory being written.
 #[derive(Debug)]
 pub struct RunDir {
@@ -49,19 +63,12 @@ impl RunDir {
                 return Err(RunDirError::NotARunDir(target.to_path_buf()));
             }
         }
-        let name = target
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        let parent = target
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
+        let staging = hidden_sibling(target, &format!("partial-{key}"));
+        let parent = staging.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent).map_err(|e| IoError::Io {
             path: parent.to_path_buf(),
             reason: e.to_string(),
         })?;
-        let staging = parent.join(format!(".{name}.partial-{key}"));
         if staging.exists() && !resume {
             let _ = std::fs::remove_dir_all(&staging);
         }

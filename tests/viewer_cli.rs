@@ -1,0 +1,112 @@
+//! `mission --viewer`: the Rerun viewer process (python/viewer.py, with rerun-sdk from the
+//! project's venv) follows a real mission over iceoryx2 and its recording lands in the run
+//! directory, where Rerun's own `rrd verify` and `rrd print` read it; a viewer that dies never
+//! stops a mission.
+
+mod common;
+
+use common::{json, root, stderr};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn scratch(name: &str) -> PathBuf {
+    common::scratch("terrain-viewer", name)
+}
+
+fn mission(config: &Path, extra: &[&str], out: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+        .args(["mission", "--config"])
+        .arg(config)
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
+/// Rerun's command-line tool from the venv scripts/test.sh makes (rerun-sdk ships it).
+fn rerun(args: &[&str], file: &Path) -> Output {
+    let exe = root().join(".venv/bin/rerun");
+    Command::new(if exe.is_file() {
+        exe
+    } else {
+        PathBuf::from("rerun")
+    })
+    .args(args)
+    .arg(file)
+    .output()
+    .expect("rerun (rerun-sdk in .venv: run scripts/test.sh)")
+}
+
+#[test]
+fn the_viewer_records_every_frame_and_plan_into_the_run_directory() {
+    let d = scratch("record");
+    let out = d.join("m");
+    let o = mission(&root().join("configs/quick.toml"), &["--viewer"], &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let recording = out.join("recording.rrd");
+    assert!(recording.is_file(), "no recording.rrd:\n{}", stderr(&o));
+
+    let v = rerun(&["rrd", "verify"], &recording);
+    assert!(v.status.success(), "{}", stderr(&v));
+    let printed = rerun(&["rrd", "print"], &recording);
+    assert!(printed.status.success(), "{}", stderr(&printed));
+    let text = String::from_utf8_lossy(&printed.stdout).into_owned() + &stderr(&printed);
+    for entity in [
+        "/map/mean",
+        "/map/variance",
+        "/world/map",
+        "/world/captures",
+        "/world/path",
+        "/world/plan",
+        "/metrics/trace",
+    ] {
+        assert!(
+            text.contains(entity),
+            "{entity} missing from the recording:\n{text}"
+        );
+    }
+    // It saw what the recorder wrote: every frame and every plan.
+    let summary = json(&out.join("summary.json"));
+    let log = std::fs::read_to_string(out.join("logs/viewer.log")).unwrap();
+    let want = format!(
+        "viewer: {} frames, {} plans recorded",
+        summary["frames"], summary["plans"]
+    );
+    assert!(log.contains(&want), "{want:?} not in\n{log}");
+    assert!(
+        !d.read_dir().unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .contains(".viewer-")),
+        "the viewer's staging folder was left behind"
+    );
+}
+
+#[test]
+fn a_viewer_that_dies_or_never_starts_does_not_stop_the_mission() {
+    let d = scratch("dies");
+    let base = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    for (name, viewer) in [
+        ("false", r#"viewer = ["false"]"#),
+        ("missing", r#"viewer = ["/nonexistent/viewer"]"#),
+    ] {
+        let config = d.join(format!("{name}.toml"));
+        std::fs::write(
+            &config,
+            format!("{base}\n[pipeline]\n{viewer}\nstartup_timeout_s = 5\n"),
+        )
+        .unwrap();
+        let out = d.join(name);
+        let o = mission(&config, &[], &out);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        assert!(out.join("summary.json").is_file());
+        assert!(!out.join("recording.rrd").exists());
+        let err = stderr(&o);
+        assert!(
+            err.contains("viewer"),
+            "{name}: the viewer's fate is not logged:\n{err}"
+        );
+    }
+}
