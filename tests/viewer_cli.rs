@@ -110,3 +110,65 @@ fn a_viewer_that_dies_or_never_starts_does_not_stop_the_mission() {
         );
     }
 }
+
+#[test]
+fn the_viewer_streams_live_to_a_ground_station() {
+    let d = scratch("live");
+    // A ground station: Rerun listening for the viewer's gRPC stream, saving what it receives.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let exe = root().join(".venv/bin/rerun");
+    let saved = d.join("ground.rrd");
+    let mut station = Command::new(if exe.is_file() {
+        exe
+    } else {
+        PathBuf::from("rerun")
+    })
+    .args(["--port", &port.to_string(), "--save"])
+    .arg(&saved)
+    .stdout(std::process::Stdio::null())
+    .stderr(std::process::Stdio::null())
+    .spawn()
+    .expect("rerun (rerun-sdk in .venv: run scripts/test.sh)");
+    let t0 = std::time::Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            t0.elapsed().as_secs() < 30,
+            "the ground station never listened"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let python = root().join(".venv/bin/python3");
+    let viewer = format!(
+        "{:?}, {:?}, \"--connect\", \"rerun+http://127.0.0.1:{port}/proxy\"",
+        python.display().to_string(),
+        root().join("python/viewer.py").display().to_string()
+    );
+    let base = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let config = d.join("live.toml");
+    std::fs::write(
+        &config,
+        format!("{base}\n[pipeline]\nviewer = [{viewer}]\n"),
+    )
+    .unwrap();
+    let out = d.join("m");
+    let o = mission(&config, &[], &out);
+    // SAFETY: SIGINT to the ground station this test started: it finishes its file and exits.
+    unsafe {
+        libc::kill(station.id() as libc::pid_t, libc::SIGINT);
+    }
+    let _ = station.wait();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("recording.rrd").is_file());
+    let printed = rerun(&["rrd", "print"], &saved);
+    let text = String::from_utf8_lossy(&printed.stdout).into_owned() + &stderr(&printed);
+    for entity in ["/map/mean", "/world/path", "/world/plan"] {
+        assert!(
+            text.contains(entity),
+            "{entity} never reached the ground station:\n{text}"
+        );
+    }
+}
