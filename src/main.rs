@@ -177,6 +177,11 @@ enum Command {
         /// "Seeing it"). `pipeline.viewer` names another viewer command.
         #[arg(long)]
         viewer: bool,
+        /// Fly nothing: play a folder of recorded images (a poses.csv and its images, as
+        /// `survey --images` reads) at their timestamps through the pipeline, measured by the
+        /// config's `[camera]` (executor kind `images`, camera source `images`).
+        #[arg(long, value_name = "DIR")]
+        images: Option<PathBuf>,
         /// Run directory to write. Default: runs/mission-<planner>-<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -505,6 +510,7 @@ fn run(cli: Cli) -> Result<()> {
             take_control,
             speed,
             viewer,
+            images,
             out,
         } => {
             use terrain_config::ExecutorKind;
@@ -524,6 +530,17 @@ fn run(cli: Cli) -> Result<()> {
                 cfg.executor.kind = kind;
             }
             cfg.mavlink.take_control |= take_control;
+            if let Some(dir) = images {
+                let Some(camera) = cfg.camera.as_mut() else {
+                    bail!("--images needs a [camera] section in the config (docs/IMAGERY.md)");
+                };
+                camera.source = terrain_config::CameraSource::Images;
+                cfg.executor.kind = ExecutorKind::Images;
+                cfg.executor.images_dir = Some(
+                    std::path::absolute(&dir)
+                        .with_context(|| format!("--images {}", dir.display()))?,
+                );
+            }
             if viewer && cfg.pipeline.viewer.is_empty() {
                 cfg.pipeline.viewer = default_viewer();
             }
@@ -535,7 +552,9 @@ fn run(cli: Cli) -> Result<()> {
                     bail!("--speed = {speed}: the MAVLink executor flies at --speed 1")
                 }
                 (ExecutorKind::Mavlink, _) => terrain_node::Clock::Realtime,
-                (ExecutorKind::Sim, c) => c.unwrap_or(terrain_node::Clock::Lockstep),
+                (ExecutorKind::Sim | ExecutorKind::Images, c) => {
+                    c.unwrap_or(terrain_node::Clock::Lockstep)
+                }
             };
             cfg.validate()?;
             let out = out.unwrap_or_else(|| {

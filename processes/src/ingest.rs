@@ -16,10 +16,13 @@ use std::ffi::OsString;
 use std::process::ExitCode;
 use std::time::Duration;
 use terrain_config::Config;
+use terrain_imaging::index::Bands;
+use terrain_imaging::{CameraPose, Measurer};
+use terrain_mapping::Measurement;
 use terrain_mapping::{Grid, SensorModel};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CONTRACT_VERSION, CaptureEvent, MEASUREMENT_F64S, Role, WireMeasurement,
-    ack, check_contract, measurement_f64s, measurement_from_f64s,
+    AckEvent, BatchHeader, CONTRACT_VERSION, CaptureEvent, ImageHeader, MEASUREMENT_F64S, Role,
+    WireMeasurement, ack, check_contract, decode_image, measurement_f64s, measurement_from_f64s,
 };
 use terrain_node::bus::{Pub, Sub, slice_publisher, subscriber};
 use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
@@ -43,6 +46,72 @@ pub const OUTBOX_KIND: &[u8; 4] = b"IOBX";
 pub const OUTBOX_FILE: &str = "outbox.bin";
 /// Captures held while waiting for an earlier one; more are refused.
 const MAX_PENDING: usize = 65_536;
+/// Decoded images held while waiting for their capture; more are refused.
+const MAX_WAITING_IMAGES: usize = 64;
+
+/// Image mode (`camera.source = "images"`): the images of the `images` service, measured
+/// through the configured camera.
+struct ImageInput {
+    images: Sub<[u8], ImageHeader>,
+    measurer: Measurer,
+    /// Received images by frame: the pose and pixels, or why the image was refused.
+    waiting: BTreeMap<u64, Result<(CameraPose, Bands), String>>,
+    refused: u64,
+}
+
+impl ImageInput {
+    fn take(&mut self, next_capture: u64) -> anyhow::Result<()> {
+        while let Some(s) = self.images.receive()? {
+            let h = *s.user_header();
+            if h.frame < next_capture || self.waiting.contains_key(&h.frame) {
+                continue; // a resend of an image already measured
+            }
+            if self.waiting.len() >= MAX_WAITING_IMAGES {
+                tracing::error!(
+                    "ingest: refused the image of frame {}: {MAX_WAITING_IMAGES} images already wait for their captures",
+                    h.frame
+                );
+                self.refused += 1;
+                continue;
+            }
+            let image = match decode_image(&h, s.payload()) {
+                Ok(bytes) => {
+                    let angle = |v: f64| if v.is_nan() { 0.0 } else { v };
+                    let pose = CameraPose {
+                        x_m: h.pose[0],
+                        y_m: h.pose[1],
+                        altitude_m: h.pose[2],
+                        yaw_deg: angle(h.pose[3]),
+                        roll_deg: angle(h.pose[4]),
+                        pitch_deg: angle(h.pose[5]),
+                    };
+                    let (w, hh, b) = (h.width as usize, h.height as usize, h.bands as usize);
+                    Ok((pose, Bands::from_raw(w, hh, b, h.bits, bytes)))
+                }
+                Err(e) => Err(e.to_string()),
+            };
+            self.waiting.insert(h.frame, image);
+        }
+        Ok(())
+    }
+
+    /// The measurements of `frame`'s image; None until it has arrived. A refused or
+    /// unmeasurable image gives an empty batch, logged with the reason, so later frames go on.
+    fn measure(&mut self, frame: u64) -> Option<Vec<Measurement>> {
+        let image = self.waiting.remove(&frame)?;
+        let result = image.and_then(|(pose, bands)| {
+            self.measurer
+                .measure(&bands, &pose)
+                .map(|(batch, _)| batch)
+                .map_err(|e| e.to_string())
+        });
+        Some(result.unwrap_or_else(|reason| {
+            tracing::error!("ingest: refused the image of frame {frame}: {reason}");
+            self.refused += 1;
+            Vec::new()
+        }))
+    }
+}
 
 /// A published batch, as kept in the outbox.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,6 +187,8 @@ struct Ingest {
     batches: Pub<[WireMeasurement], BatchHeader>,
     grace: Duration,
     stats: IngestStats,
+    /// Image mode: None measures with the simulated camera.
+    images: Option<ImageInput>,
 }
 
 pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -149,7 +220,21 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         )?,
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
         stats: IngestStats::default(),
+        images: None,
     };
+    if let Some(c) = &config.camera
+        && c.source == terrain_config::CameraSource::Images
+    {
+        let Some(measurer) = Measurer::from_config(config) else {
+            anyhow::bail!("camera: the image source needs the camera's intrinsics");
+        };
+        ingest.images = Some(ImageInput {
+            images: subscriber(&node.bus.images()?, "images")?,
+            measurer,
+            waiting: BTreeMap::new(),
+            refused: 0,
+        });
+    }
     if let Some(dir) = &node.state {
         ingest.restore(&dir.join(OUTBOX_FILE), config.pipeline.fsync)?;
     }
@@ -158,10 +243,14 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     if outcome == Outcome::Done {
         let s = ingest.stats;
         tracing::info!(
-            "ingest: {} batches published, {} resent, {} captures rejected",
+            "ingest: {} batches published, {} resent, {} captures rejected{}",
             s.batches,
             s.resent,
-            s.rejected_captures
+            s.rejected_captures,
+            ingest
+                .images
+                .as_ref()
+                .map_or(String::new(), |i| format!(", {} images refused", i.refused))
         );
     }
     Ok(outcome)
@@ -266,15 +355,25 @@ impl Process for Ingest {
     fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
         self.take_acks()?;
         self.take_captures()?;
+        if let Some(input) = &mut self.images {
+            input.take(self.next_capture)?;
+        }
         // Frame order keeps the camera's noise stream, and so the whole mission, deterministic.
-        while let Some(c) = self.pending.remove(&self.next_capture) {
-            let batch = self.camera.capture(
-                &self.grid,
-                &self.truth.values,
-                c.pose[0],
-                c.pose[1],
-                c.pose[2],
-            );
+        while let Some(c) = self.pending.get(&self.next_capture).copied() {
+            let batch = match &mut self.images {
+                Some(input) => match input.measure(c.frame) {
+                    Some(batch) => batch,
+                    None => break, // its image has not arrived yet
+                },
+                None => self.camera.capture(
+                    &self.grid,
+                    &self.truth.values,
+                    c.pose[0],
+                    c.pose[1],
+                    c.pose[2],
+                ),
+            };
+            self.pending.remove(&c.frame);
             let record = OutboxRecord {
                 frame: c.frame,
                 plan: c.plan,

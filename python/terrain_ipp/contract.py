@@ -24,6 +24,7 @@ SERVICES = (
     "status",
     "tracking",
     "executor_report",
+    "images",
     "wake",
 )
 
@@ -66,7 +67,7 @@ STATUS = Codes(
     RECORDED=10,
 )
 ENDING = Codes(BUDGET=0, PILOT=1, LINK_LOST=2, INTERRUPTED=3)
-EXECUTOR_KIND = Codes(SIM=0, MAVLINK=1)
+EXECUTOR_KIND = Codes(SIM=0, MAVLINK=1, IMAGES=2)
 ROLE = Codes(
     ingest=1, fusion=2, planner=3, executor=4, recorder=5, probe=6, launcher=7, stress=8
 )
@@ -134,6 +135,25 @@ class FrameHeader(Payload):
         ("measurements", u64),
         ("capture_ns", u64),
         ("fused_ns", u64),
+    ]
+
+
+class ImageHeader(Payload):
+    """Header of a camera image; payload: the pixels as ``[u8]`` (row-major from the top row,
+    bands interleaved, 16-bit samples little-endian)."""
+
+    _fields_ = [
+        ("contract", u32),
+        ("bits", u32),
+        ("frame", u64),
+        ("t_s", f64),
+        ("pose", f64 * 6),
+        ("width", u32),
+        ("height", u32),
+        ("bands", u32),
+        ("_reserved", u32),
+        ("capture_ns", u64),
+        ("sent_ns", u64),
     ]
 
 
@@ -272,6 +292,7 @@ PAYLOADS = (
     BatchHeader,
     WireMeasurement,
     FrameHeader,
+    ImageHeader,
     SnapshotHeader,
     PlanRequest,
     PlanHeader,

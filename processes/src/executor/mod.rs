@@ -47,6 +47,7 @@ const CAPTURES_KIND: &[u8; 4] = b"ECAP";
 const STATUS_KIND: &[u8; 4] = b"ESTA";
 const TRACKING_KIND: &[u8; 4] = b"ETRK";
 
+mod images;
 mod mavlink;
 mod sim;
 
@@ -181,6 +182,8 @@ struct Exec {
     report: Option<ExecutorReport>,
     files: Option<Files>,
     fsync: bool,
+    /// The folder the `images` executor plays.
+    images: Option<images::ImageFeed>,
 }
 
 struct Files {
@@ -347,6 +350,9 @@ impl Exec {
                         .copied()
                         .collect();
                     for c in &missed {
+                        if let Some(feed) = &self.images {
+                            feed.send(c.frame)?;
+                        }
                         self.send_capture(c)?;
                     }
                     if !missed.is_empty() {
@@ -437,6 +443,9 @@ impl Exec {
 /// Waits until every process of the pipeline is connected and fusion has published a map.
 fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
     let bus = &node.bus;
+    let images = (config.executor.kind == ExecutorKind::Images)
+        .then(|| bus.images())
+        .transpose()?;
     let captures = bus.captures()?;
     let measurements = bus.measurements()?;
     let frames = bus.frames()?;
@@ -466,6 +475,7 @@ fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
             ("tracking", subscribers(&tracking), 1),
             ("executor_report", subscribers(&reports), 1),
             ("snapshot", subscribers(&snapshots), 3),
+            ("images", images.as_ref().map_or(1, subscribers), 1),
         ];
         if last_report.elapsed() > Duration::from_secs(5) {
             last_report = std::time::Instant::now();
@@ -525,7 +535,11 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         report: None,
         files: None,
         fsync: config.pipeline.fsync,
+        images: None,
     };
+    if config.executor.kind == ExecutorKind::Images {
+        exec.images = Some(images::ImageFeed::open(config, &exec)?);
+    }
     let restored = match exec.node.state.clone() {
         Some(dir) => exec.restore(&dir)?,
         None => false,
@@ -540,6 +554,9 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             executor_kind::MAVLINK,
             mavlink::fly(config, &mut exec, restored)?,
         )
+    } else if exec.images.is_some() {
+        let ended = images::play(config, &mut exec, common.clock, common.speed, restored)?;
+        (executor_kind::IMAGES, ended)
     } else {
         let ended = match common.clock {
             Clock::Lockstep => sim::fly_lockstep(config, &mut exec)?,

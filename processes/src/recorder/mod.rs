@@ -946,6 +946,7 @@ fn executor_record(config: &Config, r: &Record, t_end_s: f64, ended: f64) -> Exe
             kind: match config.executor.kind {
                 ExecutorKind::Sim => executor_kind::SIM,
                 ExecutorKind::Mavlink => executor_kind::MAVLINK,
+                ExecutorKind::Images => executor_kind::IMAGES,
             },
             ended: ending_code(ended),
             t_s: t_end_s,

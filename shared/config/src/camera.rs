@@ -26,6 +26,18 @@ pub enum IndexKind {
     Band,
 }
 
+/// Where the pipeline's ingest gets its measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraSource {
+    /// The simulated camera over the ground truth (the sensor model's footprint).
+    #[default]
+    Simulated,
+    /// Images from the `images` service (a camera driver, or the `images` executor playing a
+    /// folder), measured through this camera.
+    Images,
+}
+
 /// `[camera.index]`: the index and the bounds that scale it to the map's units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -138,6 +150,9 @@ pub struct CameraConfig {
     /// not measured.
     #[serde(default = "default_min_pixels")]
     pub min_pixels_per_cell: usize,
+    /// What the pipeline's ingest measures: the simulated camera, or images.
+    #[serde(default)]
+    pub source: CameraSource,
     #[serde(default)]
     pub index: IndexConfig,
 }
@@ -186,6 +201,13 @@ impl Intrinsics {
 }
 
 impl CameraConfig {
+    /// Bytes of the largest image this camera's frames may carry on the wire: four bands of
+    /// 16 bits.
+    pub fn max_image_bytes(&self) -> u64 {
+        let px = u64::from(self.width_px.unwrap_or(0)) * u64::from(self.height_px.unwrap_or(0));
+        px * 4 * 2
+    }
+
     /// The intrinsics; None before a calibration is resolved or when a key is missing
     /// ([`CameraConfig::validate`] says which).
     pub fn intrinsics(&self) -> Option<Intrinsics> {

@@ -15,6 +15,8 @@ pub enum ExecutorKind {
     Sim,
     /// A PX4 or ArduPilot autopilot over MAVLink 2, on the wall clock.
     Mavlink,
+    /// Flies nothing: plays a folder of recorded images (`images_dir`) at their timestamps.
+    Images,
 }
 
 /// `[executor]`.
@@ -23,6 +25,10 @@ pub enum ExecutorKind {
 pub struct ExecutorConfig {
     #[serde(default)]
     pub kind: ExecutorKind,
+    /// The folder the `images` executor plays: images and a poses.csv (docs/IMAGERY.md);
+    /// relative paths resolve against the config file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images_dir: Option<std::path::PathBuf>,
 }
 
 /// How a capture also triggers the vehicle's camera.

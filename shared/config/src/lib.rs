@@ -33,7 +33,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 pub use bo::{BoConfig, BoCost};
-pub use camera::{CameraConfig, Distortion, IndexConfig, IndexKind, Intrinsics};
+pub use camera::{CameraConfig, CameraSource, Distortion, IndexConfig, IndexKind, Intrinsics};
 pub use cmaes::{CmaesConfig, CmaesResult};
 pub use coverage::{CoverageConfig, CoverageLayout};
 pub use error::ConfigError;
@@ -135,6 +135,12 @@ impl Config {
             reason: e.to_string(),
         })?;
         let mut config = Self::from_toml_str_in(&text, &path.display().to_string(), path.parent())?;
+        if let Some(p) = config.executor.images_dir.as_mut()
+            && p.is_relative()
+            && let Some(dir) = path.parent()
+        {
+            *p = dir.join(&*p);
+        }
         if let Some(p) = config.ground_truth.path.as_mut()
             && p.is_relative()
             && let Some(dir) = path.parent()
@@ -258,6 +264,23 @@ impl Config {
         self.sensor.validate()?;
         if let Some(c) = &self.camera {
             c.validate()?;
+        }
+        let images_in = self.camera.as_ref().map(|c| c.source) == Some(CameraSource::Images);
+        if self.executor.kind == ExecutorKind::Images {
+            if self.executor.images_dir.is_none() {
+                return Err(ConfigError::invalid(
+                    "executor.images_dir",
+                    "missing",
+                    "the images executor plays a folder of images with a poses.csv",
+                ));
+            }
+            if !images_in {
+                return Err(ConfigError::invalid(
+                    "camera.source",
+                    format!("{:?}", self.camera.as_ref().map(|c| c.source)),
+                    "the images executor needs a [camera] with source = \"images\"",
+                ));
+            }
         }
         self.ground_truth.validate()?;
         self.flight.validate()?;

@@ -162,8 +162,55 @@ pub fn check_images(
         .collect()
 }
 
-/// Decodes one image file (PNG, JPEG or TIFF, by its content).
-pub fn decode(path: &Path) -> Result<Bands, DatasetError> {
+/// An image's pixels as the `images` service carries them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawImage {
+    pub width: u32,
+    pub height: u32,
+    /// 1 to 4.
+    pub bands: u32,
+    /// 8 or 16.
+    pub bits: u32,
+    /// Row-major, bands interleaved, 16-bit samples little-endian.
+    pub bytes: Vec<u8>,
+}
+
+/// Decodes one image file into its raw pixels (floating-point images are refused: no camera
+/// of this kind writes them).
+pub fn decode_raw(path: &Path) -> Result<RawImage, DatasetError> {
+    use image::DynamicImage as D;
+    let img = open(path)?;
+    let (width, height) = (img.width(), img.height());
+    let sixteen = |v: &[u16]| v.iter().flat_map(|s| s.to_le_bytes()).collect::<Vec<u8>>();
+    let (bands, bits, bytes) = match &img {
+        D::ImageLuma8(i) => (1, 8, i.as_raw().clone()),
+        D::ImageLumaA8(i) => (2, 8, i.as_raw().clone()),
+        D::ImageRgb8(i) => (3, 8, i.as_raw().clone()),
+        D::ImageRgba8(i) => (4, 8, i.as_raw().clone()),
+        D::ImageLuma16(i) => (1, 16, sixteen(i.as_raw())),
+        D::ImageLumaA16(i) => (2, 16, sixteen(i.as_raw())),
+        D::ImageRgb16(i) => (3, 16, sixteen(i.as_raw())),
+        D::ImageRgba16(i) => (4, 16, sixteen(i.as_raw())),
+        other => {
+            return Err(DatasetError::File {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{:?} samples: only 8- and 16-bit images go over the wire",
+                    other.color()
+                ),
+            });
+        }
+    };
+    Ok(RawImage {
+        width,
+        height,
+        bands,
+        bits,
+        bytes,
+    })
+}
+
+fn open(path: &Path) -> Result<image::DynamicImage, DatasetError> {
     let err = |reason: String| DatasetError::File {
         path: path.to_path_buf(),
         reason,
@@ -175,10 +222,14 @@ pub fn decode(path: &Path) -> Result<Bands, DatasetError> {
     if reader.format().is_none() {
         return Err(err("not a PNG, JPEG or TIFF image".into()));
     }
-    let img = reader
+    reader
         .decode()
-        .map_err(|e| err(format!("cannot decode: {e}")))?;
-    Ok(Bands::from_image(&img))
+        .map_err(|e| err(format!("cannot decode: {e}")))
+}
+
+/// Decodes one image file (PNG, JPEG or TIFF, by its content).
+pub fn decode(path: &Path) -> Result<Bands, DatasetError> {
+    Ok(Bands::from_image(&open(path)?))
 }
 
 #[cfg(test)]

@@ -14,6 +14,25 @@ pub struct Bands {
 }
 
 impl Bands {
+    /// Bands of raw pixels as the `images` service carries them: row-major, bands interleaved,
+    /// 8-bit samples, or 16-bit little-endian ones. The caller has checked the length.
+    pub fn from_raw(width: usize, height: usize, bands: usize, bits: u32, bytes: &[u8]) -> Self {
+        let samples = if bits == 16 {
+            bytes
+                .chunks_exact(2)
+                .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]])))
+                .collect()
+        } else {
+            bytes.iter().map(|&b| f32::from(b)).collect()
+        };
+        Self {
+            width,
+            height,
+            bands,
+            samples,
+        }
+    }
+
     pub fn from_image(img: &DynamicImage) -> Self {
         fn raw<T: Copy + Into<f64>>(v: &[T]) -> Vec<f32> {
             v.iter().map(|&s| s.into() as f32).collect()

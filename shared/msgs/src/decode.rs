@@ -2,8 +2,8 @@
 //! refusal names the field and the value.
 
 use crate::{
-    BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, PlanHeader, SnapshotHeader,
-    WireMeasurement,
+    BatchHeader, CONTRACT_VERSION, FrameHeader, ImageHeader, MEASUREMENT_F64S, PlanHeader,
+    SnapshotHeader, WireMeasurement,
 };
 
 /// A message that breaks the contract.
@@ -136,6 +136,67 @@ pub fn check_contract(what: &'static str, got: u32) -> Result<(), WireError> {
     } else {
         Err(WireError::Contract { what, got })
     }
+}
+
+/// Checks a received image: contract, 8 or 16 bits, 1 to 4 bands, a size, a payload of exactly
+/// `width * height * bands * bits / 8` bytes, a finite pose above the ground. Nothing else is
+/// assumed of the pixels; the image's size against the camera is ingest's check.
+pub fn decode_image<'a>(header: &ImageHeader, payload: &'a [u8]) -> Result<&'a [u8], WireError> {
+    const WHAT: &str = "image";
+    check_contract(WHAT, header.contract)?;
+    let field = |name: &str, value: String, reason| WireError::Field {
+        what: WHAT,
+        field: name.to_string(),
+        value,
+        reason,
+    };
+    if header.bits != 8 && header.bits != 16 {
+        return Err(field("bits", header.bits.to_string(), "must be 8 or 16"));
+    }
+    if !(1..=4).contains(&header.bands) {
+        return Err(field("bands", header.bands.to_string(), "must be 1 to 4"));
+    }
+    for (name, v) in [("width", header.width), ("height", header.height)] {
+        if v == 0 {
+            return Err(field(name, "0".into(), "an image has pixels"));
+        }
+    }
+    let want =
+        header.width as u64 * header.height as u64 * header.bands as u64 * (header.bits as u64 / 8);
+    if want != payload.len() as u64 {
+        return Err(WireError::Length {
+            what: WHAT,
+            field: "width * height * bands * bits / 8",
+            header: want,
+            payload: payload.len(),
+        });
+    }
+    let names = ["pose[0] (x)", "pose[1] (y)", "pose[2] (altitude)"];
+    for (name, v) in names.iter().zip(&header.pose[..3]) {
+        if !v.is_finite() {
+            return Err(field(name, v.to_string(), "must be finite"));
+        }
+    }
+    if header.pose[2] <= 0.0 {
+        return Err(field(
+            "pose[2] (altitude)",
+            header.pose[2].to_string(),
+            "must be above the ground",
+        ));
+    }
+    if !header.t_s.is_finite() {
+        return Err(field("t_s", header.t_s.to_string(), "must be finite"));
+    }
+    for (i, v) in header.pose[3..].iter().enumerate() {
+        if v.is_infinite() {
+            return Err(field(
+                &format!("pose[{}]", i + 3),
+                v.to_string(),
+                "must be finite or NaN (level)",
+            ));
+        }
+    }
+    Ok(payload)
 }
 
 /// Checks a received batch against the map: header consistent, every block on the map, values

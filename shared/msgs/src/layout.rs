@@ -116,6 +116,19 @@ pub fn layouts() -> Vec<Layout> {
             capture_ns,
             fused_ns
         }),
+        layout!(ImageHeader {
+            contract,
+            bits,
+            frame,
+            t_s,
+            pose,
+            width,
+            height,
+            bands,
+            _reserved,
+            capture_ns,
+            sent_ns
+        }),
         layout!(SnapshotHeader {
             contract,
             _reserved,
@@ -234,7 +247,7 @@ pub fn codes() -> Vec<(&'static str, Vec<(&'static str, u32)>)> {
         group!(status: PLAN_FLOWN, DONE, HOVER, STARTED, FINISHED, PLAN_SLOWED, PLAN_REFUSED,
             PAUSED, RESUMED, RECORDED),
         group!(ending: BUDGET, PILOT, LINK_LOST, INTERRUPTED),
-        group!(executor_kind: SIM, MAVLINK),
+        group!(executor_kind: SIM, MAVLINK, IMAGES),
         ("role", roles),
     ]
 }

@@ -25,6 +25,7 @@
 //! | `status` | [`StatusEvent`] | executor (mission events), every process (STARTED), recorder (FINISHED) -> everyone |
 //! | `tracking` | [`TrackingSample`] | executor -> recorder |
 //! | `executor_report` | [`ExecutorReport`] | executor -> recorder |
+//! | `images` | [`ImageHeader`] + `[u8]` (pixels) | a camera driver (the `images` executor) -> ingest; only in image mode |
 //! | `wake` | an iceoryx2 event service (no payload) | every publisher -> every waiting process |
 //!
 //! # Quality of service
@@ -65,7 +66,8 @@
 //! supervised process stays after its part is done until FINISHED (or `pipeline.linger_s`), so
 //! a restarted recorder can still be served.
 //!
-//! Decoders ([`decode_batch`], [`decode_snapshot`], [`decode_frame`], [`decode_plan`]) check a
+//! Decoders ([`decode_batch`], [`decode_snapshot`], [`decode_frame`], [`decode_plan`],
+//! [`decode_image`]) check a
 //! message against the map it should describe ([`MapShape`]) and return the contract's own
 //! plain data; nothing is accepted unless every check holds.
 
@@ -95,12 +97,14 @@ pub enum Service {
     Status,
     Tracking,
     ExecutorReport,
+    /// Camera images, in image mode only.
+    Images,
     /// An event service, not a stream: publishers notify it so that waiting peers wake.
     Wake,
 }
 
 impl Service {
-    pub const ALL: [Service; 11] = [
+    pub const ALL: [Service; 12] = [
         Service::Capture,
         Service::Measurements,
         Service::Frames,
@@ -111,6 +115,7 @@ impl Service {
         Service::Status,
         Service::Tracking,
         Service::ExecutorReport,
+        Service::Images,
         Service::Wake,
     ];
 
@@ -127,6 +132,7 @@ impl Service {
             Service::Status => "status",
             Service::Tracking => "tracking",
             Service::ExecutorReport => "executor_report",
+            Service::Images => "images",
             Service::Wake => "wake",
         }
     }

@@ -77,6 +77,34 @@ pub struct FrameHeader {
     pub fused_ns: u64,
 }
 
+/// Header of one camera image; payload: its pixels as `[u8]`, row-major from the image's top
+/// row, bands interleaved per pixel, 16-bit samples little-endian. A camera driver publishes
+/// it; ingest in image mode (`camera.source = "images"`) measures image `frame` when the
+/// executor's capture of that frame has arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::ImageHeader")]
+pub struct ImageHeader {
+    pub contract: u32,
+    /// Bits per sample: 8 or 16.
+    pub bits: u32,
+    /// The capture's frame number.
+    pub frame: u64,
+    pub t_s: f64,
+    /// x, y, altitude (m), yaw, roll, pitch (degrees) of the vehicle when the image was taken
+    /// (docs/IMAGERY.md gives the frames); NaN yaw, roll, pitch: level, heading north.
+    pub pose: [f64; 6],
+    pub width: u32,
+    pub height: u32,
+    /// Samples per pixel: 1 (grey), 2 (grey, alpha), 3 (RGB) or 4 (RGBA, or R, G, B, NIR).
+    pub bands: u32,
+    pub _reserved: u32,
+    /// When the image was taken (monotonic ns).
+    pub capture_ns: u64,
+    /// When it was published (monotonic ns).
+    pub sent_ns: u64,
+}
+
 /// f64 values per measurement in a frame report.
 pub const MEASUREMENT_F64S: usize = 6;
 
@@ -339,6 +367,8 @@ pub struct TrackingSample {
 pub mod executor_kind {
     pub const SIM: u32 = 0;
     pub const MAVLINK: u32 = 1;
+    /// A folder of recorded images played at their timestamps.
+    pub const IMAGES: u32 = 2;
 }
 
 /// The executor's account of the flight, sent before [`status::DONE`] (and again to a restarted

@@ -23,8 +23,9 @@ use std::fmt::Debug;
 use std::time::Duration;
 use terrain_config::footprint::{Qos, cells_per_frame};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, MEASUREMENT_F64S, PlanHeader,
-    PlanRequest, Service, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
+    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, ImageHeader,
+    MEASUREMENT_F64S, PlanHeader, PlanRequest, Service, SnapshotHeader, StatusEvent,
+    TrackingSample, WireMeasurement,
 };
 
 pub type Svc = ipc::Service;
@@ -69,6 +70,10 @@ pub const PUBLISHER_LOANS: usize = 1;
 /// waits on a full ack buffer, so these two buffers bound the batches ingest may send at once.
 pub const SMALL_STREAM_BUFFER: usize = 256;
 
+/// Images each reader may have waiting: every one is megabytes, and ingest measures them as
+/// they come, so a driver a few frames ahead waits rather than filling shared memory.
+pub const IMAGE_BUFFER: usize = 4;
+
 /// The processes of a mission, which open every service.
 const MISSION_PROCESSES: usize = 5;
 
@@ -89,6 +94,8 @@ pub struct Sizing {
     pub frame_measurements: usize,
     /// Values of the longest plan any planner of the config can send.
     pub plan_values: usize,
+    /// Bytes of the largest image on the `images` service; 0 when ingest does not read images.
+    pub image_bytes: usize,
 }
 
 impl Sizing {
@@ -102,6 +109,7 @@ impl Sizing {
             cells,
             frame_measurements: usize::try_from(cells_per_frame(cfg)).unwrap_or(cells),
             plan_values: plan_values(cfg),
+            image_bytes: image_bytes(cfg),
         }
     }
 
@@ -132,6 +140,8 @@ impl Sizing {
             Service::PlanRequest => 1,
             // executor and recorder
             Service::Plan => 2,
+            // ingest, in image mode
+            Service::Images => 1,
             Service::Status => MISSION_PROCESSES,
             Service::Wake => 0,
         };
@@ -165,6 +175,7 @@ impl Sizing {
         match service {
             Service::Snapshot => 1,
             Service::Frames | Service::Plan => self.stream_buffer,
+            Service::Images => IMAGE_BUFFER,
             _ => SMALL_STREAM_BUFFER,
         }
     }
@@ -195,8 +206,20 @@ impl Sizing {
             Service::Frames => (2 + MEASUREMENT_F64S) * n,
             Service::Measurements => m,
             Service::Plan => self.plan_values,
+            Service::Images => self.image_bytes.max(1),
             _ => 1,
         }
+    }
+}
+
+/// Bytes of the largest image of the config's camera when ingest reads images, else 0 (the
+/// service is then never created).
+pub fn image_bytes(cfg: &terrain_config::Config) -> usize {
+    match &cfg.camera {
+        Some(c) if c.source == terrain_config::CameraSource::Images => {
+            usize::try_from(c.max_image_bytes()).unwrap_or(usize::MAX)
+        }
+        _ => 0,
     }
 }
 
@@ -421,6 +444,11 @@ impl Bus {
 
     pub fn executor_reports(&self) -> Result<PortFactory<Svc, ExecutorReport, ()>, BusError> {
         stream!(self, ExecutorReport, (), Service::ExecutorReport)
+    }
+
+    /// Camera images (image mode only: nothing opens it otherwise).
+    pub fn images(&self) -> Result<PortFactory<Svc, [u8], ImageHeader>, BusError> {
+        stream!(self, [u8], ImageHeader, Service::Images)
     }
 
     pub fn snapshots(&self) -> Result<PortFactory<Svc, [f64], SnapshotHeader>, BusError> {

@@ -9,8 +9,9 @@ use iceoryx2::service::header::publish_subscribe::Header;
 use terrain_config::Config;
 use terrain_config::footprint::{Disk, DoesNotFit, Footprint, Machine, Segment, Workload};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, MEASUREMENT_F64S, PlanHeader,
-    PlanRequest, SnapshotHeader, StatusEvent, TrackingSample, WireMeasurement,
+    AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, ImageHeader,
+    MEASUREMENT_F64S, PlanHeader, PlanRequest, SnapshotHeader, StatusEvent, TrackingSample,
+    WireMeasurement,
 };
 
 use crate::bus::Sizing;
@@ -85,7 +86,7 @@ pub fn segments(cfg: &Config, sizing: &Sizing, snapshot_readers: u64) -> Vec<Seg
             },
         )
     };
-    vec![
+    let mut all = vec![
         segment(
             sizing,
             Spec {
@@ -137,7 +138,21 @@ pub fn segments(cfg: &Config, sizing: &Sizing, snapshot_readers: u64) -> Vec<Seg
             1,
             chunk_bytes::<ExecutorReport, ()>,
         ),
-    ]
+    ];
+    // Image mode only: the `images` executor's publisher of megabyte samples.
+    if sizing.image_bytes > 0 {
+        all.push(segment(
+            sizing,
+            Spec {
+                service: Service::Images,
+                publishers: 1,
+                subscribers: 1,
+                chunk: chunk_bytes::<u8, ImageHeader>,
+                len: sizing.image_bytes,
+            },
+        ));
+    }
+    all
 }
 
 /// MemAvailable of /proc/meminfo, bytes; capped by the cgroup's memory limit when one is set.
@@ -311,7 +326,8 @@ mod tests {
             check!(bus.status(), Service::Status);
             check!(bus.tracking(), Service::Tracking);
             check!(bus.executor_reports(), Service::ExecutorReport);
-            assert_eq!(seen.len(), Service::ALL.len() - 1, "every stream checked");
+            // All but `wake` (an event service) and `images` (image mode only, below).
+            assert_eq!(seen.len(), Service::ALL.len() - 2, "every stream checked");
             // Real publishers reserve what the estimate says (the snapshot's override included).
             let estimate = segments(&cfg, &sizing, 2);
             let file_of = |service: Service| {

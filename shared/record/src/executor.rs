@@ -74,6 +74,7 @@ pub fn kind_name(kind: u32) -> &'static str {
     match kind {
         executor_kind::SIM => "sim",
         executor_kind::MAVLINK => "mavlink",
+        executor_kind::IMAGES => "images",
         _ => "unknown",
     }
 }
