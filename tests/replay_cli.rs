@@ -159,7 +159,10 @@ fn what_cannot_be_replayed_is_refused_by_name() {
     std::fs::create_dir_all(&torn).unwrap();
     for e in std::fs::read_dir(&run).unwrap() {
         let e = e.unwrap();
-        std::fs::copy(e.path(), torn.join(e.file_name())).unwrap();
+        // The run's files; its logs/ folder is not needed.
+        if e.path().is_file() {
+            std::fs::copy(e.path(), torn.join(e.file_name())).unwrap();
+        }
     }
     let csv = std::fs::read_to_string(torn.join("measurements.csv")).unwrap();
     let mut lines: Vec<&str> = csv.lines().collect();
