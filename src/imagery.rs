@@ -205,6 +205,9 @@ pub(crate) fn survey_as(
         let source = Source {
             command,
             images: Some(std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf())),
+            images_poses: Some(
+                std::path::absolute(&poses_path).unwrap_or_else(|_| poses_path.clone()),
+            ),
             replay_of: replay_of.map(Path::to_path_buf),
         };
         into_run_dir(out, |run| {

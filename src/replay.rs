@@ -54,10 +54,11 @@ pub fn replay(
                 run.display()
             )));
         };
+        let poses = summary["images_poses"].as_str().map(Path::new);
         return crate::imagery::survey_as(
             config,
             Path::new(dir),
-            None,
+            poses,
             seed,
             out,
             ("replay", Some(run)),
@@ -102,6 +103,7 @@ pub fn replay(
     let source = Source {
         command: "replay",
         images: None,
+        images_poses: None,
         replay_of: Some(std::path::absolute(run).unwrap_or_else(|_| run.to_path_buf())),
     };
     Ok(into_run_dir(out, |dir| {

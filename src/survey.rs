@@ -123,6 +123,8 @@ pub struct Source {
     pub command: &'static str,
     /// The image folder, for an image survey.
     pub images: Option<PathBuf>,
+    /// Its poses file.
+    pub images_poses: Option<PathBuf>,
     /// The run directory a replay re-fuses.
     pub replay_of: Option<PathBuf>,
 }
@@ -185,6 +187,10 @@ pub(crate) fn survey_into(
     let summary = SurveySummary {
         command: source.command.to_string(),
         images: source.images.as_ref().map(|p| p.display().to_string()),
+        images_poses: source
+            .images_poses
+            .as_ref()
+            .map(|p| p.display().to_string()),
         replay_of: source.replay_of.as_ref().map(|p| p.display().to_string()),
         seed,
         ground_truth: truth.description.clone(),

@@ -108,12 +108,19 @@ fn recorded_images_fly_through_the_pipeline_as_the_survey_maps_them() {
 }
 
 #[test]
-fn a_corrupt_image_is_refused_by_frame_and_the_others_are_fused() {
+fn corrupt_and_wrongly_sized_images_are_refused_by_frame_and_the_others_fused() {
     let d = scratch("corrupt");
     let (images, survey) = folder(&d);
     let f = images.join("frame-0002.png");
     let bytes = std::fs::read(&f).unwrap();
     std::fs::write(&f, &bytes[..bytes.len() / 3]).unwrap();
+    // And one of another size than the camera, larger than it.
+    let big = images.join("frame-0003.png");
+    image::open(&big)
+        .unwrap()
+        .resize_exact(800, 600, image::imageops::FilterType::Nearest)
+        .save(&big)
+        .unwrap();
     let out = d.join("m");
     let o = mission(&images, &[], &out);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -125,9 +132,14 @@ fn a_corrupt_image_is_refused_by_frame_and_the_others_are_fused() {
         "{executor}"
     );
     let ingest = std::fs::read_to_string(out.join("logs/ingest.log")).unwrap();
+    assert!(
+        executor.contains("frame 3 (row 5)") && executor.contains("800 x 600 pixels"),
+        "{executor}"
+    );
     assert!(ingest.contains("refused the image of frame 2"), "{ingest}");
-    assert!(ingest.contains("1 images refused"), "{ingest}");
-    // Frame 2 measured nothing; every other frame measured what the survey did.
+    assert!(ingest.contains("refused the image of frame 3"), "{ingest}");
+    assert!(ingest.contains("2 images refused"), "{ingest}");
+    // Frames 2 and 3 measured nothing; every other frame measured what the survey did.
     let frames_of = |p: &Path| -> Vec<u64> {
         std::fs::read_to_string(p.join("measurements.csv"))
             .unwrap()
@@ -137,18 +149,30 @@ fn a_corrupt_image_is_refused_by_frame_and_the_others_are_fused() {
             .collect()
     };
     let (m, v) = (frames_of(&out), frames_of(&survey));
-    assert!(!m.contains(&2));
-    assert_eq!(m, v.into_iter().filter(|&f| f != 2).collect::<Vec<_>>());
+    assert!(!m.contains(&2) && !m.contains(&3));
+    assert_eq!(
+        m,
+        v.into_iter()
+            .filter(|&f| f != 2 && f != 3)
+            .collect::<Vec<_>>()
+    );
 }
 
 #[test]
 fn ingest_killed_mid_flight_gets_the_images_again() {
     let d = scratch("kill");
     let (images, survey) = folder(&d);
+    // A restart 3 s after the death: frames are captured while ingest is away, so the
+    // executor must send their captures and images again.
+    let text = std::fs::read_to_string(camera_config())
+        .unwrap()
+        .replace("[pipeline]\n", "[pipeline]\nrestart_backoff_ms = 3000.0\n");
+    let config = d.join("slow-restart.toml");
+    std::fs::write(&config, text).unwrap();
     let out = d.join("m");
     let mut child = bin()
         .args(["mission", "--seed", "4", "--clock", "realtime", "--config"])
-        .arg(camera_config())
+        .arg(&config)
         .arg("--images")
         .arg(&images)
         .arg("--out")
@@ -182,6 +206,9 @@ fn ingest_killed_mid_flight_gets_the_images_again() {
     let status = child.wait().unwrap();
     assert!(status.success(), "{log}");
     assert!(log.contains("restarted ingest"), "{log}");
+    // It resumed behind the flight and was sent the captures and images it missed.
+    assert!(log.contains("ingest restarted at frame"), "{log}");
+    assert!(log.contains("resent"), "{log}");
     assert_eq!(
         json(&out.join("summary.json"))["supervision"]["restarts"]["ingest"],
         1

@@ -29,12 +29,14 @@ use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 use terrain_sim::camera::Camera;
 use terrain_sim::ground_truth::GroundTruth;
 
-const ABOUT: &str = "Pipeline process: capture events -> measurement batches (simulated camera)";
+const ABOUT: &str =
+    "Pipeline process: capture events -> measurement batches (simulated camera, or images)";
 const LONG_ABOUT: &str = "Subscribes `capture`, `ack` and \
                   `status`; publishes `measurements` \
                   (BatchHeader + [WireMeasurement]). Each capture is imaged by the simulated \
                   camera over the seed's ground truth (camera noise stream of the seed, drawn in \
-                  frame order). Batches are kept until fusion acknowledges them and resent when \
+                  frame order); with camera.source = \"images\" it measures the frame's image \
+                  from the `images` service through the configured camera instead. Batches are kept until fusion acknowledges them and resent when \
                   fusion restarts; with --state-dir they survive a crash of ingest itself. Ends \
                   on the executor's DONE once every batch is acknowledged.";
 
@@ -46,16 +48,27 @@ pub const OUTBOX_KIND: &[u8; 4] = b"IOBX";
 pub const OUTBOX_FILE: &str = "outbox.bin";
 /// Captures held while waiting for an earlier one; more are refused.
 const MAX_PENDING: usize = 65_536;
-/// Decoded images held while waiting for their capture; more are refused.
-const MAX_WAITING_IMAGES: usize = 64;
+/// Frames ahead of the next capture whose images are kept; an image further ahead is refused.
+const IMAGE_WINDOW: u64 = 64;
+/// Bytes of images kept while waiting for their captures; more are refused (the next capture's
+/// own image is always kept).
+const MAX_WAITING_IMAGE_BYTES: usize = 512 << 20;
+/// Captures after frame k that may arrive before frame k's image: then it is taken as lost and
+/// frame k measured as empty, so one dropped image cannot stall every later frame.
+const IMAGE_LAG: u64 = 8;
+
+/// An image as received: its header and raw pixels (decoded to samples when measured), or why
+/// it was refused.
+type Received = Result<(ImageHeader, Vec<u8>), String>;
 
 /// Image mode (`camera.source = "images"`): the images of the `images` service, measured
 /// through the configured camera.
 struct ImageInput {
     images: Sub<[u8], ImageHeader>,
     measurer: Measurer,
-    /// Received images by frame: the pose and pixels, or why the image was refused.
-    waiting: BTreeMap<u64, Result<(CameraPose, Bands), String>>,
+    /// Received images by frame.
+    waiting: BTreeMap<u64, Received>,
+    waiting_bytes: usize,
     refused: u64,
 }
 
@@ -63,48 +76,75 @@ impl ImageInput {
     fn take(&mut self, next_capture: u64) -> anyhow::Result<()> {
         while let Some(s) = self.images.receive()? {
             let h = *s.user_header();
-            if h.frame < next_capture || self.waiting.contains_key(&h.frame) {
-                continue; // a resend of an image already measured
+            if h.frame < next_capture || matches!(self.waiting.get(&h.frame), Some(Ok(_))) {
+                continue; // a resend of an image already measured or held
             }
-            if self.waiting.len() >= MAX_WAITING_IMAGES {
+            if h.frame >= next_capture.saturating_add(IMAGE_WINDOW) {
                 tracing::error!(
-                    "ingest: refused the image of frame {}: {MAX_WAITING_IMAGES} images already wait for their captures",
+                    "ingest: refused the image of frame {}: more than {IMAGE_WINDOW} frames ahead of the next capture ({next_capture})",
                     h.frame
                 );
                 self.refused += 1;
                 continue;
             }
-            let image = match decode_image(&h, s.payload()) {
+            let len = s.payload().len();
+            if h.frame != next_capture && self.waiting_bytes + len > MAX_WAITING_IMAGE_BYTES {
+                tracing::error!(
+                    "ingest: refused the image of frame {}: {} MB of images already wait for their captures",
+                    h.frame,
+                    self.waiting_bytes >> 20
+                );
+                self.refused += 1;
+                continue;
+            }
+            let received = match decode_image(&h, s.payload()) {
                 Ok(bytes) => {
-                    let angle = |v: f64| if v.is_nan() { 0.0 } else { v };
-                    let pose = CameraPose {
-                        x_m: h.pose[0],
-                        y_m: h.pose[1],
-                        altitude_m: h.pose[2],
-                        yaw_deg: angle(h.pose[3]),
-                        roll_deg: angle(h.pose[4]),
-                        pitch_deg: angle(h.pose[5]),
-                    };
-                    let (w, hh, b) = (h.width as usize, h.height as usize, h.bands as usize);
-                    Ok((pose, Bands::from_raw(w, hh, b, h.bits, bytes)))
+                    self.waiting_bytes += bytes.len();
+                    Ok((h, bytes.to_vec()))
                 }
                 Err(e) => Err(e.to_string()),
             };
-            self.waiting.insert(h.frame, image);
+            self.waiting.insert(h.frame, received);
         }
         Ok(())
     }
 
-    /// The measurements of `frame`'s image; None until it has arrived. A refused or
-    /// unmeasurable image gives an empty batch, logged with the reason, so later frames go on.
-    fn measure(&mut self, frame: u64) -> Option<Vec<Measurement>> {
-        let image = self.waiting.remove(&frame)?;
-        let result = image.and_then(|(pose, bands)| {
-            self.measurer
-                .measure(&bands, &pose)
-                .map(|(batch, _)| batch)
-                .map_err(|e| e.to_string())
-        });
+    /// The measurements of `frame`'s image; None while it may still come. A refused or
+    /// unmeasurable image, or one that never came while `later` captures did, gives an empty
+    /// batch, logged with the reason, so later frames go on.
+    fn measure(&mut self, frame: u64, later: u64) -> Option<Vec<Measurement>> {
+        let result = match self.waiting.remove(&frame) {
+            Some(Ok((h, bytes))) => {
+                self.waiting_bytes -= bytes.len();
+                let angle = |v: f64| if v.is_nan() { 0.0 } else { v };
+                let pose = CameraPose {
+                    x_m: h.pose[0],
+                    y_m: h.pose[1],
+                    altitude_m: h.pose[2],
+                    yaw_deg: angle(h.pose[3]),
+                    roll_deg: angle(h.pose[4]),
+                    pitch_deg: angle(h.pose[5]),
+                };
+                let (w, hh, b) = (h.width as usize, h.height as usize, h.bands as usize);
+                match Bands::from_raw(w, hh, b, h.bits, &bytes) {
+                    Some(bands) => self
+                        .measurer
+                        .measure(&bands, &pose)
+                        .map(|(batch, _)| batch)
+                        .map_err(|e| e.to_string()),
+                    None => Err(format!(
+                        "{} bytes do not make {w} x {hh} x {b} samples of {} bits",
+                        bytes.len(),
+                        h.bits
+                    )),
+                }
+            }
+            Some(Err(reason)) => Err(reason),
+            None if later >= IMAGE_LAG => Err(format!(
+                "no image came while {later} later captures did; taken as lost"
+            )),
+            None => return None,
+        };
         Some(result.unwrap_or_else(|reason| {
             tracing::error!("ingest: refused the image of frame {frame}: {reason}");
             self.refused += 1;
@@ -232,6 +272,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             images: subscriber(&node.bus.images()?, "images")?,
             measurer,
             waiting: BTreeMap::new(),
+            waiting_bytes: 0,
             refused: 0,
         });
     }
@@ -361,10 +402,12 @@ impl Process for Ingest {
         // Frame order keeps the camera's noise stream, and so the whole mission, deterministic.
         while let Some(c) = self.pending.get(&self.next_capture).copied() {
             let batch = match &mut self.images {
-                Some(input) => match input.measure(c.frame) {
-                    Some(batch) => batch,
-                    None => break, // its image has not arrived yet
-                },
+                Some(input) => {
+                    match input.measure(c.frame, self.pending.range(c.frame + 1..).count() as u64) {
+                        Some(batch) => batch,
+                        None => break, // its image has not arrived yet
+                    }
+                }
                 None => self.camera.capture(
                     &self.grid,
                     &self.truth.values,

@@ -70,12 +70,41 @@ pub fn fresh_domain() -> String {
     format!("tipp{}x{nanos:x}", std::process::id())
 }
 
+/// Signals the process group a child leads (its own, from `spawn`): a wrapper's children
+/// (`sh -c`, `uv run`) hear it too, and so release the stderr pipe the launcher reads.
+fn signal_group(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill(2) on the group of a child we started and have not yet reaped.
+    unsafe {
+        libc::kill(-(child.id() as libc::pid_t), signal);
+    }
+}
+
+/// Joins a log-copying thread, or leaves it after `limit` (a pipe some stray process still
+/// holds must not keep the launcher from finishing).
+fn join_within(tee: std::thread::JoinHandle<()>, limit: Duration) {
+    let t0 = Instant::now();
+    while !tee.is_finished() && t0.elapsed() < limit {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if tee.is_finished() {
+        let _ = tee.join();
+    }
+}
+
+/// True when `out` holds a run directory finished since `since`: this mission's, not a
+/// previous run that a failed mission leaves in place.
+fn run_written_since(out: &Path, since: SystemTime) -> bool {
+    // File systems with coarse timestamps (FAT on an SD card: 2 s) round a new file down.
+    let since = since - Duration::from_secs(2);
+    std::fs::metadata(out.join("summary.json"))
+        .and_then(|m| m.modified())
+        .is_ok_and(|t| t >= since)
+}
+
 fn terminate(procs: &mut [Proc]) {
     for p in procs.iter_mut().filter(|p| p.status.is_none()) {
         // SIGTERM: every process ends its loop cleanly and drops its ports.
-        unsafe {
-            libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM);
-        }
+        signal_group(&p.child, libc::SIGTERM);
     }
     let t0 = Instant::now();
     while procs.iter().any(|p| p.status.is_none()) && t0.elapsed() < Duration::from_secs(5) {
@@ -87,7 +116,7 @@ fn terminate(procs: &mut [Proc]) {
         std::thread::sleep(Duration::from_millis(10));
     }
     for p in procs.iter_mut().filter(|p| p.status.is_none()) {
-        let _ = p.child.kill();
+        signal_group(&p.child, libc::SIGKILL);
         p.status = p.child.wait().ok();
     }
 }
@@ -554,8 +583,8 @@ fn log_staging(out: &Path, domain: &str) -> PathBuf {
 
 /// The mission's logs go into the finished run directory, `<out>/logs/`; without one (the
 /// mission failed) into `<out>.logs/` beside where it would have been. Returns where.
-fn keep_logs(logs: &Path, out: &Path) -> Option<PathBuf> {
-    let target = if out.join("summary.json").is_file() {
+fn keep_logs(logs: &Path, out: &Path, started: SystemTime) -> Option<PathBuf> {
+    let target = if run_written_since(out, started) {
         out.join("logs")
     } else {
         let mut name = out.file_name().unwrap_or_default().to_os_string();
@@ -618,9 +647,16 @@ fn start_viewer(args: &MissionArgs, domain: &str, config: &Path, logs: &Path) ->
             let t0 = Instant::now();
             let mut reaped = false;
             loop {
-                if rx.recv_timeout(Duration::from_millis(20)).is_ok() {
-                    tracing::info!("mission: started viewer (pid {})", child.id());
-                    break;
+                match rx.recv_timeout(Duration::from_millis(20)) {
+                    Ok(()) => {
+                        tracing::info!("mission: started viewer (pid {})", child.id());
+                        break;
+                    }
+                    // Its stderr is closed: it can no longer say it is ready.
+                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
                 }
                 if let Ok(Some(status)) = child.try_wait() {
                     tracing::warn!(
@@ -667,25 +703,22 @@ impl Viewer {
 
     /// Asks it to finish (SIGTERM), waits up to 10 s for its recording, then moves the
     /// recording into `out` if the run directory exists.
-    fn finish(mut self, out: &Path) {
+    fn finish(mut self, out: &Path, started: SystemTime) {
         if !self.reaped {
-            // SAFETY: signalling a child we started and have not yet reaped.
-            unsafe {
-                libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
-            }
+            signal_group(&self.child, libc::SIGTERM);
             let t0 = Instant::now();
             while !matches!(self.child.try_wait(), Ok(Some(_))) {
                 if t0.elapsed() > Duration::from_secs(10) {
-                    let _ = self.child.kill();
+                    signal_group(&self.child, libc::SIGKILL);
                     let _ = self.child.wait();
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
         }
-        let _ = self.tee.join();
+        join_within(self.tee, Duration::from_secs(5));
         let recording = self.dir.join("recording.rrd");
-        if out.join("summary.json").is_file()
+        if run_written_since(out, started)
             && recording.is_file()
             && let Err(e) = std::fs::rename(&recording, out.join("recording.rrd"))
         {
@@ -718,13 +751,14 @@ fn launch(
         Ok(_) => {}
         Err(e) => tracing::warn!("mission: cannot restrict the domain's files: {e}"),
     }
+    let started = SystemTime::now();
     let logs = log_staging(&args.out, domain);
     if let Err(e) = terrain_node::logs::attach(&logs.join("launcher.log")) {
         tracing::warn!("mission: no log files: {}: {e}", logs.display());
     }
-    let result = supervise(args, domain, config, state, bus, &logs);
+    let result = supervise(args, domain, config, state, bus, &logs, started);
     terrain_node::logs::detach();
-    let kept = keep_logs(&logs, &args.out);
+    let kept = keep_logs(&logs, &args.out, started);
     match (result, kept) {
         (Err(e), Some(at)) => Err(anyhow::anyhow!(
             "{e:#}; the processes' logs are in {}",
@@ -742,6 +776,7 @@ fn supervise(
     state: &Path,
     bus: Bus,
     logs: &Path,
+    started: SystemTime,
 ) -> anyhow::Result<MissionReport> {
     let pipeline = &args.config.pipeline;
     let t0 = Instant::now();
@@ -770,7 +805,7 @@ fn supervise(
             Err(e) => {
                 terminate(&mut procs);
                 if let Some(v) = viewer.take() {
-                    v.finish(&args.out);
+                    v.finish(&args.out, started);
                 }
                 drop(bus);
                 let _ = cleanup_domain(domain);
@@ -910,12 +945,12 @@ fn supervise(
     }
     terminate(&mut procs);
     if let Some(v) = viewer.take() {
-        v.finish(&args.out);
+        v.finish(&args.out, started);
     }
     // Every process has ended, so its stderr is closed and its log complete.
     for p in procs.iter_mut() {
         for tee in p.tees.drain(..) {
-            let _ = tee.join();
+            join_within(tee, Duration::from_secs(5));
         }
     }
     // The launcher's own node goes before the domain is checked for what is left.

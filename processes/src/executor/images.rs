@@ -16,6 +16,9 @@ use terrain_node::{Clock, monotonic_ns};
 /// The folder being played, and the publisher of its images.
 pub(super) struct ImageFeed {
     publisher: Pub<[u8], ImageHeader>,
+    /// The camera's image size: an image of another size is not sent (ingest could not
+    /// measure it, and it may not fit the service's samples).
+    size: (u32, u32),
     rows: Vec<ImagePose>,
     files: Vec<PathBuf>,
     /// Mission time of each row.
@@ -41,8 +44,14 @@ impl ImageFeed {
             .collect();
         let factory = exec.node.bus.images()?;
         let max = exec.node.bus.sizing.max_len(terrain_msgs::Service::Images);
+        let size = config
+            .camera
+            .as_ref()
+            .and_then(|c| Some((c.width_px?, c.height_px?)))
+            .unwrap_or((0, 0));
         Ok(Self {
             publisher: slice_publisher(&factory, "images", max, true)?,
+            size,
             rows,
             files,
             times,
@@ -57,13 +66,17 @@ impl ImageFeed {
     /// pixels (0 bands), which ingest refuses, so the frame is measured as empty and nothing
     /// after it waits; the reason is logged with the file and the row.
     pub(super) fn send(&self, frame: u64) -> anyhow::Result<()> {
-        let k = frame as usize;
-        let (row, file) = (&self.rows[k], &self.files[k]);
+        let k = usize::try_from(frame).unwrap_or(usize::MAX);
+        let (Some(row), Some(file), Some(&t_s)) =
+            (self.rows.get(k), self.files.get(k), self.times.get(k))
+        else {
+            anyhow::bail!("frame {frame}: the folder has {} rows", self.rows.len());
+        };
         let p = row.pose;
         let mut header = ImageHeader {
             contract: CONTRACT_VERSION,
             frame,
-            t_s: self.times[k],
+            t_s,
             pose: [
                 p.x_m,
                 p.y_m,
@@ -76,7 +89,20 @@ impl ImageFeed {
             ..ImageHeader::default()
         };
         let raw = match dataset::decode_raw(file) {
-            Ok(raw) => Some(raw),
+            Ok(raw) if (raw.width, raw.height) == self.size => Some(raw),
+            Ok(raw) => {
+                tracing::error!(
+                    "executor: frame {frame} (row {}): {} is {} x {} pixels, the camera's \
+                     calibration {} x {}",
+                    row.line,
+                    file.display(),
+                    raw.width,
+                    raw.height,
+                    self.size.0,
+                    self.size.1
+                );
+                None
+            }
             Err(e) => {
                 tracing::error!("executor: frame {frame} (row {}): {e}", row.line);
                 None
@@ -118,10 +144,12 @@ pub(super) fn play(
         anyhow::bail!("the images executor has no folder open");
     };
     for frame in exec.flight.frame..frames {
-        let (t, pose) = {
-            let feed = exec.images.as_ref().expect("opened above");
-            let p = feed.rows[frame as usize].pose;
-            (feed.times[frame as usize], [p.x_m, p.y_m, p.altitude_m])
+        let Some((t, pose)) = exec.images.as_ref().and_then(|feed| {
+            let k = usize::try_from(frame).ok()?;
+            let p = feed.rows.get(k)?.pose;
+            Some((*feed.times.get(k)?, [p.x_m, p.y_m, p.altitude_m]))
+        }) else {
+            break;
         };
         if t > budget {
             tracing::info!("executor: frame {frame} at t = {t:.1} s is past the budget: stopping");

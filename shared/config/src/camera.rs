@@ -107,6 +107,19 @@ impl IndexConfig {
                 ));
             }
         }
+        for (key, band) in [
+            ("camera.index.band", self.band),
+            ("camera.index.red_band", self.red_band),
+            ("camera.index.nir_band", self.nir_band),
+        ] {
+            if band > 3 {
+                return Err(ConfigError::invalid(
+                    key,
+                    band,
+                    "images carry at most 4 bands: 0 to 3",
+                ));
+            }
+        }
         if self.kind == IndexKind::Ndvi && self.red_band == self.nir_band {
             return Err(ConfigError::invalid(
                 "camera.index.nir_band",
@@ -156,6 +169,9 @@ pub struct CameraConfig {
     #[serde(default)]
     pub index: IndexConfig,
 }
+
+/// The largest camera accepted: its ray table is 8 bytes a pixel (400 MB here).
+pub const MAX_PIXELS: u64 = 50_000_000;
 
 fn default_min_pixels() -> usize {
     100
@@ -283,6 +299,17 @@ impl CameraConfig {
             if v == 0 || v > 65_536 {
                 return Err(ConfigError::invalid(key, v, "must be in 1..=65536 pixels"));
             }
+        }
+        if u64::from(w) * u64::from(h) > MAX_PIXELS {
+            return Err(ConfigError::invalid(
+                "camera.width_px x camera.height_px",
+                format!("{w} x {h}"),
+                format!(
+                    "more than {} megapixels: every pixel's ray is kept in memory; downsample \
+                     the images and scale the intrinsics",
+                    MAX_PIXELS / 1_000_000
+                ),
+            ));
         }
         for (key, v) in [("camera.fx_px", self.fx_px), ("camera.fy_px", self.fy_px)] {
             let v = v.ok_or_else(|| missing(key))?;

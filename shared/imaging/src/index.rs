@@ -15,22 +15,30 @@ pub struct Bands {
 
 impl Bands {
     /// Bands of raw pixels as the `images` service carries them: row-major, bands interleaved,
-    /// 8-bit samples, or 16-bit little-endian ones. The caller has checked the length.
-    pub fn from_raw(width: usize, height: usize, bands: usize, bits: u32, bytes: &[u8]) -> Self {
-        let samples = if bits == 16 {
-            bytes
+    /// 8-bit samples, or 16-bit little-endian ones. None unless `bits` is 8 or 16 and `bytes`
+    /// holds exactly `width * height * bands` samples.
+    pub fn from_raw(
+        width: usize,
+        height: usize,
+        bands: usize,
+        bits: u32,
+        bytes: &[u8],
+    ) -> Option<Self> {
+        let count = width.checked_mul(height)?.checked_mul(bands)?;
+        let samples: Vec<f32> = match bits {
+            16 if bytes.len() == count.checked_mul(2)? => bytes
                 .chunks_exact(2)
                 .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]])))
-                .collect()
-        } else {
-            bytes.iter().map(|&b| f32::from(b)).collect()
+                .collect(),
+            8 if bytes.len() == count => bytes.iter().map(|&b| f32::from(b)).collect(),
+            _ => return None,
         };
-        Self {
+        Some(Self {
             width,
             height,
             bands,
             samples,
-        }
+        })
     }
 
     pub fn from_image(img: &DynamicImage) -> Self {

@@ -212,6 +212,9 @@ pub struct SurveySummary {
     /// The image folder of `survey --images` (absolute), which `replay --from-images` reads.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub images: Option<String>,
+    /// The poses file of that folder's survey (absolute).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images_poses: Option<String>,
     /// The run directory a `replay` re-fused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_of: Option<String>,
