@@ -109,7 +109,7 @@ fn render_into(
             line: row.line,
             reason: format!("cannot write: {e}"),
         })?;
-        let t_s = row.t_s.unwrap_or(k as f64 / config.flight.camera_rate_hz);
+        let t_s = row.time_s(k, config.flight.camera_rate_hz);
         let p = &row.pose;
         csv.push_str(&format!(
             "{name},{t_s},{},{},{},{},{},{}\n",
@@ -142,15 +142,11 @@ fn survey_truth(config: &Config, dir: &Path, seed: u64) -> Result<GroundTruth, I
     if !path.is_file() {
         return Ok(GroundTruth::from_config(config, seed)?);
     }
-    let a = terrain_sim::io::read_npy(&path)?;
-    terrain_sim::io::check_field(&path, &a, config.grid.rows, config.grid.cols)?;
-    Ok(GroundTruth {
-        rows: a.rows,
-        cols: a.cols,
-        values: a.data,
-        cluster_radius_cells: None,
-        description: format!("loaded from {}", path.display()),
-    })
+    Ok(GroundTruth::from_npy(
+        &path,
+        config.grid.rows,
+        config.grid.cols,
+    )?)
 }
 
 /// Fuses a folder of images, in the order of its poses file, into a run directory. Every row
@@ -251,7 +247,7 @@ fn image_frame(
         .map_err(|e| bad(e.to_string()))?;
     let p = &row.pose;
     Ok(Frame {
-        t_s: row.t_s.unwrap_or(k as f64 / config.flight.camera_rate_hz),
+        t_s: row.time_s(k, config.flight.camera_rate_hz),
         pose: (p.x_m, p.y_m, p.altitude_m),
         batch,
     })

@@ -311,8 +311,8 @@ fn default_viewer() -> Vec<String> {
 /// Runs a command that writes the run directory `out`, its log lines also going, timestamped,
 /// to `out/logs/COMMAND.log` (written beside `out` while it runs, moved in once `out` is whole).
 fn logged<T>(out: &Path, command: &str, body: impl FnOnce() -> Result<T>) -> Result<T> {
-    let name = out.file_name().unwrap_or_default().to_string_lossy();
-    let staged = out.with_file_name(format!(".{name}.log-{}", std::process::id()));
+    let staged =
+        terrain_record::rundir::hidden_sibling(out, &format!("log-{}", std::process::id()));
     if let Err(e) = terrain_node::logs::attach(&staged) {
         tracing::warn!("no log file: {}: {e}", staged.display());
     }

@@ -7,12 +7,14 @@
 
 use std::path::Path;
 use terrain_config::Config;
-use terrain_mapping::{Grid, SensorModel};
+use terrain_mapping::SensorModel;
 use terrain_record::rundir::read_measurements;
 use terrain_sim::ground_truth::GroundTruth;
 
 use crate::imagery::ImageryError;
 use crate::survey::{Frame, Source, SurveyError, SurveyReport, into_run_dir, survey_into};
+
+// Blocks off the new map are refused by fusion's own check, naming the capture.
 
 /// What a run directory must hold to be replayed.
 fn need(run: &Path, name: &str) -> Result<std::path::PathBuf, ImageryError> {
@@ -68,16 +70,10 @@ pub fn replay(
 
     let frames = read_measurements(&need(run, "measurements.csv")?)?;
     let truth_path = need(run, "ground_truth.npy")?;
-    let a = terrain_sim::io::read_npy(&truth_path)?;
-    terrain_sim::io::check_field(&truth_path, &a, config.grid.rows, config.grid.cols)?;
     let truth = GroundTruth {
-        rows: a.rows,
-        cols: a.cols,
-        values: a.data,
         cluster_radius_cells: summary["cluster_radius_cells"].as_u64().map(|r| r as usize),
-        description: format!("loaded from {}", truth_path.display()),
+        ..GroundTruth::from_npy(&truth_path, config.grid.rows, config.grid.cols)?
     };
-    let grid = Grid::from_config(&config.grid);
     let sensor = SensorModel::from_config(&config.sensor);
     let mut next = |k: usize| -> Result<Frame, SurveyError> {
         let f = &frames[k];
@@ -87,13 +83,6 @@ pub fn replay(
             .iter()
             .map(|m| terrain_mapping::Measurement { variance, ..*m })
             .collect::<Vec<_>>();
-        // Blocks off the new map are refused by fusion, naming the capture.
-        terrain_mapping::fusion::validate(&grid, &batch).map_err(|source| {
-            SurveyError::SurveyFusion {
-                frame: f.frame as usize,
-                source,
-            }
-        })?;
         Ok(Frame {
             t_s: f.t_s,
             pose: f.pose,

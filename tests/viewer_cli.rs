@@ -88,9 +88,17 @@ fn the_viewer_records_every_frame_and_plan_into_the_run_directory() {
 fn a_viewer_that_dies_or_never_starts_does_not_stop_the_mission() {
     let d = scratch("dies");
     let base = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
-    for (name, viewer) in [
-        ("false", r#"viewer = ["false"]"#),
-        ("missing", r#"viewer = ["/nonexistent/viewer"]"#),
+    for (name, viewer, says) in [
+        (
+            "false",
+            r#"viewer = ["false"]"#,
+            "the viewer (`false`) exited before it was ready",
+        ),
+        (
+            "missing",
+            r#"viewer = ["/nonexistent/viewer"]"#,
+            "cannot start the viewer `/nonexistent/viewer`",
+        ),
     ] {
         let config = d.join(format!("{name}.toml"));
         std::fs::write(
@@ -105,7 +113,7 @@ fn a_viewer_that_dies_or_never_starts_does_not_stop_the_mission() {
         assert!(!out.join("recording.rrd").exists());
         let err = stderr(&o);
         assert!(
-            err.contains("viewer"),
+            err.contains(says),
             "{name}: the viewer's fate is not logged:\n{err}"
         );
     }

@@ -42,6 +42,13 @@ pub struct ImagePose {
     pub pose: CameraPose,
 }
 
+impl ImagePose {
+    /// Its capture time: `t_s`, or without one row `k`'s slot at the camera rate.
+    pub fn time_s(&self, k: usize, camera_rate_hz: f64) -> f64 {
+        self.t_s.unwrap_or(k as f64 / camera_rate_hz)
+    }
+}
+
 /// Reads a poses CSV (header row naming the columns in any order; `#` lines are comments).
 pub fn read_poses(path: &Path) -> Result<Vec<ImagePose>, DatasetError> {
     let file_err = |reason: String| DatasetError::File {

@@ -90,16 +90,26 @@ impl GroundTruth {
                 } else {
                     io::read_png_field(path)?
                 };
-                io::check_field(path, &a, rows, cols)?;
-                Ok(Self {
-                    rows,
-                    cols,
-                    values: a.data,
-                    cluster_radius_cells: None,
-                    description: format!("loaded from {}", path.display()),
-                })
+                Self::loaded(path, a, rows, cols)
             }
         }
+    }
+
+    /// A `rows x cols` field from a `.npy` file (a run's or a rendered folder's
+    /// `ground_truth.npy`).
+    pub fn from_npy(path: &Path, rows: usize, cols: usize) -> Result<Self, IoError> {
+        Self::loaded(path, io::read_npy(path)?, rows, cols)
+    }
+
+    fn loaded(path: &Path, a: io::Array2, rows: usize, cols: usize) -> Result<Self, IoError> {
+        io::check_field(path, &a, rows, cols)?;
+        Ok(Self {
+            rows,
+            cols,
+            values: a.data,
+            cluster_radius_cells: None,
+            description: format!("loaded from {}", path.display()),
+        })
     }
 }
 
