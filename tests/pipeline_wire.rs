@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{GaussianMap, Grid, Measurement, Par, SensorModel, prior_map};
 use terrain_msgs::{
-    BatchHeader, CONTRACT_VERSION, PlanRequest, SnapshotHeader, StatusEvent, WireMeasurement,
+    BatchHeader, CONTRACT_VERSION, PlanRequest, SnapshotHeader, StatusEvent, WireMeasurement, ack,
     status,
 };
 use terrain_node::bus::{Bus, Sizing, slice_publisher, stream_publisher, subscriber, subscribers};
@@ -349,12 +349,20 @@ fn supervised_fusion(
             for (k, w) in send.iter().enumerate() {
                 send_batch(&batches, header(first_frame + k as u64, w.len()), w);
             }
+            // Every sent batch is acknowledged (fused, refused or a duplicate): a restored
+            // state can already be at `frames` before the resent batches are read.
+            let mut unacked: std::collections::BTreeSet<u64> =
+                (0..send.len() as u64).map(|k| first_frame + k).collect();
             wait_for("fusion to handle every batch", 60.0, || {
                 while let Some(s) = snaps.receive().unwrap() {
                     last = Some((*s.user_header(), s.payload().to_vec()));
                 }
-                while acks.receive().unwrap().is_some() {}
-                last.as_ref().is_some_and(|(h, _)| h.next_frame >= frames)
+                while let Some(a) = acks.receive().unwrap() {
+                    if a.kind != ack::STATE {
+                        unacked.remove(&a.frame);
+                    }
+                }
+                unacked.is_empty() && last.as_ref().is_some_and(|(h, _)| h.next_frame >= frames)
             });
             for kind in [status::DONE, status::FINISHED] {
                 status_pub
