@@ -358,10 +358,15 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::CheckConfig { file } => {
             let config = Config::load(&file)?;
-            // The heaviest command: the whole pipeline, its state folder and a run directory.
+            // The heaviest command: the whole pipeline, its state folder and a run directory; a
+            // tiled map runs in `sim` at most.
+            let workload = match config.mapping.representation {
+                terrain_config::Representation::Dense => Workload::Mission,
+                terrain_config::Representation::Tiled => Workload::Sim,
+            };
             let f = fits(
                 &config,
-                Workload::Mission,
+                workload,
                 Some(Path::new("runs")),
                 Some(&terrain_processes::launcher::state_root_path(
                     &config.pipeline,
@@ -673,6 +678,11 @@ fn fits(
     run_dir: Option<&Path>,
     state_dir: Option<&Path>,
 ) -> Result<Footprint> {
+    if cfg.mapping.representation != terrain_config::Representation::Dense
+        && !matches!(workload, Workload::Survey { .. } | Workload::Sim)
+    {
+        return Err(terrain_mapping::PriorError::NotDense.into());
+    }
     Ok(terrain_node::fit::check(cfg, workload, run_dir, state_dir)?)
 }
 

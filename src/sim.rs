@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
-use terrain_mapping::{Par, SensorModel, prior_map};
+use terrain_mapping::{FieldMap, Par, SensorModel, field_map};
+use terrain_mission::field::{choose_window, window_side};
+use terrain_mission::settings::{flight_bounds, replan_settings_within};
 use terrain_mission::{PlannerChoice, StepError, captures, plan_end, plan_step, replan_settings};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
@@ -30,13 +32,13 @@ pub fn fly(
 ) -> Result<MissionOutcome, MissionError> {
     let truth = GroundTruth::from_config(config, seed)?;
     let t0 = Instant::now();
-    let mut map = prior_map(config, Par::Seq)?;
+    let mut map = field_map(config, Par::Seq)?;
     let prior_build_s = t0.elapsed().as_secs_f64();
-    let grid = map.grid;
+    let grid = map.grid();
     let sensor = SensorModel::from_config(&config.sensor);
     let settings = replan_settings(config, &grid, &sensor);
     let threshold = config.metrics.interesting_threshold;
-    let prior_metrics = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
+    let prior_metrics = metrics::compute(map.mean(), &map.variances(), &truth.values, threshold);
     let mut camera = Camera::new(sensor.clone(), config.sensor.noise_model, seed);
     let budget = config.flight.budget_s;
     let period = 1.0 / config.flight.camera_rate_hz;
@@ -67,21 +69,58 @@ pub fn fly(
     loop {
         let index = record.plans().len();
         let t_plan = Instant::now();
-        let step = plan_step(
-            config,
-            planner,
-            &settings,
-            MapView {
-                grid,
-                mean: &map.mean.clone(),
-                cov: map.covariance(),
-            },
-            &sensor,
-            position,
-            budget - time,
-            seed,
-            index,
-        )?;
+        let step = match &mut map {
+            FieldMap::Dense(m) => plan_step(
+                config,
+                planner,
+                &settings,
+                MapView {
+                    grid,
+                    mean: &m.mean.clone(),
+                    cov: m.covariance(),
+                },
+                &sensor,
+                position,
+                budget - time,
+                seed,
+                index,
+            )?,
+            FieldMap::Tiled(m) => {
+                // The global stage picks the window; the local stage plans on it alone.
+                let w = choose_window(
+                    &grid,
+                    &m.mean,
+                    &m.variances(),
+                    settings.objective.threshold,
+                    position,
+                    window_side(config),
+                    config.planning.max_speed_mps,
+                );
+                let wgrid = w.grid(&grid);
+                let (mean, cov) = m.window((w.row, w.col), (w.rows, w.cols));
+                let local = replan_settings_within(
+                    config,
+                    &wgrid,
+                    &sensor,
+                    w.bounds(&grid, &flight_bounds(config)),
+                );
+                plan_step(
+                    config,
+                    planner,
+                    &local,
+                    MapView {
+                        grid: wgrid,
+                        mean: &mean,
+                        cov: &cov,
+                    },
+                    &sensor,
+                    position,
+                    budget - time,
+                    seed,
+                    index,
+                )?
+            }
+        };
         let replan_s = t_plan.elapsed().as_secs_f64();
         let duration = step.trajectory.duration();
         let last = step.last;
@@ -99,10 +138,10 @@ pub fn fly(
                 .map_err(|source| MissionError::Fusion { t_s: t_abs, source })?;
             let fusion_s = tf.elapsed().as_secs_f64();
             let variances = map.variances();
-            let m = metrics::compute(&map.mean, &variances, &truth_values, threshold);
+            let m = metrics::compute(map.mean(), &variances, &truth_values, threshold);
             let snapshot = record.wants_map(t_abs).map(|_| FrameSnapshot {
                 t_s: t_abs,
-                mean: map.mean.clone(),
+                mean: map.mean().to_vec(),
                 variances,
             });
             record.frame(

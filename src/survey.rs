@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use terrain_config::Config;
-use terrain_mapping::{GaussianMap, Measurement, Par, SensorModel, metrics, prior_map};
+use terrain_mapping::{Measurement, Par, SensorModel, field_map, metrics};
 use terrain_record::poses::Pose;
 use terrain_record::rundir::{RunDir, RunLog};
 use terrain_record::summary::{GridSummary, SurveySummary, SurveyTimings, to_json_text};
@@ -142,11 +142,11 @@ pub(crate) fn survey_into(
     next: &mut dyn FnMut(usize) -> Result<Frame, SurveyError>,
 ) -> Result<SurveyReport, SurveyError> {
     let t0 = Instant::now();
-    let mut map: GaussianMap = prior_map(config, Par::Seq)?;
+    let mut map = field_map(config, Par::Seq)?;
     let prior_build_s = t0.elapsed().as_secs_f64();
-    let grid = map.grid;
+    let grid = map.grid();
     let threshold = config.metrics.interesting_threshold;
-    let prior_metrics = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
+    let prior_metrics = metrics::compute(map.mean(), &map.variances(), &truth.values, threshold);
     progress(&format!(
         "prior built in {prior_build_s:.2} s: {} cells, Tr(P0) = {:.4}",
         grid.cells(),
@@ -163,7 +163,7 @@ pub(crate) fn survey_into(
             .map_err(|source| SurveyError::SurveyFusion { frame: k, source })?;
         fusion_s.push(t.elapsed().as_secs_f64());
         measurements += batch.len();
-        let m = metrics::compute(&map.mean, &map.variances(), &truth.values, threshold);
+        let m = metrics::compute(map.mean(), &map.variances(), &truth.values, threshold);
         log.frame(k as u64, t_s, pose, &batch, m);
         let (x, y, h) = pose;
         progress(&format!(
@@ -175,13 +175,19 @@ pub(crate) fn survey_into(
     }
     let final_metrics = log.metrics.last().map(|(_, m)| *m).unwrap_or(prior_metrics);
 
-    let n = grid.cells();
     run.write_text("config.toml", &config.to_toml_string())?;
     run.write_npy("ground_truth.npy", grid.rows, grid.cols, &truth.values)?;
-    run.write_npy("map_mean.npy", grid.rows, grid.cols, &map.mean)?;
-    run.write_npy("map_cov.npy", n, n, map.covariance())?;
+    run.write_map(&mut map)?;
     log.write_csvs(run)?;
-    terrain_record::report::map_figures(run, config, &grid, &truth.values, &map, &log)?;
+    let variances = map.variances();
+    terrain_record::report::map_figures(
+        run,
+        config,
+        &grid,
+        &truth.values,
+        (map.mean(), &variances),
+        &log,
+    )?;
 
     let total: f64 = fusion_s.iter().sum();
     let summary = SurveySummary {

@@ -16,29 +16,30 @@ fn terrain_ipp() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
 }
 
-/// The paper preset with a 400 x 400 grid: a 204.8 GB covariance.
-fn big_config(dir: &Path) -> PathBuf {
+/// The paper preset with a `side` x `side` grid and `mapping` lines added.
+fn big_config(dir: &Path, side: usize, mapping: &str) -> PathBuf {
     let text = std::fs::read_to_string(root().join("configs/paper-sim.toml")).unwrap();
     let text = text
-        .replace("rows = 40\n", "rows = 400\n")
-        .replace("cols = 40\n", "cols = 400\n");
-    assert!(text.contains("rows = 400\n") && text.contains("cols = 400\n"));
+        .replace("rows = 40\n", &format!("rows = {side}\n"))
+        .replace("cols = 40\n", &format!("cols = {side}\n"))
+        .replace("[mapping]\n", &format!("[mapping]\n{mapping}"));
     let path = dir.join("big.toml");
     std::fs::write(&path, text).unwrap();
     path
 }
 
-/// Refused with the grid keys, the bytes needed and available; no abort, no backtrace.
-fn assert_refused(o: &Output) {
+/// Refused naming the grid keys, with `wants` in the message; no abort, no backtrace.
+fn assert_refused(o: &Output, side: usize, wants: &[&str]) {
     let e = stderr(o);
     assert_eq!(o.status.code(), Some(1), "{e}");
     for want in [
-        "`grid.rows` = 400",
-        "`grid.cols` = 400",
-        "memory (MemAvailable): needs ",
-        ") are available",
-        "biggest: ",
-    ] {
+        format!("`grid.rows` = {side}"),
+        format!("`grid.cols` = {side}"),
+    ]
+    .iter()
+    .map(String::as_str)
+    .chain(wants.iter().copied())
+    {
         assert!(e.contains(want), "{want:?} missing from: {e}");
     }
     for never in [
@@ -52,7 +53,13 @@ fn assert_refused(o: &Output) {
 }
 
 /// `terrain-ipp COMMAND --config CONFIG ARGS --out DIR/COMMAND` is refused and writes nothing.
-fn assert_command_refused(command: &str, config: &Path, args: &[&str], dir: &Path) {
+fn assert_command_refused(
+    command: &str,
+    config: &Path,
+    args: &[&str],
+    dir: &Path,
+    (side, wants): (usize, &[&str]),
+) {
     let out = dir.join(command);
     let o = terrain_ipp()
         .arg(command)
@@ -63,7 +70,7 @@ fn assert_command_refused(command: &str, config: &Path, args: &[&str], dir: &Pat
         .arg(&out)
         .output()
         .unwrap();
-    assert_refused(&o);
+    assert_refused(&o, side, wants);
     assert!(
         !out.exists(),
         "{command} wrote {} before refusing",
@@ -71,44 +78,63 @@ fn assert_command_refused(command: &str, config: &Path, args: &[&str], dir: &Pat
     );
 }
 
+/// What the machine check says when memory is short.
+const SHORT_OF_MEMORY: &[&str] = &[
+    "memory (MemAvailable): needs ",
+    ") are available",
+    "biggest: ",
+];
+
 #[test]
-fn a_400_by_400_grid_is_refused_by_check_config_sim_and_mission() {
+fn a_field_beyond_the_machine_is_refused_by_check_config_sim_and_survey() {
+    // 30,000 x 30,000 tiled cells: the mean and variances alone outgrow the machine.
     let dir = scratch("fit", "big");
-    let config = big_config(&dir);
+    let config = big_config(&dir, 30_000, "representation = \"tiled\"\n");
     let o = terrain_ipp()
         .arg("check-config")
         .arg(&config)
         .output()
         .unwrap();
-    assert_refused(&o);
+    assert_refused(&o, 30_000, SHORT_OF_MEMORY);
     assert!(o.stdout.is_empty(), "a refused config is not printed");
-    // The pipeline's snapshot shared memory is the largest term of a mission.
-    assert!(
-        stderr(&o).contains("shared memory `snapshot`"),
-        "{}",
-        stderr(&o)
-    );
-    for command in ["sim", "mission"] {
-        assert_command_refused(command, &config, &[], &dir);
+    assert!(stderr(&o).contains("tiled map"), "{}", stderr(&o));
+    let poses = dir.join("p.csv");
+    std::fs::write(&poses, "x,y,altitude\n0,0,4\n").unwrap();
+    let poses = poses.to_string_lossy().into_owned();
+    for (command, args) in [("sim", vec![]), ("survey", vec!["--poses", poses.as_str()])] {
+        assert_command_refused(command, &config, &args, &dir, (30_000, SHORT_OF_MEMORY));
     }
     std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
-fn survey_bench_and_stress_refuse_it_too() {
+fn a_dense_400_by_400_grid_is_refused_by_every_command() {
     let dir = scratch("fit", "others");
-    let config = big_config(&dir);
+    let config = big_config(&dir, 400, "");
+    let wants: &[&str] = &[
+        "160000 cells",
+        "204.8 GB",
+        "mapping.representation = \"tiled\"",
+    ];
+    let o = terrain_ipp()
+        .arg("check-config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert_refused(&o, 400, wants);
     let poses = dir.join("p.csv");
     std::fs::write(&poses, "x,y,altitude\n0,0,4\n").unwrap();
     let poses = poses.to_string_lossy().into_owned();
     let runs = [
+        ("sim", vec![]),
+        ("mission", vec![]),
         ("survey", vec!["--poses", poses.as_str()]),
         ("bench", vec!["--trials", "1", "--methods", "lattice"]),
         // Stress sizes its own square map of the config's resolution.
         ("stress", vec!["--map-cells", "160000"]),
     ];
     for (command, args) in runs {
-        assert_command_refused(command, &config, &args, &dir);
+        assert_command_refused(command, &config, &args, &dir, (400, wants));
     }
     std::fs::remove_dir_all(&dir).ok();
 }

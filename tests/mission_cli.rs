@@ -25,15 +25,7 @@ fn stderr(o: &Output) -> String {
 }
 
 fn run(cmd: &str, args: &[&str], config: &Path, out: &Path) -> Output {
-    bin()
-        .arg(cmd)
-        .arg("--config")
-        .arg(config)
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap()
+    common::run_config(cmd, args, config, out)
 }
 
 /// Spawns `cmd` with its stderr piped, to be read line by line as it runs.

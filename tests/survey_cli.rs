@@ -32,6 +32,22 @@ fn survey(config: Option<&Path>, poses: &Path, extra: &[&str], out: &Path) -> Ou
         .unwrap()
 }
 
+/// scripts/check_rundir.py on a run directory. scripts/test.sh installs numpy; without it this
+/// fails rather than passing vacuously.
+fn check_rundir(out: &Path) {
+    let py = Command::new("python3")
+        .arg(root().join("scripts/check_rundir.py"))
+        .arg(out)
+        .output()
+        .expect("python3 is needed: run the suite through scripts/test.sh");
+    assert!(
+        py.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&py.stdout),
+        stderr(&py)
+    );
+}
+
 fn read_npy(path: &Path) -> (Vec<u64>, Vec<f64>) {
     let bytes = std::fs::read(path).unwrap();
     let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
@@ -301,17 +317,131 @@ fn run_directory_loads_in_numpy() {
         &out,
     );
     assert!(o.status.success(), "{}", stderr(&o));
-    // scripts/test.sh installs numpy; without it this fails rather than passing vacuously.
-    let py = Command::new("python3")
-        .arg(root().join("scripts/check_rundir.py"))
-        .arg(&out)
-        .output()
-        .expect("python3 is needed: run the suite through scripts/test.sh");
-    assert!(
-        py.status.success(),
-        "{}{}",
-        String::from_utf8_lossy(&py.stdout),
-        stderr(&py)
+    check_rundir(&out);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// Lawnmower legs over a square field of `half_m` either side of the centre at `altitude`.
+fn lawnmower(half_m: f64, spacing_m: f64, altitude: f64) -> String {
+    let mut s = String::from("x,y,altitude\n");
+    let steps = (2.0 * half_m / spacing_m).floor() as usize;
+    for i in 0..=steps {
+        for k in 0..=steps {
+            let k = if i % 2 == 0 { k } else { steps - k };
+            let (x, y) = (
+                -half_m + i as f64 * spacing_m,
+                -half_m + k as f64 * spacing_m,
+            );
+            s.push_str(&format!("{x},{y},{altitude}\n"));
+        }
+    }
+    s
+}
+
+#[test]
+fn a_hectare_survey_writes_a_tiled_map_that_numpy_reads() {
+    let d = scratch("field-1ha");
+    let out = d.join("run");
+    std::fs::write(d.join("p.csv"), lawnmower(45.0, 18.0, 17.0)).unwrap();
+    let o = survey(
+        Some(&root().join("configs/field-1ha.toml")),
+        &d.join("p.csv"),
+        &[],
+        &out,
     );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("17689 cells"), "{}", stderr(&o));
+    assert!(!out.join("map_cov.npy").exists());
+    let (shape, index) = {
+        let bytes = std::fs::read(out.join("map_cov_index.npy")).unwrap();
+        let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+        (npy.shape().to_vec(), npy.into_vec::<i64>().unwrap())
+    };
+    assert_eq!(shape[1], 5);
+    // Every tile (23 x 23 of 6 x 6 cells) has its own block.
+    let own = index.chunks(5).filter(|r| r[2] == 0 && r[3] == 0).count();
+    assert_eq!(own, 23 * 23);
+    let (vshape, var) = read_npy(&out.join("map_var.npy"));
+    assert_eq!(vshape, [133, 133]);
+    assert!(
+        var.iter().all(|&v| v > 0.0 && v < 0.2),
+        "{:?}",
+        var.iter().fold(0.0f64, |a, &b| a.max(b))
+    );
+    // numpy rebuilds the variances from the blocks and checks them against every other file.
+    check_rundir(&out);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn the_pipeline_refuses_a_tiled_map_and_a_dense_map_refuses_a_hectare() {
+    let d = scratch("field-refusals");
+    for (command, extra) in [("mission", &[][..]), ("bench", &["--trials", "1"][..])] {
+        let o = bin()
+            .arg(command)
+            .args(extra)
+            .arg("--config")
+            .arg(root().join("configs/field-1ha.toml"))
+            .arg("--out")
+            .arg(d.join(command))
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert_eq!(
+            stderr(&o).trim(),
+            "error: mapping.representation = \"tiled\": this command needs the dense map; sim, survey and replay run on a tiled one",
+            "{command}"
+        );
+        assert!(!d.join(command).exists());
+    }
+    let text = std::fs::read_to_string(root().join("configs/field-1ha.toml"))
+        .unwrap()
+        .replace("representation = \"tiled\"", "representation = \"dense\"")
+        .replace("tile_cells = 6\n", "")
+        .replace("band_m = 16.51183500428660\n", "");
+    std::fs::write(d.join("dense.toml"), text).unwrap();
+    std::fs::write(d.join("p.csv"), "x,y,altitude\n0,0,9\n").unwrap();
+    let o = survey(
+        Some(&d.join("dense.toml")),
+        &d.join("p.csv"),
+        &[],
+        &d.join("run"),
+    );
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains(
+            "config key `grid.rows` = 133: with `grid.cols` = 133 the map has 17689 cells; the dense covariance holds at most 16384 (2.5 GB here): set mapping.representation = \"tiled\""
+        ),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_tiled_field_beyond_the_machine_is_refused_before_anything_runs() {
+    let d = scratch("field-huge");
+    // 30,000 x 30,000 cells: nine hundred million, whose mean and variances alone outgrow 24 GB.
+    let text = std::fs::read_to_string(root().join("configs/field-1ha.toml"))
+        .unwrap()
+        .replace("rows = 133", "rows = 30000")
+        .replace("cols = 133", "cols = 30000");
+    std::fs::write(d.join("huge.toml"), text).unwrap();
+    std::fs::write(d.join("p.csv"), "x,y,altitude\n0,0,9\n").unwrap();
+    let o = survey(
+        Some(&d.join("huge.toml")),
+        &d.join("p.csv"),
+        &[],
+        &d.join("run"),
+    );
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("config keys `grid.rows` = 30000 and `grid.cols` = 30000 (900000000 cells)")
+            && e.contains("tiled map")
+            && e.contains("needs"),
+        "{e}"
+    );
+    assert!(!d.join("run").exists());
     std::fs::remove_dir_all(&d).unwrap();
 }

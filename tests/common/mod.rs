@@ -31,10 +31,15 @@ pub fn root() -> PathBuf {
 
 /// Runs `terrain-ipp COMMAND --config configs/quick.toml ARGS --out OUT` to completion.
 pub fn run_quick(command: &str, args: &[&str], out: &Path) -> std::process::Output {
+    run_config(command, args, &root().join("configs/quick.toml"), out)
+}
+
+/// Runs `terrain-ipp COMMAND --config CONFIG ARGS --out OUT` to completion.
+pub fn run_config(command: &str, args: &[&str], config: &Path, out: &Path) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
         .arg(command)
         .arg("--config")
-        .arg(root().join("configs/quick.toml"))
+        .arg(config)
         .args(args)
         .arg("--out")
         .arg(out)

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 use terrain_config::{Config, ExecutorKind};
 use terrain_mapping::metrics::{self, MapMetrics};
-use terrain_mapping::{GaussianMap, Grid, Measurement};
+use terrain_mapping::{FieldMap, GaussianMap, Grid, Measurement};
 use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
     ExecutorReport, FrameHeader, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
@@ -860,7 +860,7 @@ fn finish(
         record.plan(plan, end);
     }
     record.executor(executor_record(config, &r, mission_time_s, ended));
-    let mut outcome = record.finish(map, mission_time_s);
+    let mut outcome = record.finish(FieldMap::Dense(map), mission_time_s);
     let extra = serde_json::json!({
         "clock": args.common.clock.name(),
         "speed": args.common.speed,

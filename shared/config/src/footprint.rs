@@ -228,6 +228,109 @@ pub fn frames(cfg: &Config) -> u128 {
         + 1
 }
 
+/// What a tiled map takes after `frames` captures (docs/LARGE-FIELDS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TiledBytes {
+    /// Blocks the captures can touch (each the tiles within the band of a footprint at the
+    /// highest altitude), never more than the whole field's.
+    pub touched: u128,
+    /// The prior's representative blocks.
+    pub prior: u128,
+    /// Block slots, per-cell vectors and one update's buffers.
+    pub bookkeeping: u128,
+    /// `map_cov_index.npy`.
+    pub index_file: u128,
+}
+
+impl TiledBytes {
+    pub fn memory(&self) -> u128 {
+        self.touched + self.prior + self.bookkeeping
+    }
+
+    /// `map_cov_blocks.npy`.
+    pub fn blocks_file(&self) -> u128 {
+        self.touched + self.prior
+    }
+}
+
+/// The tiled map of `cfg` after `frames` captures.
+pub fn tiled_map_bytes(cfg: &Config, frames: u128) -> TiledBytes {
+    let m = &cfg.mapping;
+    let tile = m.tile() as u128;
+    let band = m.band(cfg.gp.length_scale_m) / cfg.grid.resolution_m;
+    // As terrain_mapping::tiled: tiles d apart have nearest cells (|d| - 1) tile + 1 apart.
+    let gap = |d: u128| {
+        if d == 0 {
+            0.0
+        } else {
+            ((d - 1) * tile + 1) as f64
+        }
+    };
+    let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
+    let (trows, tcols) = (rows.div_ceil(tile), cols.div_ceil(tile));
+    let widest = trows.max(tcols).saturating_sub(1);
+    let reach = (0..=widest)
+        .take_while(|&d| gap(d) <= band)
+        .last()
+        .unwrap_or(0);
+    // The stored half of the kept offsets (dr > 0, or dr = 0 and dc >= 0), and how many tile
+    // pairs of the field each joins.
+    let (mut half, mut pairs) = (0u128, 0u128);
+    for a in 0..=reach {
+        for b in 0..=reach {
+            if gap(a).hypot(gap(b)) > band {
+                continue;
+            }
+            let here = trows.saturating_sub(a) * tcols.saturating_sub(b);
+            let signs = if a > 0 && b > 0 { 2 } else { 1 };
+            half += signs;
+            pairs += signs * here;
+        }
+    }
+    let block = (tile * tile).pow(2) * F64;
+    let field = pairs * block;
+    let f = &cfg.sensor;
+    let edge_at = |h: f64| {
+        (2.0 * h * (f.fov_x_deg.max(f.fov_y_deg).to_radians() / 2.0).tan() / cfg.grid.resolution_m)
+            .ceil()
+            .max(1.0) as u128
+            + 1
+    };
+    let top = cfg.flight.altitude_max_m;
+    let edge = edge_at(top);
+    // Measurements of the largest capture: at the top, or just below an envelope's altitude.
+    let most = f
+        .envelopes
+        .iter()
+        .map(|e| e.above_altitude_m)
+        .filter(|&h| h <= top)
+        .chain([top])
+        .map(|h| {
+            let down = f
+                .envelopes
+                .iter()
+                .rev()
+                .find(|e| h > e.above_altitude_m)
+                .map_or(1, |e| e.downsample.max(1)) as u128;
+            edge_at(h).div_ceil(down).pow(2)
+        })
+        .max()
+        .unwrap_or(1);
+    let window = (edge.div_ceil(tile) + 1 + 2 * reach).pow(2);
+    let touched = field.min(frames.saturating_mul(window * half * block));
+    let rep = |t: u128| t.min(2 * (reach + 1) + 1);
+    let prior = rep(trows) * rep(tcols) * half * block;
+    // Mean and variances twice over (the map's, a frame's metrics); a slot per kept pair; one
+    // update's P H^T over its window.
+    let bookkeeping = 4 * rows * cols * F64 + pairs * 16 + window * tile * tile * most * F64;
+    TiledBytes {
+        touched,
+        prior,
+        bookkeeping,
+        index_file: pairs * 5 * 8 + 128,
+    }
+}
+
 /// One fused frame in fusion's journal: the mean and variances after it and its measurements
 /// (six f64 each).
 pub fn journal_frame_bytes(cfg: &Config) -> u128 {
@@ -249,6 +352,13 @@ impl Footprint {
     /// publishers reserve at this grid (ignored by the single-process commands).
     pub fn estimate(cfg: &Config, workload: Workload, segments: &[Segment]) -> Self {
         let n = cfg.cells() as u128;
+        let tiled = cfg.mapping.representation == crate::Representation::Tiled;
+        let frames_n = match workload {
+            Workload::Survey { frames } => frames as u128,
+            _ => frames(cfg),
+        };
+        let tiled_bytes = tiled_map_bytes(cfg, frames_n);
+        let tiled_memory = tiled_bytes.memory();
         let cov = n * n * F64;
         let planner_boxes = if 2 * cov * 2 <= PLANNER_BOXES_MAX_BYTES {
             copies::PLANNER_BOXES * cov
@@ -256,13 +366,16 @@ impl Footprint {
             0
         };
         let planner = copies::PLANNER * cov + planner_boxes;
-        let frames_n = match workload {
-            Workload::Survey { frames } => frames as u128,
-            _ => frames(cfg),
-        };
         let run_dir = |runs: u128| {
             vec![
-                part("map_cov.npy", runs * (cov + 128)),
+                if tiled {
+                    part(
+                        "map_cov_blocks.npy and map_cov_index.npy",
+                        runs * (tiled_bytes.blocks_file() + 128 + tiled_bytes.index_file),
+                    )
+                } else {
+                    part("map_cov.npy", runs * (cov + 128))
+                },
                 part(
                     "per-frame CSV rows",
                     runs * frames_n * cells_per_frame(cfg) * MEASUREMENT_ROW_BYTES,
@@ -324,9 +437,30 @@ impl Footprint {
                     f.run_dir = run_dir(1);
                 }
             }
+            Workload::Sim if tiled => {
+                let w = cfg
+                    .planning
+                    .field_window_cells
+                    .min(cfg.grid.rows.max(cfg.grid.cols)) as u128;
+                let window = (w * w).pow(2) * F64;
+                f.memory.push(part("tiled map", tiled_memory));
+                f.memory.push(part(
+                    "planner: window covariance copies",
+                    (copies::PLANNER + 1) * window,
+                ));
+                f.memory
+                    .push(part("process code and buffers", PROCESS_BASE_BYTES));
+                f.run_dir = run_dir(1);
+            }
             Workload::Sim => {
                 f.memory.push(part("map covariance", copies::MAP * cov));
                 f.memory.push(part("planner: covariance copies", planner));
+                f.memory
+                    .push(part("process code and buffers", PROCESS_BASE_BYTES));
+                f.run_dir = run_dir(1);
+            }
+            Workload::Survey { .. } if tiled => {
+                f.memory.push(part("tiled map", tiled_memory));
                 f.memory
                     .push(part("process code and buffers", PROCESS_BASE_BYTES));
                 f.run_dir = run_dir(1);

@@ -43,7 +43,7 @@ pub use gp::{GpConfig, KernelKind};
 pub use grid::GridConfig;
 pub use ground_truth::{GroundTruthConfig, GroundTruthSource};
 pub use ip::IpConfig;
-pub use mapping::MappingConfig;
+pub use mapping::{DENSE_MAX_CELLS, MAX_BAND_LENGTH_SCALES, MappingConfig, Representation};
 pub use metrics::MetricsConfig;
 pub use pipeline::{CrashPolicy, PROCESS_ROLES, PipelineConfig};
 pub use planning::{ObjectiveForm, PlanningConfig, Precision};
@@ -245,6 +245,55 @@ impl Config {
         self.grid.rows * self.grid.cols
     }
 
+    /// The map's representation against the grid and the prior it must hold.
+    fn check_representation(&self) -> Result<(), ConfigError> {
+        let n = self.cells();
+        match self.mapping.representation {
+            Representation::Dense if n > DENSE_MAX_CELLS => Err(ConfigError::invalid(
+                "grid.rows",
+                self.grid.rows,
+                format!(
+                    "with `grid.cols` = {} the map has {n} cells; the dense covariance holds at most {DENSE_MAX_CELLS} ({:.1} GB here): set mapping.representation = \"tiled\"",
+                    self.grid.cols,
+                    (n * n * 8) as f64 / 1e9
+                ),
+            )),
+            Representation::Dense => Ok(()),
+            Representation::Tiled => {
+                if let Some(r) = self.gp.training_resolution_m {
+                    return Err(ConfigError::invalid(
+                        "gp.training_resolution_m",
+                        r,
+                        "the tiled map conditions its prior on the map's own cells; remove it or use mapping.representation = \"dense\"",
+                    ));
+                }
+                let band = self.mapping.band(self.gp.length_scale_m);
+                let shown = match self.mapping.band_m {
+                    Some(b) => b.to_string(),
+                    None => format!("{band} (the default, 6 x gp.length_scale_m)"),
+                };
+                if band < self.grid.resolution_m {
+                    return Err(ConfigError::invalid(
+                        "mapping.band_m",
+                        shown,
+                        format!("is narrower than one cell ({} m)", self.grid.resolution_m),
+                    ));
+                }
+                if band > MAX_BAND_LENGTH_SCALES * self.gp.length_scale_m {
+                    return Err(ConfigError::invalid(
+                        "mapping.band_m",
+                        shown,
+                        format!(
+                            "is wider than {MAX_BAND_LENGTH_SCALES} length scales ({} m), where every correlation is below 1e-13: it would only cost memory",
+                            MAX_BAND_LENGTH_SCALES * self.gp.length_scale_m
+                        ),
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+
     /// Every section's own rules, then the rules that tie sections together.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.pipeline.validate()?;
@@ -286,6 +335,7 @@ impl Config {
         self.flight.validate()?;
         self.metrics.validate()?;
         self.mapping.validate()?;
+        self.check_representation()?;
         self.planning.validate()?;
         let f = &self.flight;
         for (i, &h) in self.planning.lattice_altitudes_m.iter().enumerate() {
@@ -325,6 +375,92 @@ mod tests {
         assert_eq!(c.cells(), 1600);
         let again = Config::from_toml_str(&c.to_toml_string(), "round-trip").unwrap();
         assert_eq!(c, again);
+    }
+
+    const FIELD_1HA: &str = include_str!("../../../configs/field-1ha.toml");
+
+    #[test]
+    fn the_map_representation_must_suit_the_field() {
+        let field = |edit: &dyn Fn(&str) -> String| {
+            Config::from_toml_str(&edit(FIELD_1HA), "field.toml").map(|_| ())
+        };
+        field(&|t| t.to_string()).unwrap();
+        let c = Config::from_toml_str(FIELD_1HA, "field.toml").unwrap();
+        assert_eq!(
+            (c.cells(), c.mapping.representation, c.mapping.tile()),
+            (17_689, Representation::Tiled, 6)
+        );
+        assert!((c.mapping.band(c.gp.length_scale_m) - 6.0 * c.gp.length_scale_m).abs() < 1e-9);
+        let dense = |t: &str| {
+            t.replace(
+                "representation = \"tiled\"\ntile_cells = 6\nband_m = 16.51183500428660\n",
+                "",
+            )
+        };
+        assert_eq!(
+            field(&dense).unwrap_err().to_string(),
+            "config key `grid.rows` = 133: with `grid.cols` = 133 the map has 17689 cells; the \
+             dense covariance holds at most 16384 (2.5 GB here): set mapping.representation = \
+             \"tiled\""
+        );
+        let e = field(&|t| t.replace("tile_cells = 6", "tile_cells = 1")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "config key `mapping.tile_cells` = 1: must be 2 to 32 cells"
+        );
+        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = 0.5")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "config key `mapping.band_m` = 0.5: is narrower than one cell (0.75 m)"
+        );
+        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = 60")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "config key `mapping.band_m` = 60: is wider than 20 length scales (55.03945001428866 m), \
+             where every correlation is below 1e-13: it would only cost memory"
+        );
+        let e = field(&|t| {
+            t.replace("band_m = 16.51183500428660\n", "")
+                .replace("resolution_m = 0.75", "resolution_m = 20.0")
+        })
+        .unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("config key `mapping.band_m` = 16.5")
+                && e.to_string().contains(
+                    " (the default, 6 x gp.length_scale_m): is narrower than one cell (20 m)"
+                ),
+            "{e}"
+        );
+        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = nan")).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("config key `mapping.band_m` = NaN"),
+            "{e}"
+        );
+        let e = field(&|t| {
+            t.replace(
+                "prior_mean = 0.5",
+                "prior_mean = 0.5\ntraining_resolution_m = 1.5",
+            )
+        })
+        .unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("config key `gp.training_resolution_m` = 1.5: the tiled map"),
+            "{e}"
+        );
+        // The paper preset stays dense, and refuses the tiled keys.
+        let e = with(|t| t.replace("[mapping]\n", "[mapping]\nband_m = 10.0\n")).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("config key `mapping.band_m` = 10: only the tiled"),
+            "{e}"
+        );
+        assert_eq!(
+            Config::paper_sim().mapping.representation,
+            Representation::Dense
+        );
     }
 
     #[test]

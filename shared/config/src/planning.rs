@@ -48,6 +48,14 @@ pub struct PlanningConfig {
     pub bounds_check_dt_s: f64,
     /// Arithmetic of the planner's gain evaluations.
     pub objective_precision: Precision,
+    /// On a tiled map, the side in cells of the window the lattice and the refiner plan on
+    /// (default 40: the paper's whole field); a coarse stage picks where it goes.
+    #[serde(default = "default_field_window_cells")]
+    pub field_window_cells: usize,
+}
+
+fn default_field_window_cells() -> usize {
+    40
 }
 
 /// Floating-point precision of the planner's objective.
@@ -103,6 +111,12 @@ impl PlanningConfig {
             ));
         }
         positive_count("planning.lattice_points_lowest", self.lattice_points_lowest)?;
+        at_least(
+            "planning.field_window_cells",
+            self.field_window_cells,
+            8,
+            "must be >= 8 cells (a plan needs room for its lattice)",
+        )?;
         positive("planning.bounds_check_dt_s", self.bounds_check_dt_s)
     }
 }

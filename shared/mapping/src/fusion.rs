@@ -82,7 +82,7 @@ pub fn validate(grid: &Grid, batch: &[Measurement]) -> Result<(), FusionError> {
     Ok(())
 }
 
-fn validate_observation(
+pub(crate) fn validate_observation(
     grid: &Grid,
     index: usize,
     o: &impl Observation,
@@ -239,7 +239,7 @@ const PANEL: usize = 128;
 
 /// Splits a matrix into row chunks of at most `rows` rows (disjoint views, so threads may own one
 /// each).
-fn row_chunks(mut a: MatMut<'_, f64>, rows: usize) -> Vec<MatMut<'_, f64>> {
+pub(crate) fn row_chunks(mut a: MatMut<'_, f64>, rows: usize) -> Vec<MatMut<'_, f64>> {
     let mut out = Vec::with_capacity(a.nrows().div_ceil(rows));
     while a.nrows() > rows {
         let (top, rest) = a.split_at_row_mut(rows);

@@ -77,6 +77,10 @@ pub enum PriorError {
         "K + sigma_n^2 I is not positive definite (pivot {index}); check the GP hyperparameters"
     )]
     NotPositiveDefinite { index: usize },
+    #[error(
+        "mapping.representation = \"tiled\": this command needs the dense map; sim, survey and replay run on a tiled one"
+    )]
+    NotDense,
 }
 
 /// The prior covariance P of Eq. (gp_cov) over the map's cells, as an n x n symmetric matrix

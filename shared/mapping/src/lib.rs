@@ -7,11 +7,13 @@ pub mod grid;
 pub mod kernel;
 pub mod metrics;
 pub mod sensor;
+pub mod tiled;
 
 pub use fusion::{FusionError, GaussianMap, Observation, Workspace};
 pub use grid::Grid;
 pub use kernel::{Kernel, PriorError, prior_covariance};
 pub use sensor::{Block, Measurement, SensorModel};
+pub use tiled::{TiledMap, TiledSpec};
 
 /// Re-exported so callers can choose threading without depending on faer themselves.
 pub use faer::Par;
@@ -19,6 +21,9 @@ pub use faer::Par;
 /// The prior map of a config: constant mean, covariance of Eq. (gp_cov) over the config's grid
 /// (built with `par`), fusing on `mapping.threads` threads.
 pub fn prior_map(config: &terrain_config::Config, par: Par) -> Result<GaussianMap, PriorError> {
+    if config.mapping.representation != terrain_config::Representation::Dense {
+        return Err(PriorError::NotDense);
+    }
     let grid = Grid::from_config(&config.grid);
     let cov = prior_covariance(
         &grid,
@@ -28,4 +33,66 @@ pub fn prior_map(config: &terrain_config::Config, par: Par) -> Result<GaussianMa
         par,
     )?;
     Ok(GaussianMap::new(grid, config.gp.prior_mean, cov).with_threads(config.mapping.threads))
+}
+
+/// A map held the way `[mapping] representation` says.
+#[derive(Debug, Clone)]
+pub enum FieldMap {
+    Dense(GaussianMap),
+    Tiled(TiledMap),
+}
+
+/// The prior map of a config in its chosen representation (`par`: threads of the dense prior).
+pub fn field_map(config: &terrain_config::Config, par: Par) -> Result<FieldMap, PriorError> {
+    use terrain_config::Representation;
+    match config.mapping.representation {
+        Representation::Dense => prior_map(config, par).map(FieldMap::Dense),
+        Representation::Tiled => {
+            let grid = Grid::from_config(&config.grid);
+            let spec = TiledSpec {
+                tile_cells: config.mapping.tile(),
+                band_cells: config.mapping.band(config.gp.length_scale_m) / grid.resolution_m,
+            };
+            TiledMap::new(
+                grid,
+                &Kernel::from_config(&config.gp),
+                config.gp.noise_variance,
+                config.gp.prior_mean,
+                spec,
+                config.mapping.threads,
+            )
+            .map(FieldMap::Tiled)
+        }
+    }
+}
+
+impl FieldMap {
+    pub fn grid(&self) -> Grid {
+        match self {
+            FieldMap::Dense(m) => m.grid,
+            FieldMap::Tiled(m) => m.grid,
+        }
+    }
+
+    pub fn mean(&self) -> &[f64] {
+        match self {
+            FieldMap::Dense(m) => &m.mean,
+            FieldMap::Tiled(m) => &m.mean,
+        }
+    }
+
+    pub fn variances(&self) -> Vec<f64> {
+        match self {
+            FieldMap::Dense(m) => m.variances(),
+            FieldMap::Tiled(m) => m.variances(),
+        }
+    }
+
+    /// Fuses one frame; on error the map is unchanged.
+    pub fn fuse(&mut self, batch: &[Measurement]) -> Result<(), FusionError> {
+        match self {
+            FieldMap::Dense(m) => m.fuse(batch),
+            FieldMap::Tiled(m) => m.fuse(batch),
+        }
+    }
 }

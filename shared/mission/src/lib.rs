@@ -6,6 +6,7 @@
 pub mod average;
 pub mod coverage;
 pub mod feasibility;
+pub mod field;
 pub mod flight;
 pub mod planner_choice;
 pub mod settings;

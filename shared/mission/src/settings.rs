@@ -15,9 +15,19 @@ pub fn replan_settings(
     grid: &terrain_mapping::Grid,
     sensor: &SensorModel,
 ) -> ReplanSettings {
+    replan_settings_within(config, grid, sensor, flight_bounds(config))
+}
+
+/// The planner's settings for planning on `grid` (the map, or a window of it) within `bounds`:
+/// the lattice, the search box and the trajectory check all keep to them.
+pub fn replan_settings_within(
+    config: &Config,
+    grid: &terrain_mapping::Grid,
+    sensor: &SensorModel,
+    bounds: Bounds,
+) -> ReplanSettings {
     let p = &config.planning;
     let f = &config.flight;
-    let bounds = flight_bounds(config);
     ReplanSettings {
         waypoints: p.control_points,
         lattice: build_lattice(

@@ -19,16 +19,26 @@ pub fn write_npy(path: &Path, rows: usize, cols: usize, data: &[f64]) -> Result<
         rows * cols,
         "array length does not match its shape"
     );
+    write_array(path, &[rows, cols], data.iter().copied())
+}
+
+/// Writes an array of any shape (C order) as .npy, streaming its elements; `data` must yield
+/// exactly the shape's product of them.
+pub fn write_array<T: npyz::AutoSerialize>(
+    path: &Path,
+    shape: &[usize],
+    data: impl IntoIterator<Item = T>,
+) -> Result<(), IoError> {
     let file = File::create(path).map_err(|e| io_err(path, e))?;
     use npyz::WriterBuilder;
-    let mut w = npyz::WriteOptions::<f64>::new()
+    let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    let mut w = npyz::WriteOptions::<T>::new()
         .default_dtype()
-        .shape(&[rows as u64, cols as u64])
+        .shape(&shape)
         .writer(BufWriter::new(file))
         .begin_nd()
         .map_err(|e| io_err(path, e))?;
-    w.extend(data.iter().copied())
-        .map_err(|e| io_err(path, e))?;
+    w.extend(data).map_err(|e| io_err(path, e))?;
     w.finish().map_err(|e| io_err(path, e))
 }
 

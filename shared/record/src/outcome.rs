@@ -4,7 +4,7 @@
 use crate::executor::ExecutorRecord;
 use crate::rundir::RunLog;
 use terrain_mapping::metrics::MapMetrics;
-use terrain_mapping::{GaussianMap, Measurement};
+use terrain_mapping::{FieldMap, Measurement};
 use terrain_mission::{PathSampler, PlanStep, PlannerChoice};
 use terrain_sim::ground_truth::GroundTruth;
 
@@ -83,7 +83,7 @@ pub struct MissionOutcome {
     pub planner: PlannerChoice,
     pub seed: u64,
     pub truth: GroundTruth,
-    pub map: GaussianMap,
+    pub map: FieldMap,
     pub prior_metrics: MapMetrics,
     pub log: RunLog,
     /// The flown path at 10 Hz: (t, position).
@@ -200,7 +200,7 @@ impl MissionRecord {
     }
 
     /// The mission's outcome, with the final map.
-    pub fn finish(self, map: GaussianMap, mission_time_s: f64) -> MissionOutcome {
+    pub fn finish(self, map: FieldMap, mission_time_s: f64) -> MissionOutcome {
         MissionOutcome {
             planner: self.planner,
             seed: self.seed,

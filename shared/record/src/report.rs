@@ -10,8 +10,8 @@ use crate::figures::{
 use crate::outcome::MissionOutcome;
 use crate::rundir::{RunDir, RunLog};
 use terrain_config::Config;
+use terrain_mapping::Grid;
 use terrain_mapping::metrics::MapMetrics;
-use terrain_mapping::{GaussianMap, Grid};
 use terrain_msgs::TrackingSample;
 
 /// Writes `ground_truth.png`, `map_mean.png` and `map_variance.png` (capture positions marked,
@@ -21,7 +21,7 @@ pub fn map_figures(
     config: &Config,
     grid: &Grid,
     truth: &[f64],
-    map: &GaussianMap,
+    (mean, variances): (&[f64], &[f64]),
     log: &RunLog,
 ) -> Result<(), FigureError> {
     let captures: Vec<(f64, f64)> = log.captures.iter().map(|c| (c.1, c.2)).collect();
@@ -42,7 +42,7 @@ pub fn map_figures(
     map_png(
         &run.file("map_mean.png"),
         grid,
-        &map.mean,
+        mean,
         &MapSpec {
             points: captures.clone(),
             hatch: Some(Hatch {
@@ -58,9 +58,9 @@ pub fn map_figures(
     map_png(
         &run.file("map_variance.png"),
         grid,
-        &map.variances(),
+        variances,
         &MapSpec {
-            title: format!("Map variance, Tr(P) = {:.2}", map.trace()),
+            title: format!("Map variance, Tr(P) = {:.2}", variances.iter().sum::<f64>()),
             colorbar_label: "variance".into(),
             colormap: Colormap::Viridis,
             points: captures,
@@ -211,14 +211,14 @@ fn path_3d(
         colorbar_label: "map mean".into(),
         colormap: Colormap::BrownGreen,
         range: Some((0.0, 1.0)),
-        bounds: Some(horizontal_bounds(config, &o.map.grid)),
+        bounds: Some(horizontal_bounds(config, &o.map.grid())),
         z_range: Some((f.altitude_min_m.min(0.0), f.altitude_max_m)),
         points: o.log.captures.iter().map(|c| [c.1, c.2, c.3]).collect(),
         position: path.last().copied(),
         path,
         ..Flight3dSpec::default()
     };
-    flight_3d_png(&run.file("path_3d.png"), &o.map.grid, &o.map.mean, &spec)
+    flight_3d_png(&run.file("path_3d.png"), &o.map.grid(), o.map.mean(), &spec)
 }
 
 /// `altitude.png`: altitude against mission time, captures marked. Not written when there is
@@ -422,7 +422,7 @@ fn map_evolution(
                 if n == 1 { "" } else { "s" }
             )
         },
-        mean: &o.map.mean,
+        mean: o.map.mean(),
         variances: std::borrow::Cow::Owned(o.map.variances()),
         path: path_until(o, t_end, None),
         captures: captures_until(t_end),
@@ -476,7 +476,7 @@ fn map_evolution(
         }),
         ..MapSpec::default()
     };
-    let grid = &o.map.grid;
+    let grid = &o.map.grid();
     let mut panels: Vec<Panel<'_>> = columns
         .iter()
         .zip(&mean_specs)

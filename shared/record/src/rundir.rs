@@ -103,6 +103,37 @@ impl RunDir {
         io::write_npy(&self.file(name), rows, cols, data)
     }
 
+    /// The final map: `map_mean.npy`, `map_var.npy` (rows x cols), and its covariance: dense as
+    /// `map_cov.npy` (n x n); tiled as `map_cov_blocks.npy` (k x tile² x tile²) with
+    /// `map_cov_index.npy` (one row per kept tile pair: tile row, tile col, offset rows, offset
+    /// cols, block).
+    pub fn write_map(&self, map: &mut terrain_mapping::FieldMap) -> Result<(), IoError> {
+        let g = map.grid();
+        self.write_npy("map_mean.npy", g.rows, g.cols, map.mean())?;
+        self.write_npy("map_var.npy", g.rows, g.cols, &map.variances())?;
+        match map {
+            terrain_mapping::FieldMap::Dense(m) => {
+                let n = g.cells();
+                self.write_npy("map_cov.npy", n, n, m.covariance())
+            }
+            terrain_mapping::FieldMap::Tiled(m) => {
+                let index = m.export_index();
+                let cpt = index.tile * index.tile;
+                let pairs = index.pairs.iter().flatten().copied();
+                io::write_array(
+                    &self.file("map_cov_index.npy"),
+                    &[index.pairs.len(), 5],
+                    pairs,
+                )?;
+                io::write_array(
+                    &self.file("map_cov_blocks.npy"),
+                    &[index.blocks, cpt, cpt],
+                    m.export_blocks().flatten().copied(),
+                )
+            }
+        }
+    }
+
     /// Moves the finished run into place and returns its path.
     pub fn finish(self) -> Result<PathBuf, IoError> {
         let err = |p: &Path, e: std::io::Error| IoError::Io {

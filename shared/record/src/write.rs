@@ -169,12 +169,11 @@ pub fn write_outcome<E: Serialize>(
     command: &str,
     extra: E,
 ) -> Result<(MapMetrics, MapMetrics), RecordError> {
-    let grid = o.map.grid;
-    let n = grid.cells();
+    let grid = o.map.grid();
     run.write_text("config.toml", &config.to_toml_string())?;
     run.write_npy("ground_truth.npy", grid.rows, grid.cols, &o.truth.values)?;
-    run.write_npy("map_mean.npy", grid.rows, grid.cols, &o.map.mean)?;
-    run.write_npy("map_cov.npy", n, n, o.map.covariance())?;
+    run.write_map(&mut o.map)?;
+    let variances = o.map.variances();
     o.log.write_csvs(run)?;
     run.write_text("trajectory.csv", &trajectory_csv(&o.trajectory)?)?;
     run.write_text("plans.csv", &plans_csv(&o.plans)?)?;
@@ -183,7 +182,14 @@ pub fn write_outcome<E: Serialize>(
         run.write_text("tracking.csv", &tracking_csv(&e.tracking)?)?;
         crate::report::tracking_figure(run, &e.tracking)?;
     }
-    crate::report::map_figures(run, config, &grid, &o.truth.values, &o.map, &o.log)?;
+    crate::report::map_figures(
+        run,
+        config,
+        &grid,
+        &o.truth.values,
+        (o.map.mean(), &variances),
+        &o.log,
+    )?;
     crate::report::mission_figures(run, config, o)?;
 
     let final_metrics = o
@@ -253,7 +259,7 @@ mod tests {
     use crate::outcome::MissionRecord;
     use crate::summary::{MissionSummary, SimExtra};
     use crate::testing::{TempDir, decode};
-    use terrain_mapping::{GaussianMap, Grid};
+    use terrain_mapping::{FieldMap, GaussianMap, Grid};
     use terrain_mission::{PlanStep, PlannerChoice};
     use terrain_msgs::{ExecutorReport, ending, executor_kind};
     use terrain_planning::trajectory::{Trajectory, TrajectoryOptions};
@@ -332,7 +338,7 @@ mod tests {
             cov[i * n + i] = 1.0;
         }
         let map = GaussianMap::new(grid, 0.5, cov);
-        (config, record.finish(map, duration))
+        (config, record.finish(FieldMap::Dense(map), duration))
     }
 
     fn flown_by_mavlink(samples: usize) -> ExecutorRecord {

@@ -1,0 +1,201 @@
+//! Planning over a field larger than one plan can search (a tiled map): a coarse global stage
+//! picks where mapping pays next, and the paper's local stage (lattice, then the refiner) plans
+//! on a window of the map there. The objective stays the paper's; only the map it sees is cut.
+
+use terrain_config::Config;
+use terrain_mapping::Grid;
+use terrain_planning::objective::Bounds;
+
+/// A square of the map's cells the local stage plans on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub row: usize,
+    pub col: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl Window {
+    /// The window as a grid of its own, in the map's frame.
+    pub fn grid(&self, map: &Grid) -> Grid {
+        let (x, y) = map.cell_centre(self.row, self.col);
+        Grid::new(self.rows, self.cols, map.resolution_m, x, y)
+    }
+
+    /// The flight bounds cut to the window's cells (their outer edges).
+    pub fn bounds(&self, map: &Grid, flight: &Bounds) -> Bounds {
+        let half = map.resolution_m / 2.0;
+        let (x0, y0) = map.cell_centre(self.row, self.col);
+        let (x1, y1) = map.cell_centre(self.row + self.rows - 1, self.col + self.cols - 1);
+        Bounds {
+            min: [
+                flight.min[0].max(x0 - half),
+                flight.min[1].max(y0 - half),
+                flight.min[2],
+            ],
+            max: [
+                flight.max[0].min(x1 + half),
+                flight.max[1].min(y1 + half),
+                flight.max[2],
+            ],
+        }
+    }
+
+    pub fn contains(&self, (row, col): (usize, usize)) -> bool {
+        (self.row..self.row + self.rows).contains(&row)
+            && (self.col..self.col + self.cols).contains(&col)
+    }
+}
+
+/// Cells between the UAV and the window's edge, at least, when the window is moved to hold it.
+const MARGIN_CELLS: usize = 2;
+
+/// The global stage: the window of `side` cells a side (or the map, if smaller) whose summed
+/// variance over interesting cells (mean >= `threshold`; every cell without one), divided by the
+/// time to fly there and sweep it at `speed`, is highest. Candidates step by a quarter window.
+/// The window is then moved, as little as it must, to hold the UAV (`position`) two cells in from
+/// its edge, so the local plan starts inside it and leans toward the chosen part.
+pub fn choose_window(
+    grid: &Grid,
+    mean: &[f64],
+    variances: &[f64],
+    threshold: Option<f64>,
+    position: [f64; 3],
+    side: usize,
+    speed_mps: f64,
+) -> Window {
+    let (rows, cols) = (side.min(grid.rows), side.min(grid.cols));
+    // Summed-area table of the value each cell offers.
+    let w = grid.cols + 1;
+    let mut sat = vec![0.0; (grid.rows + 1) * w];
+    for r in 0..grid.rows {
+        let mut line = 0.0;
+        for c in 0..grid.cols {
+            let i = r * grid.cols + c;
+            if threshold.is_none_or(|t| mean[i] >= t) {
+                line += variances[i];
+            }
+            sat[(r + 1) * w + c + 1] = sat[r * w + c + 1] + line;
+        }
+    }
+    let sum = |r: usize, c: usize| {
+        sat[(r + rows) * w + c + cols] - sat[r * w + c + cols] - sat[(r + rows) * w + c]
+            + sat[r * w + c]
+    };
+    let starts = |len: usize, n: usize| {
+        let step = (n / 4).max(1);
+        let mut v: Vec<usize> = (0..=len - n).step_by(step).collect();
+        if v.last() != Some(&(len - n)) {
+            v.push(len - n);
+        }
+        v
+    };
+    let sweep_s = 2.0 * side as f64 * grid.resolution_m / speed_mps;
+    let mut best = (f64::NEG_INFINITY, 0, 0);
+    for &r in &starts(grid.rows, rows) {
+        for &c in &starts(grid.cols, cols) {
+            let (x, y) = grid.cell_centre(r + rows / 2, c + cols / 2);
+            let travel_s = (x - position[0]).hypot(y - position[1]) / speed_mps;
+            let rate = sum(r, c) / (travel_s + sweep_s);
+            if rate > best.0 {
+                best = (rate, r, c);
+            }
+        }
+    }
+    let (_, mut r0, mut c0) = best;
+    let (ur, uc) = grid.nearest_cell_unclipped(position[0], position[1]);
+    let hold = |start: usize, at: i64, len: usize, n: usize| {
+        let m = MARGIN_CELLS.min(n / 2) as i64;
+        let at = at.clamp(0, len as i64 - 1);
+        let lo = (at + m + 1 - n as i64).max(0);
+        let hi = (at - m).min((len - n) as i64).max(lo);
+        (start as i64).clamp(lo, hi) as usize
+    };
+    r0 = hold(r0, ur, grid.rows, rows);
+    c0 = hold(c0, uc, grid.cols, cols);
+    Window {
+        row: r0,
+        col: c0,
+        rows,
+        cols,
+    }
+}
+
+/// The local stage's window edge from a config: `planning.field_window_cells`.
+pub fn window_side(config: &Config) -> usize {
+    config.planning.field_window_cells
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn field() -> Grid {
+        Grid::new(133, 133, 0.75, -49.5, -49.5)
+    }
+
+    #[test]
+    fn the_window_goes_where_variance_is_and_holds_the_uav() {
+        let g = field();
+        let n = g.cells();
+        let mean = vec![0.5; n];
+        // Everything mapped (variance 0.01) but a patch in the north-east corner.
+        let mut var = vec![0.01; n];
+        for r in 100..133 {
+            for c in 100..133 {
+                var[r * g.cols + c] = 1.8;
+            }
+        }
+        let uav = [-40.0, -40.0, 10.0];
+        let w = choose_window(&g, &mean, &var, Some(0.4), uav, 40, 5.0);
+        assert_eq!((w.rows, w.cols), (40, 40));
+        let cell = g.cell_at(uav[0], uav[1]).unwrap();
+        assert!(w.contains(cell), "{w:?}");
+        // Moved from the patch only as far as it must: the UAV two cells in from its south-west
+        // edge, the rest of the window toward the patch.
+        assert_eq!((w.row, w.col), (cell.0 - 2, cell.1 - 2));
+        // With the UAV near the patch, the window covers it.
+        let w = choose_window(&g, &mean, &var, Some(0.4), [35.0, 35.0, 10.0], 40, 5.0);
+        assert!(w.row >= 93 && w.col >= 93, "{w:?}");
+        // Cells below the threshold offer nothing: the patch is ignored when it is not
+        // interesting, and the nearest window wins.
+        let low: Vec<f64> = (0..n)
+            .map(|i| if var[i] > 1.0 { 0.1 } else { 0.5 })
+            .collect();
+        let w = choose_window(&g, &low, &var, Some(0.4), [35.0, 35.0, 10.0], 40, 5.0);
+        assert!(w.row < 93 || w.col < 93, "{w:?}");
+        let b = w.bounds(
+            &g,
+            &Bounds {
+                min: [-49.875, -49.875, 1.0],
+                max: [49.875, 49.875, 26.0],
+            },
+        );
+        let (x0, y0) = g.cell_centre(w.row, w.col);
+        assert_eq!(b.min, [x0 - 0.375, y0 - 0.375, 1.0]);
+        assert_eq!(w.grid(&g).cell_centre(0, 0), (x0, y0));
+    }
+
+    #[test]
+    fn a_map_smaller_than_the_window_is_the_window() {
+        let g = Grid::new(20, 30, 1.0, 0.0, 0.0);
+        let w = choose_window(
+            &g,
+            &vec![0.5; 600],
+            &vec![1.0; 600],
+            None,
+            [3.0, 3.0, 5.0],
+            40,
+            4.0,
+        );
+        assert_eq!(
+            w,
+            Window {
+                row: 0,
+                col: 0,
+                rows: 20,
+                cols: 30
+            }
+        );
+    }
+}

@@ -1,0 +1,156 @@
+//! The tiled map against the dense filter over whole paper missions: the measurements a `sim`
+//! run recorded, fused again into both.
+
+mod common;
+
+use common::{root, stderr};
+use std::process::Command;
+use terrain_config::{Config, Representation};
+use terrain_mapping::{FieldMap, Par, field_map, prior_map};
+
+#[test]
+fn a_whole_paper_mission_maps_the_same_tiled_as_dense() {
+    let d = common::scratch("terrain-tiled", "mission");
+    // The lattice planner flies the paper set-up in seconds; its captures cover every band.
+    for seed in [1u64, 2] {
+        let out = d.join(format!("run-{seed}"));
+        let o = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+            .args([
+                "sim",
+                "--planner",
+                "lattice",
+                "--seed",
+                &seed.to_string(),
+                "--out",
+            ])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        let frames =
+            terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+        assert!(frames.len() >= 25, "{}", frames.len());
+        let mut altitudes: Vec<f64> = frames.iter().map(|f| f.pose.2).collect();
+        altitudes.sort_by(f64::total_cmp);
+        assert!(altitudes[0] < 10.0 && altitudes[altitudes.len() - 1] > 10.0);
+
+        let mut config = Config::load(&root().join("configs/paper-sim.toml")).unwrap();
+        let mut dense = prior_map(&config, Par::Seq).unwrap();
+        config.mapping.representation = Representation::Tiled;
+        config.validate().unwrap();
+        let mut tiled = field_map(&config, Par::Seq).unwrap();
+        assert!(matches!(tiled, FieldMap::Tiled(_)));
+        for f in &frames {
+            dense.fuse(&f.batch).unwrap();
+            tiled.fuse(&f.batch).unwrap();
+        }
+        let dm = common::worst_difference(&dense.mean, tiled.mean());
+        let dv = common::worst_difference(&dense.variances(), &tiled.variances());
+        assert!(
+            dm < 1e-3 && dv < 1e-4,
+            "seed {seed}: mean {dm:e}, variance {dv:e}"
+        );
+        eprintln!(
+            "seed {seed}: {} frames, mean within {dm:.1e}, variances within {dv:.1e}",
+            frames.len()
+        );
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+fn sim(config: &std::path::Path, args: &[&str], out: &std::path::Path) -> std::process::Output {
+    common::run_config("sim", args, config, out)
+}
+
+fn rows(path: &std::path::Path) -> Vec<Vec<f64>> {
+    csv::Reader::from_path(path)
+        .unwrap()
+        .records()
+        .map(|r| {
+            r.unwrap()
+                .iter()
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect()
+}
+
+/// scripts/check_rundir.py on a run directory (numpy from the project's venv, as the suite runs).
+fn check_rundir(out: &std::path::Path) {
+    let py = Command::new("python3")
+        .arg(root().join("scripts/check_rundir.py"))
+        .arg(out)
+        .output()
+        .expect("python3 is needed: run the suite through scripts/test.sh");
+    assert!(py.status.success(), "{}", stderr(&py));
+}
+
+#[test]
+fn a_hectare_mission_plans_across_the_whole_field() {
+    let d = common::scratch("terrain-tiled", "hectare");
+    let config = root().join("configs/field-1ha.toml");
+    for planner in ["lattice", "coverage"] {
+        let out = d.join(planner);
+        let o = sim(&config, &["--planner", planner, "--budget-s", "240"], &out);
+        assert!(o.status.success(), "{planner}: {}", stderr(&o));
+        // Inside the flight bounds (+-49.875 m, 1 to 26 m) all along.
+        let path = rows(&out.join("trajectory.csv"));
+        for p in &path {
+            assert!(
+                p[1].abs() <= 49.875 + 1e-6 && p[2].abs() <= 49.875 + 1e-6,
+                "{p:?}"
+            );
+            assert!((1.0 - 1e-6..=26.0 + 1e-6).contains(&p[3]), "{p:?}");
+        }
+        // The captures reach well beyond one 30 m window.
+        let frames =
+            terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+        for f in &frames {
+            for k in 0..2 {
+                let v = [f.pose.0, f.pose.1][k];
+                lo[k] = lo[k].min(v);
+                hi[k] = hi[k].max(v);
+            }
+        }
+        assert!(
+            (hi[0] - lo[0]).max(hi[1] - lo[1]) > 45.0,
+            "{planner}: captures span {lo:?} to {hi:?}"
+        );
+        assert!(out.join("map_cov_blocks.npy").is_file() && !out.join("map_cov.npy").exists());
+        check_rundir(&out);
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn cmaes_plans_on_windows_of_a_tiled_map() {
+    // The paper's field, tiled, with 24 x 24-cell windows: the global stage moves the window,
+    // the paper's lattice and CMA-ES plan inside it, and the map stays near the dense one.
+    let d = common::scratch("terrain-tiled", "cmaes");
+    let text = std::fs::read_to_string(root().join("configs/paper-sim.toml"))
+        .unwrap()
+        .replace("[mapping]\n", "[mapping]\nrepresentation = \"tiled\"\n")
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 24\n");
+    std::fs::write(d.join("tiled.toml"), text).unwrap();
+    let out = d.join("run");
+    let o = sim(
+        &d.join("tiled.toml"),
+        &["--budget-s", "80", "--seed", "3"],
+        &out,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let plans = rows(&out.join("plans.csv"));
+    assert!(plans.len() >= 3, "{}", plans.len());
+    check_rundir(&out);
+    // The recorded captures, fused again into the dense filter, give the same map.
+    let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+    let config = Config::load(&root().join("configs/paper-sim.toml")).unwrap();
+    let mut dense = prior_map(&config, Par::Seq).unwrap();
+    for f in &frames {
+        dense.fuse(&f.batch).unwrap();
+    }
+    let worst = common::worst_difference(&dense.mean, &common::npy(&out.join("map_mean.npy")));
+    assert!(worst < 1e-3, "{worst}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
