@@ -398,7 +398,7 @@ fn the_pipeline_refuses_a_tiled_map_and_a_dense_map_refuses_a_hectare() {
         .unwrap()
         .replace("representation = \"tiled\"", "representation = \"dense\"")
         .replace("tile_cells = 6\n", "")
-        .replace("band_m = 16.51183500428660\n", "");
+        .replace("band_m = 19.26380750500103\n", "");
     std::fs::write(d.join("dense.toml"), text).unwrap();
     std::fs::write(d.join("p.csv"), "x,y,altitude\n0,0,9\n").unwrap();
     let o = survey(

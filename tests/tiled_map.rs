@@ -134,17 +134,34 @@ fn cmaes_plans_on_windows_of_a_tiled_map() {
         .replace("[planning]\n", "[planning]\nfield_window_cells = 24\n");
     std::fs::write(d.join("tiled.toml"), text).unwrap();
     let out = d.join("run");
+    // From a corner past the outermost cells (the flight box reaches 15 m, the cells 14.625 m).
     let o = sim(
         &d.join("tiled.toml"),
-        &["--budget-s", "80", "--seed", "3"],
+        &["--budget-s", "80", "--seed", "3", "--start", "14.9,-14.9,8"],
         &out,
     );
     assert!(o.status.success(), "{}", stderr(&o));
-    let plans = rows(&out.join("plans.csv"));
+    let plans: Vec<std::collections::HashMap<String, String>> =
+        csv::Reader::from_path(out.join("plans.csv"))
+            .unwrap()
+            .into_deserialize()
+            .map(Result::unwrap)
+            .collect();
     assert!(plans.len() >= 3, "{}", plans.len());
+    for p in &plans {
+        assert!(
+            !p["fallback"].contains("hovering"),
+            "plan {}: {}",
+            p["plan"],
+            p["fallback"]
+        );
+    }
+    let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+    let xs = frames.iter().map(|f| f.pose.0);
+    let spread = xs.clone().fold(f64::MIN, f64::max) - xs.fold(f64::MAX, f64::min);
+    assert!(spread > 18.0, "captures span {spread} m in x");
     check_rundir(&out);
     // The recorded captures, fused again into the dense filter, give the same map.
-    let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
     let config = Config::load(&root().join("configs/paper-sim.toml")).unwrap();
     let mut dense = prior_map(&config, Par::Seq).unwrap();
     for f in &frames {

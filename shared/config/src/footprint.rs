@@ -443,10 +443,15 @@ impl Footprint {
                     .field_window_cells
                     .min(cfg.grid.rows.max(cfg.grid.cols)) as u128;
                 let window = (w * w).pow(2) * F64;
+                let boxes = if 2 * window * 2 <= PLANNER_BOXES_MAX_BYTES {
+                    copies::PLANNER_BOXES * window
+                } else {
+                    0
+                };
                 f.memory.push(part("tiled map", tiled_memory));
                 f.memory.push(part(
-                    "planner: window covariance copies",
-                    (copies::PLANNER + 1) * window,
+                    "planner: the window's covariance and its copies",
+                    (copies::PLANNER + 1) * window + boxes,
                 ));
                 f.memory
                     .push(part("process code and buffers", PROCESS_BASE_BYTES));

@@ -270,7 +270,7 @@ impl Config {
                 let band = self.mapping.band(self.gp.length_scale_m);
                 let shown = match self.mapping.band_m {
                     Some(b) => b.to_string(),
-                    None => format!("{band} (the default, 6 x gp.length_scale_m)"),
+                    None => format!("{band} (the default, 7 x gp.length_scale_m)"),
                 };
                 if band < self.grid.resolution_m {
                     return Err(ConfigError::invalid(
@@ -390,10 +390,10 @@ mod tests {
             (c.cells(), c.mapping.representation, c.mapping.tile()),
             (17_689, Representation::Tiled, 6)
         );
-        assert!((c.mapping.band(c.gp.length_scale_m) - 6.0 * c.gp.length_scale_m).abs() < 1e-9);
+        assert!((c.mapping.band(c.gp.length_scale_m) - 7.0 * c.gp.length_scale_m).abs() < 1e-9);
         let dense = |t: &str| {
             t.replace(
-                "representation = \"tiled\"\ntile_cells = 6\nband_m = 16.51183500428660\n",
+                "representation = \"tiled\"\ntile_cells = 6\nband_m = 19.26380750500103\n",
                 "",
             )
         };
@@ -408,31 +408,31 @@ mod tests {
             e.to_string(),
             "config key `mapping.tile_cells` = 1: must be 2 to 32 cells"
         );
-        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = 0.5")).unwrap_err();
+        let e = field(&|t| t.replace("band_m = 19.26380750500103", "band_m = 0.5")).unwrap_err();
         assert_eq!(
             e.to_string(),
             "config key `mapping.band_m` = 0.5: is narrower than one cell (0.75 m)"
         );
-        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = 60")).unwrap_err();
+        let e = field(&|t| t.replace("band_m = 19.26380750500103", "band_m = 60")).unwrap_err();
         assert_eq!(
             e.to_string(),
             "config key `mapping.band_m` = 60: is wider than 20 length scales (55.03945001428866 m), \
              where every correlation is below 1e-13: it would only cost memory"
         );
         let e = field(&|t| {
-            t.replace("band_m = 16.51183500428660\n", "")
+            t.replace("band_m = 19.26380750500103\n", "")
                 .replace("resolution_m = 0.75", "resolution_m = 20.0")
         })
         .unwrap_err();
         assert!(
             e.to_string()
-                .starts_with("config key `mapping.band_m` = 16.5")
+                .starts_with("config key `mapping.band_m` = 19.26")
                 && e.to_string().contains(
-                    " (the default, 6 x gp.length_scale_m): is narrower than one cell (20 m)"
+                    " (the default, 7 x gp.length_scale_m): is narrower than one cell (20 m)"
                 ),
             "{e}"
         );
-        let e = field(&|t| t.replace("band_m = 16.51183500428660", "band_m = nan")).unwrap_err();
+        let e = field(&|t| t.replace("band_m = 19.26380750500103", "band_m = nan")).unwrap_err();
         assert!(
             e.to_string()
                 .starts_with("config key `mapping.band_m` = NaN"),

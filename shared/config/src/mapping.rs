@@ -12,8 +12,8 @@ const MAX_THREADS: usize = 1024;
 pub const DENSE_MAX_CELLS: usize = 16_384;
 
 /// The band of the tiled map, in length scales, when `band_m` is left out: the Matern 3/2
-/// correlation there is 3.5e-4 (docs/LARGE-FIELDS.md).
-pub const DEFAULT_BAND_LENGTH_SCALES: f64 = 6.0;
+/// correlation there is 7e-5 (docs/LARGE-FIELDS.md).
+pub const DEFAULT_BAND_LENGTH_SCALES: f64 = 7.0;
 
 /// The widest band accepted, in length scales.
 pub const MAX_BAND_LENGTH_SCALES: f64 = 20.0;
@@ -45,7 +45,7 @@ pub struct MappingConfig {
     /// Tiled: the tile edge in cells (default 6).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tile_cells: Option<usize>,
-    /// Tiled: cells further apart than this are taken as uncorrelated (default six length
+    /// Tiled: cells further apart than this are taken as uncorrelated (default seven length
     /// scales).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub band_m: Option<f64>,

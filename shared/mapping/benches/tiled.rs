@@ -44,7 +44,7 @@ fn main() {
     );
     let spec = TiledSpec {
         tile_cells: 6,
-        band_cells: 6.0 * cfg.gp.length_scale_m / 0.75,
+        band_cells: terrain_config::MappingConfig::default().band(cfg.gp.length_scale_m) / 0.75,
     };
     println!(
         "| cells | prior build | fuse 225 (9 m) median / p90 | fuse 441 (25 m) median / p90 | blocks after 60 x 60 m | dense fuse 225 |"

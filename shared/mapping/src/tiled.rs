@@ -16,7 +16,7 @@
 //! from the edges. Memory thus grows with the area flown over, not with the field.
 //!
 //! docs/LARGE-FIELDS.md gives the error this costs against the dense filter and why the band's
-//! default is six length scales.
+//! default is seven length scales.
 
 use crate::fusion::{FusionError, Observation, row_chunks, validate, validate_observation};
 use crate::grid::Grid;
@@ -777,8 +777,8 @@ mod tests {
     const ELL: f64 = 2.751972500714433;
     const SF2: f64 = 1.8221188003905089;
     const SN2: f64 = 2.0137527074704766;
-    /// Six length scales in 0.75 m cells: the default band.
-    const BAND: f64 = 6.0 * ELL / 0.75;
+    /// Seven length scales in 0.75 m cells: the default band.
+    const BAND: f64 = 7.0 * ELL / 0.75;
 
     fn kernel() -> Kernel {
         Kernel::new(KernelKind::Matern32, ELL, SF2)
@@ -1005,7 +1005,7 @@ mod tests {
         // the blocks within the band of its footprint.
         let grid = Grid::new(1333, 1333, 0.75, 0.0, 0.0);
         let mut t = tiled(grid, 0);
-        assert!(t.prior_bytes() < 64 << 20, "{}", t.prior_bytes());
+        assert!(t.prior_bytes() < 128 << 20, "{}", t.prior_bytes());
         assert_eq!(t.stored_bytes(), 0);
         let batch = sensor()
             .capture_blocks(&grid, 500.0, 500.0, 9.0)

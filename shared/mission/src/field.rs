@@ -22,20 +22,29 @@ impl Window {
         Grid::new(self.rows, self.cols, map.resolution_m, x, y)
     }
 
-    /// The flight bounds cut to the window's cells (their outer edges).
+    /// The flight bounds cut to the window's cells (their outer edges) where the window ends
+    /// inside the map; where it reaches the map's edge the flight bounds stay, so a UAV flying
+    /// past the outermost cells (the flight box may be larger than the map) is still inside.
     pub fn bounds(&self, map: &Grid, flight: &Bounds) -> Bounds {
         let half = map.resolution_m / 2.0;
         let (x0, y0) = map.cell_centre(self.row, self.col);
-        let (x1, y1) = map.cell_centre(self.row + self.rows - 1, self.col + self.cols - 1);
+        let (last_row, last_col) = (self.row + self.rows - 1, self.col + self.cols - 1);
+        let (x1, y1) = map.cell_centre(last_row, last_col);
+        let low = |limit: f64, edge: f64, at_map_edge: bool| {
+            if at_map_edge { limit } else { limit.max(edge) }
+        };
+        let high = |limit: f64, edge: f64, at_map_edge: bool| {
+            if at_map_edge { limit } else { limit.min(edge) }
+        };
         Bounds {
             min: [
-                flight.min[0].max(x0 - half),
-                flight.min[1].max(y0 - half),
+                low(flight.min[0], x0 - half, self.col == 0),
+                low(flight.min[1], y0 - half, self.row == 0),
                 flight.min[2],
             ],
             max: [
-                flight.max[0].min(x1 + half),
-                flight.max[1].min(y1 + half),
+                high(flight.max[0], x1 + half, last_col + 1 == map.cols),
+                high(flight.max[1], y1 + half, last_row + 1 == map.rows),
                 flight.max[2],
             ],
         }
@@ -72,7 +81,8 @@ pub fn choose_window(
         let mut line = 0.0;
         for c in 0..grid.cols {
             let i = r * grid.cols + c;
-            if threshold.is_none_or(|t| mean[i] >= t) {
+            // A non-finite variance offers nothing rather than poisoning every later sum.
+            if threshold.is_none_or(|t| mean[i] >= t) && variances[i].is_finite() {
                 line += variances[i];
             }
             sat[(r + 1) * w + c + 1] = sat[r * w + c + 1] + line;
@@ -90,25 +100,27 @@ pub fn choose_window(
         }
         v
     };
+    // Flying twice the window's side at full speed: about what a local plan takes to sweep it.
     let sweep_s = 2.0 * side as f64 * grid.resolution_m / speed_mps;
-    let mut best = (f64::NEG_INFINITY, 0, 0);
+    let mut best = (f64::NEG_INFINITY, f64::INFINITY, 0, 0);
     for &r in &starts(grid.rows, rows) {
         for &c in &starts(grid.cols, cols) {
             let (x, y) = grid.cell_centre(r + rows / 2, c + cols / 2);
             let travel_s = (x - position[0]).hypot(y - position[1]) / speed_mps;
             let rate = sum(r, c) / (travel_s + sweep_s);
-            if rate > best.0 {
-                best = (rate, r, c);
+            // Equal rates (nothing interesting left anywhere): the nearest window.
+            if rate > best.0 || (rate == best.0 && travel_s < best.1) {
+                best = (rate, travel_s, r, c);
             }
         }
     }
-    let (_, mut r0, mut c0) = best;
+    let (_, _, mut r0, mut c0) = best;
     let (ur, uc) = grid.nearest_cell_unclipped(position[0], position[1]);
     let hold = |start: usize, at: i64, len: usize, n: usize| {
         let m = MARGIN_CELLS.min(n / 2) as i64;
-        let at = at.clamp(0, len as i64 - 1);
-        let lo = (at + m + 1 - n as i64).max(0);
-        let hi = (at - m).min((len - n) as i64).max(lo);
+        let (at, last) = (at.clamp(0, len as i64 - 1), (len - n) as i64);
+        let lo = (at + m + 1 - n as i64).clamp(0, last);
+        let hi = (at - m).clamp(lo, last);
         (start as i64).clamp(lo, hi) as usize
     };
     r0 = hold(r0, ur, grid.rows, rows);
@@ -174,6 +186,61 @@ mod tests {
         let (x0, y0) = g.cell_centre(w.row, w.col);
         assert_eq!(b.min, [x0 - 0.375, y0 - 0.375, 1.0]);
         assert_eq!(w.grid(&g).cell_centre(0, 0), (x0, y0));
+    }
+
+    #[test]
+    fn the_window_stays_on_the_map_wherever_the_uav_is() {
+        let g = field();
+        let n = g.cells();
+        let (mean, var) = (vec![0.5; n], vec![1.0; n]);
+        let flight = Bounds {
+            min: [-60.0, -60.0, 1.0],
+            max: [60.0, 60.0, 26.0],
+        };
+        // At every corner and beyond the map (the flight box is larger than the grid).
+        for p in [
+            [49.875, 49.875],
+            [-49.875, 49.875],
+            [58.0, -58.0],
+            [-60.0, -60.0],
+            [0.0, 49.6],
+        ] {
+            let w = choose_window(&g, &mean, &var, None, [p[0], p[1], 5.0], 32, 5.0);
+            assert!(
+                w.row + w.rows <= g.rows && w.col + w.cols <= g.cols,
+                "{p:?}: {w:?}"
+            );
+            let b = w.bounds(&g, &flight);
+            assert!(
+                (b.min[0]..=b.max[0]).contains(&p[0]) && (b.min[1]..=b.max[1]).contains(&p[1]),
+                "{p:?} outside {b:?} of {w:?}"
+            );
+        }
+        // A map smaller than the window, the UAV in its last row.
+        let small = Grid::new(20, 30, 1.0, 0.0, 0.0);
+        let w = choose_window(
+            &small,
+            &[0.5; 600],
+            &[1.0; 600],
+            None,
+            [5.0, 19.0, 5.0],
+            40,
+            4.0,
+        );
+        assert_eq!(
+            w,
+            Window {
+                row: 0,
+                col: 0,
+                rows: 20,
+                cols: 30
+            }
+        );
+        // NaN variances offer nothing; with nothing interesting anywhere, the nearest window.
+        let mut v = vec![0.0; n];
+        v[5] = f64::NAN;
+        let w = choose_window(&g, &mean, &v, None, [40.0, 40.0, 5.0], 32, 5.0);
+        assert!(w.row > 90 && w.col > 90, "{w:?}");
     }
 
     #[test]

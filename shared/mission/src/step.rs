@@ -87,7 +87,9 @@ pub fn plan_step(
     let t0 = Instant::now();
     match planner {
         PlannerChoice::RigTree => {
-            let rig = rig_tree_settings(config, remaining_budget_s, plan_seed);
+            let mut rig = rig_tree_settings(config, remaining_budget_s, plan_seed);
+            // Sample where the plan may fly: the flight box, or the window of a tiled map.
+            rig.sampling_bounds = settings.objective.bounds;
             let plan = rig_tree_replan(
                 map,
                 sensor,
