@@ -7,7 +7,7 @@ use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{FieldMap, Par, SensorModel, field_map};
-use terrain_mission::field::{choose_window, window_side};
+use terrain_mission::field::choose_window;
 use terrain_mission::settings::{flight_bounds, replan_settings_within};
 use terrain_mission::{PlannerChoice, StepError, captures, plan_end, plan_step, replan_settings};
 use terrain_planning::objective::MapView;
@@ -93,7 +93,7 @@ pub fn fly(
                     &m.variances(),
                     settings.objective.threshold,
                     position,
-                    window_side(config),
+                    config.planning.field_window_cells,
                     config.planning.max_speed_mps,
                 );
                 let wgrid = w.grid(&grid);

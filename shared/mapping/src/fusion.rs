@@ -177,14 +177,7 @@ fn kalman_update<O: Observation>(
     for (i, o) in obs.iter().enumerate() {
         ws.s[i + i * m] += o.variance();
     }
-    // Average the two triangles so S is symmetric to the last bit before factorising.
-    for j in 0..m {
-        for i in j + 1..m {
-            let v = 0.5 * (ws.s[i + j * m] + ws.s[j + i * m]);
-            ws.s[i + j * m] = v;
-            ws.s[j + i * m] = v;
-        }
-    }
+    average_triangles(&mut ws.s, m);
     let s = MatRef::from_column_major_slice(&ws.s, m, m);
     let llt = s.llt(Side::Lower).map_err(
         |faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }| {
@@ -227,6 +220,18 @@ fn kalman_update<O: Observation>(
         mirror_lower(cov, n);
     }
     Ok(())
+}
+
+/// Averages the two triangles of an m x m matrix so it is symmetric to the last bit (S before
+/// its factorisation).
+pub(crate) fn average_triangles(s: &mut [f64], m: usize) {
+    for j in 0..m {
+        for i in j + 1..m {
+            let v = 0.5 * (s[i + j * m] + s[j + i * m]);
+            s[i + j * m] = v;
+            s[j + i * m] = v;
+        }
+    }
 }
 
 /// Rows of W per solve chunk: enough right-hand sides for the solve's inner products to run at

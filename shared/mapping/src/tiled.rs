@@ -18,7 +18,9 @@
 //! docs/LARGE-FIELDS.md gives the error this costs against the dense filter and why the band's
 //! default is seven length scales.
 
-use crate::fusion::{FusionError, Observation, row_chunks, validate, validate_observation};
+use crate::fusion::{
+    FusionError, Observation, average_triangles, row_chunks, validate, validate_observation,
+};
 use crate::grid::Grid;
 use crate::kernel::{Kernel, PriorError};
 use crate::sensor::{Block, Measurement};
@@ -620,13 +622,7 @@ impl TiledMap {
             }
             sc.s[k + k * m] += o.variance();
         }
-        for j in 0..m {
-            for i in j + 1..m {
-                let v = 0.5 * (sc.s[i + j * m] + sc.s[j + i * m]);
-                sc.s[i + j * m] = v;
-                sc.s[j + i * m] = v;
-            }
-        }
+        average_triangles(&mut sc.s, m);
         let llt = match MatRef::from_column_major_slice(&sc.s, m, m).llt(Side::Lower) {
             Ok(l) => l,
             Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {

@@ -2,7 +2,6 @@
 //! picks where mapping pays next, and the paper's local stage (lattice, then the refiner) plans
 //! on a window of the map there. The objective stays the paper's; only the map it sees is cut.
 
-use terrain_config::Config;
 use terrain_mapping::Grid;
 use terrain_planning::objective::Bounds;
 
@@ -133,11 +132,6 @@ pub fn choose_window(
     }
 }
 
-/// The local stage's window edge from a config: `planning.field_window_cells`.
-pub fn window_side(config: &Config) -> usize {
-    config.planning.field_window_cells
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -216,26 +210,6 @@ mod tests {
                 "{p:?} outside {b:?} of {w:?}"
             );
         }
-        // A map smaller than the window, the UAV in its last row.
-        let small = Grid::new(20, 30, 1.0, 0.0, 0.0);
-        let w = choose_window(
-            &small,
-            &[0.5; 600],
-            &[1.0; 600],
-            None,
-            [5.0, 19.0, 5.0],
-            40,
-            4.0,
-        );
-        assert_eq!(
-            w,
-            Window {
-                row: 0,
-                col: 0,
-                rows: 20,
-                cols: 30
-            }
-        );
         // NaN variances offer nothing; with nothing interesting anywhere, the nearest window.
         let mut v = vec![0.0; n];
         v[5] = f64::NAN;
@@ -245,24 +219,20 @@ mod tests {
 
     #[test]
     fn a_map_smaller_than_the_window_is_the_window() {
+        // Wherever the UAV is, the last row included.
         let g = Grid::new(20, 30, 1.0, 0.0, 0.0);
-        let w = choose_window(
-            &g,
-            &vec![0.5; 600],
-            &vec![1.0; 600],
-            None,
-            [3.0, 3.0, 5.0],
-            40,
-            4.0,
-        );
-        assert_eq!(
-            w,
-            Window {
-                row: 0,
-                col: 0,
-                rows: 20,
-                cols: 30
-            }
-        );
+        for uav in [[3.0, 3.0, 5.0], [5.0, 19.0, 5.0], [29.0, 19.0, 5.0]] {
+            let w = choose_window(&g, &[0.5; 600], &[1.0; 600], None, uav, 40, 4.0);
+            assert_eq!(
+                w,
+                Window {
+                    row: 0,
+                    col: 0,
+                    rows: 20,
+                    cols: 30
+                },
+                "{uav:?}"
+            );
+        }
     }
 }
