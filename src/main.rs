@@ -358,15 +358,10 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::CheckConfig { file } => {
             let config = Config::load(&file)?;
-            // The heaviest command: the whole pipeline, its state folder and a run directory; a
-            // tiled map runs in `sim` at most.
-            let workload = match config.mapping.representation {
-                terrain_config::Representation::Dense => Workload::Mission,
-                terrain_config::Representation::Tiled => Workload::Sim,
-            };
+            // The heaviest command: the whole pipeline, its state folder and a run directory.
             let f = fits(
                 &config,
-                workload,
+                Workload::Mission,
                 Some(Path::new("runs")),
                 Some(&terrain_processes::launcher::state_root_path(
                     &config.pipeline,
@@ -679,7 +674,10 @@ fn fits(
     state_dir: Option<&Path>,
 ) -> Result<Footprint> {
     if cfg.mapping.representation != terrain_config::Representation::Dense
-        && !matches!(workload, Workload::Survey { .. } | Workload::Sim)
+        && !matches!(
+            workload,
+            Workload::Survey { .. } | Workload::Sim | Workload::Mission
+        )
     {
         return Err(terrain_mapping::PriorError::NotDense.into());
     }

@@ -7,8 +7,7 @@ use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{FieldMap, Par, SensorModel, field_map};
-use terrain_mission::field::choose_window;
-use terrain_mission::settings::{flight_bounds, replan_settings_within};
+use terrain_mission::field::{local_stage, window_for};
 use terrain_mission::{PlannerChoice, StepError, captures, plan_end, plan_step, replan_settings};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::PlanError;
@@ -87,23 +86,16 @@ pub fn fly(
             )?,
             FieldMap::Tiled(m) => {
                 // The global stage picks the window; the local stage plans on it alone.
-                let w = choose_window(
+                let w = window_for(
+                    config,
                     &grid,
                     &m.mean,
                     &m.variances(),
                     settings.objective.threshold,
                     position,
-                    config.planning.field_window_cells,
-                    config.planning.max_speed_mps,
                 );
-                let wgrid = w.grid(&grid);
                 let (mean, cov) = m.window((w.row, w.col), (w.rows, w.cols));
-                let local = replan_settings_within(
-                    config,
-                    &wgrid,
-                    &sensor,
-                    w.bounds(&grid, &flight_bounds(config)),
-                );
+                let (wgrid, local) = local_stage(config, &grid, &sensor, &w);
                 plan_step(
                     config,
                     planner,

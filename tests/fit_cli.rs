@@ -86,7 +86,7 @@ const SHORT_OF_MEMORY: &[&str] = &[
 ];
 
 #[test]
-fn a_field_beyond_the_machine_is_refused_by_check_config_sim_and_survey() {
+fn a_field_beyond_the_machine_is_refused_by_check_config_sim_mission_and_survey() {
     // 30,000 x 30,000 tiled cells: the mean and variances alone outgrow the machine.
     let dir = scratch("fit", "big");
     let config = big_config(&dir, 30_000, "representation = \"tiled\"\n");
@@ -97,11 +97,20 @@ fn a_field_beyond_the_machine_is_refused_by_check_config_sim_and_survey() {
         .unwrap();
     assert_refused(&o, 30_000, SHORT_OF_MEMORY);
     assert!(o.stdout.is_empty(), "a refused config is not printed");
-    assert!(stderr(&o).contains("tiled map"), "{}", stderr(&o));
+    // check-config estimates a mission: one snapshot of mean and variances is 14 GB.
+    assert!(
+        stderr(&o).contains("shared memory `snapshot` written"),
+        "{}",
+        stderr(&o)
+    );
     let poses = dir.join("p.csv");
     std::fs::write(&poses, "x,y,altitude\n0,0,4\n").unwrap();
     let poses = poses.to_string_lossy().into_owned();
-    for (command, args) in [("sim", vec![]), ("survey", vec!["--poses", poses.as_str()])] {
+    for (command, args) in [
+        ("sim", vec![]),
+        ("mission", vec![]),
+        ("survey", vec!["--poses", poses.as_str()]),
+    ] {
         assert_command_refused(command, &config, &args, &dir, (30_000, SHORT_OF_MEMORY));
     }
     std::fs::remove_dir_all(&dir).ok();

@@ -305,7 +305,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(ok_p, "{err_p}");
     assert!(err_p.contains("refused snapshot"), "{err_p}");
     assert!(err_p.contains("value 1607 = NaN is not finite"), "{err_p}");
-    assert!(err_p.contains("2 snapshots refused"), "{err_p}");
+    assert!(err_p.contains("2 snapshots and 0 windows refused"), "{err_p}");
     let stale = terrain_node::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
     assert!(terrain_node::bus::domain_files(&dom).is_empty());
@@ -472,4 +472,131 @@ fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
     assert!(log.contains("format version 9"), "{log}");
     let _ = std::fs::remove_dir_all(&state);
     let _ = terrain_node::bus::close_domain(&dom);
+}
+
+/// On a tiled map fusion answers a planner's window request once its map holds the frames asked
+/// for, with the window's mean and covariance exactly as the map has them; a request repeated
+/// while it waits is answered once; an oversized, off-map or foreign request is refused and
+/// named, and fusion carries on.
+#[test]
+fn fusion_answers_window_requests_and_refuses_hostile_ones() {
+    use terrain_msgs::{WindowHeader, WindowRequest};
+    let dom = domain("w");
+    let dir = std::env::temp_dir().join(format!("tipp-window-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
+        .unwrap()
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
+    let path = dir.join("tiled.toml");
+    std::fs::write(
+        &path,
+        format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n"),
+    )
+    .unwrap();
+    let config = Config::load(&path).unwrap();
+    let grid = Grid::from_config(&config.grid);
+    let fusion = spawn("fusion", path.to_str().unwrap(), &dom, &[]);
+    let answers = {
+        let bus = Bus::new(&dom, "test", Sizing::mission(&config)).unwrap();
+        let _wake = terrain_node::open_wake(&bus).unwrap();
+        let batches =
+            slice_publisher(&bus.measurements().unwrap(), "test", grid.cells(), true).unwrap();
+        let requests = stream_publisher(&bus.window_requests().unwrap(), "test").unwrap();
+        let windows = subscriber(&bus.windows().unwrap(), "test").unwrap();
+        let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
+        let request_service = bus.window_requests().unwrap();
+        wait_for("fusion to subscribe", 60.0, || {
+            subscribers(&request_service) >= 1
+        });
+        let good = WindowRequest {
+            contract: CONTRACT_VERSION,
+            plan: 1,
+            frames_required: 1,
+            row: 2,
+            col: 3,
+            rows: 10,
+            cols: 10,
+            ..Default::default()
+        };
+        for r in [
+            WindowRequest {
+                rows: 16,
+                cols: 16,
+                row: 0,
+                col: 0,
+                ..good
+            },
+            WindowRequest { row: 12, ..good },
+            WindowRequest {
+                contract: 99,
+                ..good
+            },
+            WindowRequest {
+                plan: 5,
+                frames_required: 5,
+                ..good
+            },
+            good,
+            good,
+        ] {
+            requests.send_copy(r).unwrap();
+        }
+        terrain_node::wake_peers();
+        let truth = GroundTruth::from_config(&config, 4).unwrap();
+        let mut camera = Camera::new(
+            SensorModel::from_config(&config.sensor),
+            config.sensor.noise_model,
+            4,
+        );
+        let batch = camera.capture(&grid, &truth.values, 1.0, 2.0, 5.0);
+        let wire: Vec<WireMeasurement> =
+            batch.iter().map(terrain_processes::convert::wire).collect();
+        // After the requests: they wait for this frame.
+        std::thread::sleep(Duration::from_millis(200));
+        send_batch(&batches, header(0, wire.len()), &wire);
+        let mut got: Vec<(WindowHeader, Vec<f64>)> = Vec::new();
+        wait_for("the window", 60.0, || {
+            while let Some(s) = windows.receive().unwrap() {
+                got.push((*s.user_header(), s.payload().to_vec()));
+            }
+            !got.is_empty()
+        });
+        // Anything more (the repeat, the one waiting on frame 5) would come at once.
+        std::thread::sleep(Duration::from_millis(300));
+        while let Some(s) = windows.receive().unwrap() {
+            got.push((*s.user_header(), s.payload().to_vec()));
+        }
+        let mut map = terrain_mapping::field_map(&config, Par::Seq).unwrap();
+        map.fuse(&batch).unwrap();
+        let terrain_mapping::FieldMap::Tiled(map) = map else {
+            panic!("the config is tiled");
+        };
+        let (mean, cov) = map.window((2, 3), (10, 10));
+        assert_eq!(
+            got.len(),
+            1,
+            "{:?}",
+            got.iter().map(|g| g.0).collect::<Vec<_>>()
+        );
+        let (h, payload) = &got[0];
+        assert_eq!((h.plan, h.next_frame, h.frames_fused), (1, 1, 1));
+        assert_eq!([h.row, h.col, h.rows, h.cols], [2, 3, 10, 10]);
+        assert_eq!(&payload[..100], &mean[..]);
+        assert_eq!(&payload[100..], &cov[..]);
+        done(&status_pub);
+        got.len()
+    };
+    let (ok, err) = finish(fusion);
+    assert!(ok, "{err}");
+    assert_eq!(answers, 1);
+    for want in [
+        "refused window request: window request: rows x cols = 16 x 16: more cells than",
+        "refused window request: window request: row + rows = 12 + 10",
+        "refused window request: window request: contract version 99",
+        "window 10 x 10 at (2, 3) for plan 1 sent",
+    ] {
+        assert!(err.contains(want), "fusion log lacks `{want}`:\n{err}");
+    }
+    assert!(terrain_node::bus::close_domain(&dom).is_empty());
+    std::fs::remove_dir_all(&dir).unwrap();
 }

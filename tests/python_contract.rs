@@ -32,7 +32,7 @@ fn the_python_mirrors_match_the_rust_contract() {
     let o = check(&terrain_msgs::layout::contract_json(), &dir);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
-        text(&o).contains("contract ok: 12 payloads, 12 services"),
+        text(&o).contains("contract ok: 14 payloads, 14 services"),
         "{}",
         text(&o)
     );

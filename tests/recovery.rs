@@ -141,6 +141,35 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
     let text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap() + extra;
     let config = d.join("quick.toml");
     std::fs::write(&config, text).unwrap();
+    kill_each_role(&d, &config, &["map_mean.npy", "map_cov.npy"]);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// The same on a tiled map, whose planner waits on fusion for every window: fusion killed
+/// while a window is asked for is asked again, and the recorder rebuilds the same blocks.
+#[test]
+fn every_process_killed_mid_mission_on_a_tiled_map_is_restarted_and_nothing_is_lost() {
+    let _serial = one_at_a_time();
+    let d = scratch("tiled");
+    let extra = "\n[pipeline]\nstartup_timeout_s = 30\n\n[mapping]\nrepresentation = \"tiled\"\n";
+    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
+        .unwrap()
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n")
+        + extra;
+    let config = d.join("tiled.toml");
+    std::fs::write(&config, text).unwrap();
+    kill_each_role(
+        &d,
+        &config,
+        &["map_mean.npy", "map_var.npy", "map_cov_blocks.npy"],
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// Flies `config` once, then once per role with that role killed at a random frame (and once
+/// with fusion aborting between journal and report): every run records what the first did.
+fn kill_each_role(d: &Path, config: &Path, maps: &[&str]) {
+    let config = config.to_path_buf();
     let baseline = d.join("baseline");
     let m = Mission::start(&[], &config, &baseline);
     let (ok, log) = m.finish();
@@ -174,7 +203,7 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
             "{role} was not restarted:\n{log}"
         );
         only_restart(&out, role, &log);
-        for f in ["map_mean.npy", "map_cov.npy"] {
+        for f in maps {
             let worst = worst_difference(&npy(&out.join(f)), &npy(&baseline.join(f)));
             assert!(worst <= 1e-9, "{role} killed: {f} differs by {worst}");
         }
@@ -224,7 +253,6 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
     assert!(log.contains("aborting before its report"), "{log}");
     only_restart(&out, "fusion", &log);
     same_record(&out, &baseline, "abort after journal");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 /// `role` was restarted once, and nothing else was.

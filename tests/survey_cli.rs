@@ -374,9 +374,9 @@ fn a_hectare_survey_writes_a_tiled_map_that_numpy_reads() {
 }
 
 #[test]
-fn the_pipeline_refuses_a_tiled_map_and_a_dense_map_refuses_a_hectare() {
+fn bench_and_stress_refuse_a_tiled_map_and_a_dense_map_refuses_a_hectare() {
     let d = scratch("field-refusals");
-    for (command, extra) in [("mission", &[][..]), ("bench", &["--trials", "1"][..])] {
+    for (command, extra) in [("bench", &["--trials", "1"][..]), ("stress", &[][..])] {
         let o = bin()
             .arg(command)
             .args(extra)
@@ -389,7 +389,7 @@ fn the_pipeline_refuses_a_tiled_map_and_a_dense_map_refuses_a_hectare() {
         assert!(!o.status.success());
         assert_eq!(
             stderr(&o).trim(),
-            "error: mapping.representation = \"tiled\": this command needs the dense map; sim, survey and replay run on a tiled one",
+            "error: mapping.representation = \"tiled\": this command needs the dense map; mission, sim, survey and replay run on a tiled one",
             "{command}"
         );
         assert!(!d.join(command).exists());

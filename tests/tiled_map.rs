@@ -171,3 +171,82 @@ fn cmaes_plans_on_windows_of_a_tiled_map() {
     assert!(worst < 1e-3, "{worst}");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// A tiled map through the whole pipeline: fusion publishes mean and variances, the planner
+/// picks its window from them and asks fusion for that window's covariance, the recorder
+/// rebuilds the blocks from the recorded measurements. In lockstep the run equals `sim`'s file
+/// for file, bit for bit, and no shared memory is left behind.
+#[test]
+fn a_tiled_lockstep_mission_equals_sim() {
+    let d = common::scratch("terrain-tiled", "pipeline");
+    // 10-cell windows on the 16 x 16 quick map: the global stage has somewhere to move.
+    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
+        .unwrap()
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
+    let text = format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n");
+    let config = d.join("tiled.toml");
+    std::fs::write(&config, text).unwrap();
+    for planner in ["lattice", "cmaes"] {
+        let (m, s) = (
+            d.join(format!("m-{planner}")),
+            d.join(format!("s-{planner}")),
+        );
+        let args = ["--planner", planner, "--seed", "4"];
+        let o = common::run_config("mission", &args, &config, &m);
+        assert!(o.status.success(), "{planner}: {}", stderr(&o));
+        let o = sim(&config, &args, &s);
+        assert!(o.status.success(), "{planner}: {}", stderr(&o));
+        for f in [
+            "map_mean.npy",
+            "map_var.npy",
+            "map_cov_index.npy",
+            "map_cov_blocks.npy",
+            "measurements.csv",
+            "trajectory.csv",
+            "metrics.csv",
+        ] {
+            assert!(
+                std::fs::read(m.join(f)).unwrap() == std::fs::read(s.join(f)).unwrap(),
+                "{planner}: {f} differs between mission and sim"
+            );
+        }
+        let procs = common::json(&m.join("processes.json"));
+        let domain = procs["domain"].as_str().unwrap();
+        let left = terrain_node::bus::domain_files(domain);
+        assert!(left.is_empty(), "{left:?}");
+        let log = std::fs::read_to_string(m.join("logs/recorder.log")).unwrap();
+        assert!(log.contains("equal to fusion's"), "{log}");
+        // One window per plan, and the global stage moved it.
+        let log = std::fs::read_to_string(m.join("logs/fusion.log")).unwrap();
+        let windows: std::collections::BTreeSet<&str> = log
+            .lines()
+            .filter_map(|l| l.split("window 10 x 10 at ").nth(1)?.split(" for").next())
+            .collect();
+        let plans = rows(&m.join("plans.csv")).len();
+        assert_eq!(log.matches("window 10 x 10 at").count(), plans, "{log}");
+        assert!(windows.len() >= 2, "{planner}: windows at {windows:?}");
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// The hectare field flies through the pipeline and writes a run directory numpy reads.
+#[test]
+fn a_hectare_mission_flies_through_the_pipeline() {
+    let d = common::scratch("terrain-tiled", "hectare-mission");
+    let out = d.join("run");
+    let args = ["--planner", "lattice", "--budget-s", "120"];
+    let o = common::run_config(
+        "mission",
+        &args,
+        &root().join("configs/field-1ha.toml"),
+        &out,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = common::json(&out.join("summary.json"));
+    assert_eq!(summary["command"], "mission");
+    assert_eq!(summary["pipeline"]["batches_refused_by_fusion"], 0);
+    let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+    assert!(frames.len() >= 20, "{}", frames.len());
+    check_rundir(&out);
+    std::fs::remove_dir_all(&d).unwrap();
+}

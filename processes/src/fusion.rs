@@ -9,7 +9,12 @@
 //! the journal's later records and carries on: every acknowledged batch is in the map exactly
 //! once. It also replays frame reports from its journal to a restarted recorder.
 //!
-//! Subscribes `measurements`, `status`; publishes `frames`, `snapshot`, `ack`, `status`.
+//! On a tiled map (`mapping.representation = "tiled"`) the snapshot is the mean and the
+//! variances, a planner's window request is answered with that window's dense covariance, and
+//! no checkpoint is written: a restart re-fuses the whole journal.
+//!
+//! Subscribes `measurements`, `status` (and `window_request`); publishes `frames`, `snapshot`,
+//! `ack`, `status` (and `window`).
 
 use crate::convert::{measurements, shape};
 use crate::durable::{LogWriter, read_log, read_state, write_state};
@@ -21,11 +26,12 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 use terrain_config::Config;
-use terrain_mapping::{GaussianMap, Measurement, Par, prior_map};
+use terrain_mapping::{FieldMap, GaussianMap, Measurement, Par, field_map};
 use terrain_msgs::{
     AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, MapShape, Role,
-    SnapshotHeader, StatusEvent, WireMeasurement, ack, decode_batch, measurement_f64s,
-    measurement_from_f64s, status,
+    SnapshotHeader, StatusEvent, WindowHeader, WindowRequest, WireMeasurement, ack,
+    check_window_request, decode_batch, measurement_f64s, measurement_from_f64s, snapshot_layout,
+    status,
 };
 use terrain_node::bus::{Pub, Sub, slice_publisher, stream_publisher, subscriber};
 use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
@@ -41,7 +47,9 @@ const LONG_ABOUT: &str = "Subscribes `measurements` and `status`; publishes \
                   pipeline.gap_timeout_s, for a missing one); a batch that breaks the contract \
                   (version, count, block outside the map, NaN value, variance <= 0) is refused \
                   whole, logged with the field and value, and counted; a batch seen before is \
-                  dropped. With --state-dir: journal and checkpoints, restored on restart.";
+                  dropped. With --state-dir: journal and checkpoints, restored on restart. \
+                  On a tiled map the snapshot is mean then variances, and `window_request`s \
+                  are answered on `window` (the window's mean, then its covariance).";
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
     terrain_node::main_common("terrain-fusion", ABOUT, LONG_ABOUT, args, run)
@@ -133,10 +141,15 @@ struct Ports {
     frames: Pub<[f64], FrameHeader>,
     snapshots: Pub<[f64], SnapshotHeader>,
     acks: Pub<AckEvent>,
+    /// Tiled maps only.
+    windows: Option<WindowPorts>,
 }
 
+/// The planner's window requests and fusion's answers.
+type WindowPorts = (Sub<WindowRequest>, Pub<[f64], WindowHeader>);
+
 struct Fusion {
-    map: GaussianMap,
+    map: FieldMap,
     seq: Sequence,
     version: u64,
     epoch: u64,
@@ -155,14 +168,25 @@ struct Fusion {
 
 impl Fusion {
     fn snapshot(&mut self, ports: &Ports) -> anyhow::Result<()> {
-        let grid = self.map.grid;
+        let grid = self.map.grid();
         let n = grid.cells();
-        let frames_fused = self.map.frames_fused;
-        let (mean, cov) = self.map.mean_and_covariance();
-        let mut sample = ports.snapshots.loan_slice_uninit(n + n * n)?;
+        let frames_fused = self.map.frames_fused();
+        // A tiled map publishes its variances; its covariance goes out by windows.
+        let variances;
+        let (layout, mean, second) = match &mut self.map {
+            FieldMap::Dense(m) => {
+                let (mean, cov) = m.mean_and_covariance();
+                (snapshot_layout::DENSE, mean, cov)
+            }
+            FieldMap::Tiled(m) => {
+                variances = m.variances();
+                (snapshot_layout::TILED, &m.mean[..], &variances[..])
+            }
+        };
+        let mut sample = ports.snapshots.loan_slice_uninit(n + second.len())?;
         *sample.user_header_mut() = SnapshotHeader {
             contract: CONTRACT_VERSION,
-            _reserved: 0,
+            layout,
             version: self.version,
             frames_fused,
             next_frame: self.seq.next_frame,
@@ -179,12 +203,55 @@ impl Fusion {
             published_ns: 0,
             prior_build_s: self.prior_build_s,
         };
-        let mut sample = sample.write_from_fn(|i| if i < n { mean[i] } else { cov[i - n] });
+        let mut sample = sample.write_from_fn(|i| if i < n { mean[i] } else { second[i - n] });
         // Stamped once the payload is written: readers measure the hand-over alone.
         sample.user_header_mut().published_ns = monotonic_ns();
         sample.send()?;
         terrain_node::wake_peers();
         self.version += 1;
+        Ok(())
+    }
+
+    /// Answers a planner's window request with the window's mean and dense covariance.
+    fn window(&self, ports: &Ports, r: &WindowRequest) -> anyhow::Result<()> {
+        let (FieldMap::Tiled(m), Some((_, windows))) = (&self.map, &ports.windows) else {
+            return Ok(());
+        };
+        let (origin, size) = (
+            (r.row as usize, r.col as usize),
+            (r.rows as usize, r.cols as usize),
+        );
+        let (mean, cov) = m.window(origin, size);
+        let w = mean.len();
+        let mut sample = windows.loan_slice_uninit(w + cov.len())?;
+        *sample.user_header_mut() = WindowHeader {
+            contract: CONTRACT_VERSION,
+            _reserved: 0,
+            plan: r.plan,
+            // The snapshot of this state is the one published last.
+            snapshot_version: self.version.saturating_sub(1),
+            frames_fused: m.frames_fused,
+            next_frame: self.seq.next_frame,
+            epoch: self.epoch,
+            row: r.row,
+            col: r.col,
+            rows: r.rows,
+            cols: r.cols,
+            capture_ns: self.seq.last_capture_ns,
+            published_ns: 0,
+        };
+        let mut sample = sample.write_from_fn(|i| if i < w { mean[i] } else { cov[i - w] });
+        sample.user_header_mut().published_ns = monotonic_ns();
+        sample.send()?;
+        terrain_node::wake_peers();
+        tracing::info!(
+            "fusion: window {} x {} at ({}, {}) for plan {} sent",
+            r.rows,
+            r.cols,
+            r.row,
+            r.col,
+            r.plan
+        );
         Ok(())
     }
 
@@ -249,7 +316,7 @@ impl Fusion {
             capture_ns: header.capture_ns,
             update_s,
             measurements,
-            mean: self.map.mean.clone(),
+            mean: self.map.mean().to_vec(),
             variances,
         };
         self.journal(&record)?;
@@ -260,7 +327,7 @@ impl Fusion {
             );
             std::process::abort();
         }
-        publish_report(ports, &record, self.map.cells())?;
+        publish_report(ports, &record, self.map.grid().cells())?;
         self.snapshot(ports)?;
         self.ack(ports, ack::FUSED, header.frame)?;
         self.since_checkpoint += 1;
@@ -282,16 +349,19 @@ impl Fusion {
         })
     }
 
+    /// A dense map's checkpoint; a tiled map is restored from its journal alone (re-fusing a
+    /// frame costs milliseconds, writing its blocks would cost more than the frames since).
     fn write_checkpoint(&mut self) -> anyhow::Result<()> {
         let journal_records = self.journal_end();
-        let (Some(path), Some(_)) = (&self.checkpoint, &self.journal) else {
+        let (Some(path), Some(_), FieldMap::Dense(map)) =
+            (&self.checkpoint, &self.journal, &mut self.map)
+        else {
             return Ok(());
         };
         let t0 = Instant::now();
-        let grid = self.map.grid;
-        let (frames_fused, measurements_fused) =
-            (self.map.frames_fused, self.map.measurements_fused);
-        let (mean, cov) = self.map.mean_and_covariance();
+        let grid = map.grid;
+        let (frames_fused, measurements_fused) = (map.frames_fused, map.measurements_fused);
+        let (mean, cov) = map.mean_and_covariance();
         let c = Checkpoint {
             rows: grid.rows as u64,
             cols: grid.cols as u64,
@@ -408,18 +478,26 @@ fn restore(
     config: &Config,
     dir: &Path,
     fsync: bool,
-) -> anyhow::Result<(GaussianMap, Sequence, u64, Journal, f64)> {
+) -> anyhow::Result<(FieldMap, Sequence, u64, Journal, f64)> {
     let t0 = Instant::now();
     let (journal, contents) =
         LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, fsync)?;
     let numbered = Numbered::from(contents.records);
     let (first, end) = (numbered.first, numbered.end());
     let records = numbered.records;
-    let mut map = prior_map(config, Par::Seq)?;
+    let mut map = field_map(config, Par::Seq)?;
     let prior_build_s = t0.elapsed().as_secs_f64();
-    let grid = map.grid;
+    let grid = map.grid();
     let n = grid.cells();
+    let dense = matches!(map, FieldMap::Dense(_));
     let checkpoint = match read_state::<Checkpoint>(&dir.join(CHECKPOINT_FILE), CHECKPOINT_KIND) {
+        // A tiled map writes none; one found is another config's.
+        Ok(Some(_)) if !dense => {
+            tracing::error!(
+                "fusion: ignoring a dense map's checkpoint: this map is tiled; rebuilding from the prior and the whole journal"
+            );
+            None
+        }
         Ok(Some(c))
             if c.rows == grid.rows as u64
                 && c.cols == grid.cols as u64
@@ -460,7 +538,7 @@ fn restore(
             m.mean = c.mean;
             m.frames_fused = c.frames_fused;
             m.measurements_fused = c.measurements_fused;
-            map = m;
+            map = FieldMap::Dense(m);
             (
                 c.sequence,
                 c.snapshot_version,
@@ -489,8 +567,10 @@ fn restore(
                     anyhow::anyhow!("journal record {k} (frame {frame}) does not fuse: {e}")
                 })?;
                 // As live: every fused frame was followed by a snapshot, which mirrors P.
-                map.covariance();
-                if map.mean != *mean {
+                if let FieldMap::Dense(m) = &mut map {
+                    m.covariance();
+                }
+                if map.mean() != &mean[..] {
                     anyhow::bail!(
                         "journal record {k} (frame {frame}): re-fusing gives another mean than recorded: the journal does not belong to this config"
                     );
@@ -516,7 +596,7 @@ fn restore(
     }
     tracing::info!(
         "fusion: restored {} frames ({} journal records, {} from the checkpoint) in {:.2} s; next frame {}",
-        map.frames_fused,
+        map.frames_fused(),
         end,
         first + from as u64,
         t0.elapsed().as_secs_f64(),
@@ -584,6 +664,10 @@ struct FusionProcess {
     batches: Sub<[WireMeasurement], BatchHeader>,
     shape: MapShape,
     held: BTreeMap<u64, (BatchHeader, Vec<WireMeasurement>)>,
+    /// Window requests waiting for the frames they require.
+    window_requests: Vec<WindowRequest>,
+    /// Cells of the largest window the `window` service holds.
+    window_cells: usize,
     gap_since: Option<Instant>,
     gap_timeout: Duration,
     grace: Duration,
@@ -595,16 +679,34 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
     let (map, seq, version, journal, prior_build_s) = open_map(config, node.state.as_deref())?;
     // A restore held the prior, the checkpoint and the journal at once.
     terrain_node::memory::release_freed();
-    let n = map.grid.cells();
+    let n = map.grid().cells();
     let bus = &node.bus;
+    let windows = match map {
+        FieldMap::Dense(_) => None,
+        FieldMap::Tiled(_) => Some((
+            subscriber(&bus.window_requests()?, "window_request")?,
+            slice_publisher(
+                &bus.windows()?,
+                "window",
+                bus.sizing.max_len(terrain_msgs::Service::Window),
+                true,
+            )?,
+        )),
+    };
     let mut p = FusionProcess {
-        shape: shape(&map.grid),
+        shape: shape(&map.grid()),
         batches: subscriber(&bus.measurements()?, "measurements")?,
         ports: Ports {
             // Mean, variances and at most one measurement per cell.
             frames: slice_publisher(&bus.frames()?, "frames", (2 + MEASUREMENT_F64S) * n, true)?,
-            snapshots: slice_publisher(&bus.snapshots()?, "snapshot", n + n * n, false)?,
+            snapshots: slice_publisher(
+                &bus.snapshots()?,
+                "snapshot",
+                bus.sizing.max_len(terrain_msgs::Service::Snapshot),
+                false,
+            )?,
             acks: stream_publisher(&bus.acks()?, "ack")?,
+            windows,
         },
         f: Fusion {
             map,
@@ -621,6 +723,8 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             fsync,
         },
         held: BTreeMap::new(),
+        window_requests: Vec::new(),
+        window_cells: node.bus.sizing.window_cells,
         gap_since: None,
         gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
@@ -645,7 +749,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
 fn open_map(
     config: &Config,
     state: Option<&Path>,
-) -> anyhow::Result<(GaussianMap, Sequence, u64, Option<Journal>, f64)> {
+) -> anyhow::Result<(FieldMap, Sequence, u64, Option<Journal>, f64)> {
     Ok(match state {
         Some(dir) => {
             let (m, s, v, j, p) = restore(config, dir, config.pipeline.fsync)?;
@@ -653,7 +757,7 @@ fn open_map(
         }
         None => {
             let t0 = Instant::now();
-            let m = prior_map(config, Par::Seq)?;
+            let m = field_map(config, Par::Seq)?;
             (m, Sequence::default(), 0, None, t0.elapsed().as_secs_f64())
         }
     })
@@ -675,7 +779,7 @@ impl FusionProcess {
         f.write_checkpoint()?;
         tracing::info!(
             "fusion: {} frames fused, {} batches refused, {} skipped, {} duplicates dropped",
-            f.map.frames_fused,
+            f.map.frames_fused(),
             f.seq.rejected,
             f.seq.skipped,
             f.seq.duplicates
@@ -777,6 +881,26 @@ impl Process for FusionProcess {
             }
             break;
         }
+        // Window requests, each answered once the map holds the frames it requires.
+        if let Some((requests, _)) = &ports.windows {
+            while let Some(r) = requests.receive()? {
+                let r = *r.payload();
+                match check_window_request(&r, &self.shape, self.window_cells) {
+                    // A request sent again (the planner heard fusion restart) is answered once.
+                    Ok(()) if self.window_requests.contains(&r) => {}
+                    Ok(()) => self.window_requests.push(r),
+                    Err(e) => tracing::error!("fusion: refused window request: {e}"),
+                }
+            }
+        }
+        let next = f.seq.next_frame;
+        let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.window_requests)
+            .into_iter()
+            .partition(|r| r.frames_required <= next);
+        self.window_requests = waiting;
+        for r in &ready {
+            f.window(ports, r)?;
+        }
         // Hands the newest snapshot (history 1) to subscribers that connected since.
         ports.snapshots.update_connections()?;
         Ok(Flow::Wait)
@@ -809,7 +933,7 @@ mod tests {
         let (journal, _) =
             LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, false).unwrap();
         let mut f = Fusion {
-            map: prior_map(&config, Par::Seq).unwrap(),
+            map: field_map(&config, Par::Seq).unwrap(),
             seq: Sequence::default(),
             version: 1,
             epoch: 0,
@@ -822,7 +946,7 @@ mod tests {
             checkpoint_every: every,
             fsync: false,
         };
-        let grid = f.map.grid;
+        let grid = f.map.grid();
         for frame in 0..frames {
             let x = 2.0 + (frame % 7) as f64 * 3.0;
             let batch = camera.capture(&grid, &truth.values, x, 10.0, 8.0 + (frame % 3) as f64);
@@ -839,7 +963,7 @@ mod tests {
                     .iter()
                     .map(|m| measurement_f64s(&crate::convert::wire(m)))
                     .collect(),
-                mean: f.map.mean.clone(),
+                mean: f.map.mean().to_vec(),
                 variances: f.map.variances(),
             };
             f.journal(&record).unwrap();
@@ -877,9 +1001,12 @@ mod tests {
         let config =
             Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/quick.toml"))
                 .unwrap();
-        let (mut restored, seq, version, journal, _) = restore(&config, &dir, false).unwrap();
-        assert_eq!(restored.mean, f.map.mean);
-        assert_eq!(restored.covariance(), f.map.covariance());
+        let (restored, seq, version, journal, _) = restore(&config, &dir, false).unwrap();
+        let (FieldMap::Dense(mut restored), FieldMap::Dense(map)) = (restored, &mut f.map) else {
+            panic!("the quick config is dense");
+        };
+        assert_eq!(restored.mean, map.mean);
+        assert_eq!(restored.covariance(), map.covariance());
         assert_eq!(seq, f.seq);
         assert_eq!(version, f.version);
         assert_eq!(journal.first, 33);

@@ -156,9 +156,6 @@ pub struct MissionReport {
 /// state folder `<state root>/<domain>` (mode 0700) and records in it who owns the domain,
 /// before anything of the domain exists in shared memory.
 pub fn run_mission(args: &MissionArgs) -> anyhow::Result<MissionReport> {
-    if args.config.mapping.representation != terrain_config::Representation::Dense {
-        anyhow::bail!("{}", terrain_mapping::PriorError::NotDense);
-    }
     writable_run_dir(&args.out)?;
     let root = state_root(&args.config.pipeline)?;
     for found in clean(&root, false) {

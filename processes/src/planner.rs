@@ -6,7 +6,12 @@
 //! executor restarted, or this planner did) gets the same plan again, and a restarted recorder
 //! gets all of them. A restarted planner resumes from the newest snapshot (history 1).
 //!
-//! Subscribes `plan_request`, `snapshot`, `status`; publishes `plan`, `status`.
+//! On a tiled map the snapshot holds mean and variances only: the planner picks the window to
+//! plan on from them (the global stage, as `sim` does), asks fusion for that window's dense
+//! covariance (`window_request`) and plans on the answer (`window`), again read in place.
+//!
+//! Subscribes `plan_request`, `snapshot`, `status` (and `window`); publishes `plan`, `status`
+//! (and `window_request`).
 
 use crate::convert::shape;
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
@@ -16,14 +21,16 @@ use std::time::Instant;
 use terrain_config::Config;
 use terrain_mapping::{Grid, SensorModel};
 use terrain_msgs::{
-    MapShape, PlanHeader, PlanParts, PlanRequest, Role, Service, SnapshotHeader, StatusEvent,
-    check_contract, decode_snapshot, encode_plan, status,
+    CONTRACT_VERSION, MapShape, PlanHeader, PlanParts, PlanRequest, Role, Service, SnapshotHeader,
+    StatusEvent, WindowHeader, WindowRequest, check_contract, decode_snapshot,
+    decode_tiled_snapshot, decode_window, encode_plan, status,
 };
-use terrain_node::bus::{Pub, SnapshotSample, Sub, slice_publisher, subscriber};
+use terrain_node::bus::{Pub, SnapshotSample, Sub, slice_publisher, stream_publisher, subscriber};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 use terrain_planning::objective::MapView;
 use terrain_planning::planner::ReplanSettings;
 // Mission policy, shared with `terrain-ipp sim`.
+use terrain_mission::field::{local_stage, window_for};
 use terrain_mission::{PlannerChoice, plan_step, replan_settings};
 
 #[derive(Debug, Parser)]
@@ -51,12 +58,19 @@ struct Latest {
     sub: Sub<[f64], SnapshotHeader>,
     sample: Option<SnapshotSample>,
     refused: u64,
+    /// The map is tiled: snapshots are mean and variances.
+    tiled: bool,
 }
 
 impl Latest {
     fn refresh(&mut self, grid: &MapShape) -> anyhow::Result<()> {
         while let Some(s) = self.sub.receive()? {
-            match decode_snapshot(s.user_header(), s.payload(), grid) {
+            let decoded = if self.tiled {
+                decode_tiled_snapshot(s.user_header(), s.payload(), grid)
+            } else {
+                decode_snapshot(s.user_header(), s.payload(), grid)
+            };
+            match decoded {
                 // A non-finite mean or covariance would make every objective NaN.
                 Ok(_) if let Some(i) = s.payload().iter().position(|v| !v.is_finite()) => {
                     self.refused += 1;
@@ -107,6 +121,19 @@ fn send_plan(
     Ok(())
 }
 
+/// A window of a tiled map asked of fusion, and the plan request it is for.
+struct Awaiting {
+    request: PlanRequest,
+    received: Instant,
+    window: WindowRequest,
+}
+
+/// The tiled map's ports: requests to fusion, its windows.
+struct WindowPorts {
+    requests: Pub<WindowRequest>,
+    windows: Sub<[f64], WindowHeader>,
+}
+
 struct Planner<'a> {
     config: &'a Config,
     args: &'a PlannerArgs,
@@ -122,6 +149,10 @@ struct Planner<'a> {
     published: BTreeMap<u64, PlanRecord>,
     log: Option<LogWriter>,
     pending: Option<(PlanRequest, Instant)>,
+    /// Tiled maps only.
+    window_ports: Option<WindowPorts>,
+    awaiting: Option<Awaiting>,
+    refused_windows: u64,
 }
 
 pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -143,10 +174,21 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
             sub: subscriber(&bus.snapshots()?, "snapshot")?,
             sample: None,
             refused: 0,
+            tiled: bus.sizing.tiled,
         },
         published: BTreeMap::new(),
         log: None,
         pending: None,
+        window_ports: if bus.sizing.tiled {
+            Some(WindowPorts {
+                requests: stream_publisher(&bus.window_requests()?, "window_request")?,
+                windows: subscriber(&bus.windows()?, "window")?,
+            })
+        } else {
+            None
+        },
+        awaiting: None,
+        refused_windows: 0,
     };
     if let Some(dir) = &node.state {
         p.restore(&dir.join("plans.bin"))?;
@@ -155,8 +197,9 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
     let outcome = terrain_node::run(&mut node, &mut p)?;
     if outcome == Outcome::Done {
         tracing::info!(
-            "planner: mission over, {} snapshots refused",
-            p.latest.refused
+            "planner: mission over, {} snapshots and {} windows refused",
+            p.latest.refused,
+            p.refused_windows
         );
     }
     Ok(outcome)
@@ -193,12 +236,47 @@ impl Planner<'_> {
         }
     }
 
-    /// Plans for `request` on the newest snapshot and publishes the plan.
+    /// Plans for `request` on the newest snapshot and publishes the plan; on a tiled map, asks
+    /// fusion for the window to plan on instead.
     fn answer(&mut self, request: PlanRequest, received: Instant) -> anyhow::Result<()> {
         let shape = shape(&self.grid);
         let Some(snapshot) = self.latest.sample.as_ref() else {
             anyhow::bail!("plan {}: no snapshot to plan on", request.plan);
         };
+        if let Some(ports) = &self.window_ports {
+            let (mean, variances) =
+                decode_tiled_snapshot(snapshot.user_header(), snapshot.payload(), &shape)?;
+            // The map the window was chosen on, or a later one: in lockstep that is every frame
+            // the request requires; in realtime the planner never waits for frames.
+            let frames_required = snapshot.user_header().next_frame;
+            // The global stage, as `sim` runs it.
+            let w = window_for(
+                self.config,
+                &self.grid,
+                mean,
+                variances,
+                self.settings.objective.threshold,
+                request.start,
+            );
+            let window = WindowRequest {
+                contract: CONTRACT_VERSION,
+                _reserved: 0,
+                plan: request.plan,
+                frames_required,
+                row: w.row as u64,
+                col: w.col as u64,
+                rows: w.rows as u64,
+                cols: w.cols as u64,
+            };
+            ports.requests.send_copy(window)?;
+            terrain_node::wake_peers();
+            self.awaiting = Some(Awaiting {
+                request,
+                received,
+                window,
+            });
+            return Ok(());
+        }
         let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape)?;
         let version = snapshot.user_header().version;
         let capture_ns = snapshot.user_header().capture_ns;
@@ -207,7 +285,7 @@ impl Planner<'_> {
             mean,
             cov,
         };
-        let (mut header, payload, duration) = make_plan(
+        let planned = make_plan(
             self.config,
             self.args.planner,
             &self.settings,
@@ -218,6 +296,54 @@ impl Planner<'_> {
             version,
             self.max_plan_values,
         )?;
+        self.publish(request, received, planned, version, capture_ns)
+    }
+
+    /// Plans on fusion's answer to the window asked for (read in place) and publishes the plan.
+    fn answer_window(
+        &mut self,
+        a: Awaiting,
+        h: &WindowHeader,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> anyhow::Result<()> {
+        let w = terrain_mission::field::Window {
+            row: h.row as usize,
+            col: h.col as usize,
+            rows: h.rows as usize,
+            cols: h.cols as usize,
+        };
+        let (grid, settings) = local_stage(self.config, &self.grid, &self.sensor, &w);
+        let planned = make_plan(
+            self.config,
+            self.args.planner,
+            &settings,
+            MapView { grid, mean, cov },
+            &self.sensor,
+            &a.request,
+            self.args.common.seed,
+            h.snapshot_version,
+            self.max_plan_values,
+        )?;
+        self.publish(
+            a.request,
+            a.received,
+            planned,
+            h.snapshot_version,
+            h.capture_ns,
+        )
+    }
+
+    /// Publishes a plan made for `request` on snapshot `version`, and keeps it.
+    fn publish(
+        &mut self,
+        request: PlanRequest,
+        received: Instant,
+        (mut header, payload, duration): (PlanHeader, Vec<f64>, f64),
+        version: u64,
+        capture_ns: u64,
+    ) -> anyhow::Result<()> {
+        let shape = shape(&self.grid);
         // What fusion published meanwhile.
         self.latest.refresh(&shape)?;
         header.snapshot_newest = self
@@ -252,6 +378,20 @@ impl Planner<'_> {
 
 impl Process for Planner<'_> {
     fn on_status(&mut self, _node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
+        // A restarted fusion has lost the window request it had not answered (its first start,
+        // incarnation 0, can be read late, after a request already went out).
+        if s.kind == status::STARTED
+            && s.sender() == Some(Role::Fusion)
+            && s.incarnation > 0
+            && let (Some(a), Some(ports)) = (&self.awaiting, &self.window_ports)
+        {
+            ports.requests.send_copy(a.window)?;
+            terrain_node::wake_peers();
+            tracing::info!(
+                "planner: fusion restarted; window for plan {} asked again",
+                a.window.plan
+            );
+        }
         if s.kind == status::STARTED && s.sender() == Some(Role::Recorder) {
             // Only the plans it lacks (`plan`: the first not on its record): the executor reads
             // the same stream, and a whole mission's plans at once would fill its buffer.
@@ -270,7 +410,16 @@ impl Process for Planner<'_> {
         while let Some(r) = self.requests.receive()? {
             let r = *r.payload();
             match check_contract("plan request", r.contract) {
-                Ok(()) => self.pending = Some((r, Instant::now())),
+                // The request a window is awaited for, again (the executor restarted): the
+                // window still comes. Any other replaces it.
+                Ok(())
+                    if self.awaiting.as_ref().is_some_and(|a| {
+                        a.request.plan == r.plan && a.request.start == r.start
+                    }) => {}
+                Ok(()) => {
+                    self.awaiting = None;
+                    self.pending = Some((r, Instant::now()));
+                }
                 Err(e) => tracing::error!("planner: refused request: {e}"),
             }
         }
@@ -284,6 +433,9 @@ impl Process for Planner<'_> {
             self.pending = None;
             return Ok(Flow::Again);
         }
+        if let Some(flow) = self.take_window()? {
+            return Ok(flow);
+        }
         self.latest.refresh(&shape(&self.grid))?;
         let ready = match (&self.pending, self.args.common.clock) {
             (Some((r, _)), Clock::Lockstep) => self.latest.covers(r.frames_required),
@@ -296,6 +448,50 @@ impl Process for Planner<'_> {
             return Ok(Flow::Again);
         }
         Ok(Flow::Wait)
+    }
+}
+
+impl Planner<'_> {
+    /// Plans on the window fusion sent for the request waiting on one. Windows asked for
+    /// earlier (by a predecessor, or for a request since replaced) are dropped; one that breaks
+    /// the contract is refused and logged, and the planner goes on waiting.
+    fn take_window(&mut self) -> anyhow::Result<Option<Flow>> {
+        loop {
+            let Some(ports) = &self.window_ports else {
+                return Ok(None);
+            };
+            let Some(sample) = ports.windows.receive()? else {
+                return Ok(None);
+            };
+            let Some(a) = &self.awaiting else {
+                continue;
+            };
+            let h = *sample.user_header();
+            let asked = &a.window;
+            if [h.plan, h.row, h.col, h.rows, h.cols]
+                != [asked.plan, asked.row, asked.col, asked.rows, asked.cols]
+                || h.next_frame < asked.frames_required
+            {
+                tracing::debug!(
+                    "planner: window for plan {} dropped: not the one awaited",
+                    h.plan
+                );
+                continue;
+            }
+            let (mean, cov) = match decode_window(&h, sample.payload(), asked, &shape(&self.grid)) {
+                Ok(v) => v,
+                Err(e) => {
+                    self.refused_windows += 1;
+                    tracing::error!("planner: refused window: {e}");
+                    continue;
+                }
+            };
+            let a = self.awaiting.take().expect("checked above");
+            self.answer_window(a, &h, mean, cov)?;
+            drop(sample);
+            terrain_node::memory::release_freed();
+            return Ok(Some(Flow::Again));
+        }
     }
 }
 

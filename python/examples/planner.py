@@ -139,6 +139,12 @@ class Planner:
             except SnapshotError as e:
                 print(f"planner.py: refused snapshot: {e}", file=sys.stderr)
                 continue
+            if s.tiled:
+                s.release()
+                raise SystemExit(
+                    "planner.py: the map is tiled (mapping.representation); this example plans on "
+                    "the dense covariance only"
+                )
             if s.header.rows != self.model.rows or s.header.cols != self.model.cols:
                 print(f"planner.py: refused snapshot: {s.header.rows} x {s.header.cols} map", file=sys.stderr)
                 s.release()

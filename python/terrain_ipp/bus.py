@@ -13,7 +13,14 @@ import time
 import iceoryx2 as iox2
 import numpy as np
 
-from .contract import CONTRACT_VERSION, STATUS, SnapshotHeader, StatusEvent, service_name
+from .contract import (
+    CONTRACT_VERSION,
+    SNAPSHOT_LAYOUT,
+    STATUS,
+    SnapshotHeader,
+    StatusEvent,
+    service_name,
+)
 
 # A peer creating a service on a loaded machine may take longer than iceoryx2's default second.
 CREATION_TIMEOUT_S = 5
@@ -80,7 +87,9 @@ class Snapshot:
 
     ``mean`` (rows x cols) and ``cov`` (n x n) are read-only numpy arrays over the sample's
     shared memory: nothing is copied, and they are valid only while this object is held (call
-    ``release`` or drop it to give the sample back; a subscriber may hold two at once).
+    ``release`` or drop it to give the sample back; a subscriber may hold two at once). A tiled
+    map's snapshot (``header.layout`` = SNAPSHOT_LAYOUT.TILED) holds the variances instead of
+    the covariance: ``cov`` is None and ``variance`` reads them.
     """
 
     def __init__(self, sample):
@@ -92,12 +101,16 @@ class Snapshot:
                 f"snapshot header `contract` is {h.contract}, this reader speaks {CONTRACT_VERSION}"
             )
         n = h.rows * h.cols
+        if h.layout not in (SNAPSHOT_LAYOUT.DENSE, SNAPSHOT_LAYOUT.TILED):
+            raise SnapshotError(f"snapshot header `layout` is {h.layout}: neither dense (0) nor tiled (1)")
+        self.tiled = h.layout == SNAPSHOT_LAYOUT.TILED
+        want = 2 * n if self.tiled else n + n * n
         # The sample header counts the slice's elements (the binding's Slice.len() is in bytes).
         count = sample.header.number_of_elements
-        if n == 0 or count != n + n * n:
+        if n == 0 or count != want:
             raise SnapshotError(
                 f"snapshot payload has {count} values; `rows` {h.rows} x `cols` {h.cols} "
-                f"needs {n + n * n}"
+                f"needs {want}"
             )
         payload = sample.payload()
         values = (ctypes.c_double * count).from_address(payload.as_ptr())
@@ -105,19 +118,23 @@ class Snapshot:
         flat.flags.writeable = False
         self.address = payload.as_ptr()
         self.mean = flat[:n].reshape(h.rows, h.cols)
-        self.cov = flat[n:].reshape(n, n)
+        self._variances = flat[n:].reshape(h.rows, h.cols) if self.tiled else None
+        self.cov = None if self.tiled else flat[n:].reshape(n, n)
 
     @property
     def variance(self):
-        """The variance map (rows x cols): a strided view of the covariance's diagonal."""
+        """The variance map (rows x cols): a strided view of the covariance's diagonal, or a
+        tiled map's variances."""
+        if self.tiled:
+            return self._variances
         return np.diagonal(self.cov).reshape(self.header.rows, self.header.cols)
 
     def trace(self):
-        return float(np.trace(self.cov))
+        return float(self.variance.sum()) if self.tiled else float(np.trace(self.cov))
 
     def release(self):
         """Gives the sample back to fusion; the arrays must not be used after this."""
-        self.mean = self.cov = None
+        self.mean = self.cov = self._variances = None
         if self._sample is not None:
             self._sample.delete()
             self._sample = None

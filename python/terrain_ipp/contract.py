@@ -8,7 +8,7 @@ mirror here against the layout the Rust crate prints, so a drift fails the test 
 
 import ctypes
 
-CONTRACT_VERSION = 4
+CONTRACT_VERSION = 5
 SERVICE_PREFIX = "terrain-ipp"
 SERVICE_ROOT = f"{SERVICE_PREFIX}/v{CONTRACT_VERSION}"
 
@@ -25,6 +25,8 @@ SERVICES = (
     "tracking",
     "executor_report",
     "images",
+    "window_request",
+    "window",
     "wake",
 )
 
@@ -68,6 +70,8 @@ STATUS = Codes(
 )
 ENDING = Codes(BUDGET=0, PILOT=1, LINK_LOST=2, INTERRUPTED=3)
 EXECUTOR_KIND = Codes(SIM=0, MAVLINK=1, IMAGES=2)
+# SnapshotHeader.layout: mean then covariance (dense), or mean then variances (tiled).
+SNAPSHOT_LAYOUT = Codes(DENSE=0, TILED=1)
 ROLE = Codes(
     ingest=1, fusion=2, planner=3, executor=4, recorder=5, probe=6, launcher=7, stress=8
 )
@@ -158,11 +162,12 @@ class ImageHeader(Payload):
 
 
 class SnapshotHeader(Payload):
-    """Header of a map snapshot; payload: mean (n) then the covariance (n x n, row-major)."""
+    """Header of a map snapshot; payload: mean (n) then the covariance (n x n, row-major), or on
+    a tiled map (``layout`` = SNAPSHOT_LAYOUT.TILED) mean (n) then variances (n)."""
 
     _fields_ = [
         ("contract", u32),
-        ("_reserved", u32),
+        ("layout", u32),
         ("version", u64),
         ("frames_fused", u64),
         ("next_frame", u64),
@@ -178,6 +183,41 @@ class SnapshotHeader(Payload):
         ("capture_ns", u64),
         ("published_ns", u64),
         ("prior_build_s", f64),
+    ]
+
+
+class WindowRequest(Payload):
+    """A planner's request for the dense mean and covariance of a window of a tiled map."""
+
+    _fields_ = [
+        ("contract", u32),
+        ("_reserved", u32),
+        ("plan", u64),
+        ("frames_required", u64),
+        ("row", u64),
+        ("col", u64),
+        ("rows", u64),
+        ("cols", u64),
+    ]
+
+
+class WindowHeader(Payload):
+    """Fusion's window; payload: its mean (w) then covariance (w x w, row-major)."""
+
+    _fields_ = [
+        ("contract", u32),
+        ("_reserved", u32),
+        ("plan", u64),
+        ("snapshot_version", u64),
+        ("frames_fused", u64),
+        ("next_frame", u64),
+        ("epoch", u64),
+        ("row", u64),
+        ("col", u64),
+        ("rows", u64),
+        ("cols", u64),
+        ("capture_ns", u64),
+        ("published_ns", u64),
     ]
 
 
@@ -294,6 +334,8 @@ PAYLOADS = (
     FrameHeader,
     ImageHeader,
     SnapshotHeader,
+    WindowRequest,
+    WindowHeader,
     PlanRequest,
     PlanHeader,
     AckEvent,

@@ -446,6 +446,12 @@ fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
     let images = (config.executor.kind == ExecutorKind::Images)
         .then(|| bus.images())
         .transpose()?;
+    // A tiled map's planner asks fusion for windows: both ends must be up.
+    let windows = bus
+        .sizing
+        .tiled
+        .then(|| Ok::<_, anyhow::Error>((bus.window_requests()?, bus.windows()?)))
+        .transpose()?;
     let captures = bus.captures()?;
     let measurements = bus.measurements()?;
     let frames = bus.frames()?;
@@ -476,6 +482,16 @@ fn wait_for_pipeline(node: &Node, config: &Config) -> anyhow::Result<bool> {
             ("executor_report", subscribers(&reports), 1),
             ("snapshot", subscribers(&snapshots), 3),
             ("images", images.as_ref().map_or(1, subscribers), 1),
+            (
+                "window_request",
+                windows.as_ref().map_or(1, |w| subscribers(&w.0)),
+                1,
+            ),
+            (
+                "window",
+                windows.as_ref().map_or(1, |w| subscribers(&w.1)),
+                1,
+            ),
         ];
         if last_report.elapsed() > Duration::from_secs(5) {
             last_report = std::time::Instant::now();

@@ -71,6 +71,30 @@ impl MeasurementsFile {
         Ok(me)
     }
 
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The header and the rows of `ranges`, in that order, as the file will hold them after
+    /// [`Self::finish`]; the file itself is left as it is.
+    pub fn rows_in_order(&mut self, ranges: &[Rows]) -> anyhow::Result<Vec<u8>> {
+        self.file
+            .flush()
+            .with_context(|| format!("write {}", self.path.display()))?;
+        let mut out = header().into_bytes();
+        for r in ranges {
+            let at = out.len();
+            out.resize(at + r.len as usize, 0);
+            self.file.seek(SeekFrom::Start(r.at))?;
+            self.file
+                .read_exact(&mut out[at..])
+                .with_context(|| format!("read {} at byte {}", self.path.display(), r.at))?;
+        }
+        // Appends go on at the end.
+        self.file.seek(SeekFrom::Start(self.len))?;
+        Ok(out)
+    }
+
     /// Appends one frame's rows; synced to disk when durable records are.
     pub fn append(&mut self, text: &str) -> anyhow::Result<Rows> {
         if let Err(e) = self.file.write_all(text.as_bytes()) {
@@ -153,9 +177,17 @@ mod tests {
         drop(f);
         let mut f = MeasurementsFile::open(&path, c.end(), false).unwrap();
         let b = f.append("1,b\n").unwrap();
-        f.finish(&[a, b, c]).unwrap();
+        // Read in frame order without touching the file; appends still go to its end.
+        let ordered = f.rows_in_order(&[a, b, c]).unwrap();
+        assert_eq!(
+            String::from_utf8(ordered).unwrap(),
+            format!("{MEASUREMENTS_HEADER}\n0,a\n1,b\n2,c\n")
+        );
+        let d2 = f.append("4,d\n").unwrap();
+        assert_eq!(d2.at, b.end());
+        f.finish(&[a, b, c, d2]).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
-        assert_eq!(text, format!("{MEASUREMENTS_HEADER}\n0,a\n1,b\n2,c\n"));
+        assert_eq!(text, format!("{MEASUREMENTS_HEADER}\n0,a\n1,b\n2,c\n4,d\n"));
         std::fs::remove_dir_all(&d).unwrap();
     }
 

@@ -18,16 +18,16 @@ use clap::Parser;
 use measurements::{MeasurementsFile, Rows};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
-use terrain_config::{Config, ExecutorKind};
+use terrain_config::{Config, ExecutorKind, Representation};
 use terrain_mapping::metrics::{self, MapMetrics};
 use terrain_mapping::{FieldMap, GaussianMap, Grid, Measurement};
 use terrain_mission::{PlanStep, PlannerChoice};
 use terrain_msgs::{
     ExecutorReport, FrameHeader, MapShape, PlanHeader, PlanParts, Role, SnapshotHeader,
     StatusEvent, TrackingSample, check_contract, decode_frame, decode_plan, decode_snapshot,
-    executor_kind, status,
+    decode_tiled_snapshot, executor_kind, status,
 };
 use terrain_node::bus::{SnapshotSample, Sub, subscriber, subscribers};
 use terrain_node::{Clock, CommonArgs, Flow, Node, Outcome, Process};
@@ -391,6 +391,8 @@ struct Recorder<'a> {
     config: &'a Config,
     grid: Grid,
     shape: MapShape,
+    /// Snapshots are mean and variances (`mapping.representation = "tiled"`).
+    tiled: bool,
     truth: GroundTruth,
     threshold: f64,
     /// Taken when the run directory is written.
@@ -420,6 +422,7 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         config,
         grid,
         shape: shape(&grid),
+        tiled: config.mapping.representation == Representation::Tiled,
         truth: GroundTruth::from_config(config, args.common.seed)?,
         threshold: config.metrics.interesting_threshold,
         run_dir: Some(run_dir),
@@ -574,7 +577,18 @@ impl Recorder<'_> {
         }
         while let Some(s) = self.snapshots.receive()? {
             let h = *s.user_header();
-            let (mean, cov) = match decode_snapshot(&h, s.payload(), &self.shape) {
+            let decoded = if self.tiled {
+                decode_tiled_snapshot(&h, s.payload(), &self.shape)
+                    .map(|(mean, variances)| (mean, variances.to_vec()))
+            } else {
+                decode_snapshot(&h, s.payload(), &self.shape).map(|(mean, cov)| {
+                    (
+                        mean,
+                        terrain_mapping::fusion::diagonal(cov, self.grid.cells()),
+                    )
+                })
+            };
+            let (mean, variances) = match decoded {
                 Ok(v) => v,
                 Err(e) => {
                     self.r.refused += 1;
@@ -583,7 +597,6 @@ impl Recorder<'_> {
                 }
             };
             if h.version == 0 && h.epoch == 0 {
-                let variances = terrain_mapping::fusion::diagonal(cov, self.grid.cells());
                 let m = metrics::compute(mean, &variances, &self.truth.values, self.threshold);
                 self.r.prior = Some(m);
             }
@@ -733,11 +746,54 @@ impl Process for Recorder<'_> {
     }
 }
 
+/// A tiled map's covariance never crosses the bus whole: the recorder fuses the recorded
+/// measurements (`measurements.csv`, in frame order, exact f64) into the same prior with the
+/// same filter, which gives fusion's map bit for bit, and checks that against the final
+/// snapshot's mean and variances.
+fn rebuild_tiled(
+    config: &Config,
+    csv: &Path,
+    rows: &[u8],
+    mean: &[f64],
+    variances: &[f64],
+) -> anyhow::Result<FieldMap> {
+    let t0 = std::time::Instant::now();
+    let mut map = terrain_mapping::field_map(config, terrain_mapping::Par::Seq)?;
+    let frames = terrain_record::rundir::read_measurements_from(rows, csv)?;
+    for f in &frames {
+        map.fuse(&f.batch).map_err(|e| {
+            anyhow::anyhow!(
+                "recorder: frame {} of {} does not fuse again: {e}",
+                f.frame,
+                csv.display()
+            )
+        })?;
+    }
+    let ours = map.variances();
+    let differs = |a: &[f64], b: &[f64]| a.iter().zip(b).position(|(x, y)| x != y);
+    if let Some(i) = differs(map.mean(), mean).or_else(|| differs(&ours, variances)) {
+        anyhow::bail!(
+            "recorder: the map rebuilt from {} frames of recorded measurements differs from fusion's final snapshot at cell {i} (mean {} against {}, variance {} against {}): fusion did not fuse what it reported",
+            frames.len(),
+            map.mean()[i],
+            mean[i],
+            ours[i],
+            variances[i]
+        );
+    }
+    tracing::info!(
+        "recorder: tiled map rebuilt from {} frames in {:.2} s, equal to fusion's",
+        frames.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(map)
+}
+
 fn finish(
     args: &RecorderArgs,
     config: &Config,
     run_dir: RunDir,
-    csv: MeasurementsFile,
+    mut csv: MeasurementsFile,
     mut r: Record,
     truth: GroundTruth,
     grid: Grid,
@@ -746,20 +802,33 @@ fn finish(
     let snapshot = r.final_map.take().expect("finish with the final map");
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
-    let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;
-    let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
-    map.mean = mean.to_vec();
+    let ranges: Vec<Rows> = r.frames.values().map(|f| f.rows).collect();
+    let map = if config.mapping.representation == Representation::Tiled {
+        let (mean, variances) =
+            decode_tiled_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;
+        // Read in place: the file is put in frame order only once the map is known good, so
+        // a recorder restarted after a refusal finds its rows where its journal says.
+        let rows = csv.rows_in_order(&ranges)?;
+        rebuild_tiled(config, csv.path(), &rows, mean, variances)?
+    } else {
+        let (mean, cov) =
+            decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;
+        let mut map = GaussianMap::new(grid, 0.0, cov.to_vec());
+        map.mean = mean.to_vec();
+        FieldMap::Dense(map)
+    };
     drop(snapshot);
+    csv.finish(&ranges)?;
     let prior_build_s = r.prior_build_s;
     // The prior snapshot can be overwritten by a newer one before it is read (the snapshot
     // service keeps only the newest): then rebuild the same prior here.
     let prior_metrics = match r.prior {
         Some(m) => m,
         None => {
-            let prior = terrain_mapping::prior_map(config, terrain_mapping::Par::Seq)?;
+            let prior = terrain_mapping::field_map(config, terrain_mapping::Par::Seq)?;
             let variances = prior.variances();
             metrics::compute(
-                &prior.mean,
+                prior.mean(),
                 &variances,
                 &truth.values,
                 config.metrics.interesting_threshold,
@@ -767,8 +836,6 @@ fn finish(
         }
     };
     let opts_coeffs = config.planning.polynomial_coeffs;
-    let ranges: Vec<Rows> = r.frames.values().map(|f| f.rows).collect();
-    csv.finish(&ranges)?;
     let mut record = MissionRecord::new(
         args.planner,
         args.common.seed,
@@ -860,7 +927,7 @@ fn finish(
         record.plan(plan, end);
     }
     record.executor(executor_record(config, &r, mission_time_s, ended));
-    let mut outcome = record.finish(FieldMap::Dense(map), mission_time_s);
+    let mut outcome = record.finish(map, mission_time_s);
     let extra = serde_json::json!({
         "clock": args.common.clock.name(),
         "speed": args.common.speed,

@@ -396,8 +396,57 @@ impl Footprint {
                 )
             })
             .collect();
+        // The window a planner plans on over a tiled map, with its copies.
+        let window_planner = || {
+            let w = cfg
+                .planning
+                .field_window_cells
+                .min(cfg.grid.rows.max(cfg.grid.cols)) as u128;
+            let window = (w * w).pow(2) * F64;
+            let boxes = if 2 * window * 2 <= PLANNER_BOXES_MAX_BYTES {
+                copies::PLANNER_BOXES * window
+            } else {
+                0
+            };
+            part(
+                "planner: the window's covariance and its copies",
+                (copies::PLANNER + 1) * window + boxes,
+            )
+        };
         let mut f = Footprint::default();
         match workload {
+            Workload::Mission if tiled => {
+                f.memory.push(part("fusion: tiled map", tiled_memory));
+                f.memory.push(window_planner());
+                f.memory
+                    .push(part("recorder: the tiled map rebuilt", tiled_memory));
+                // Never compacted on a tiled map, and read whole by a restarted fusion.
+                f.memory.push(part(
+                    "fusion: its journal read back after a restart",
+                    frames_n * journal_frame_bytes(cfg),
+                ));
+                f.memory.push(part(
+                    "recorder: the recorded measurements, read back to rebuild the map",
+                    frames_n * cells_per_frame(cfg) * (MEASUREMENT_ROW_BYTES + 6 * F64),
+                ));
+                f.memory
+                    .push(part("process code and buffers", 5 * PROCESS_BASE_BYTES));
+                f.shared_memory = shm;
+                f.shared_resident = resident;
+                f.memory.extend(f.shared_resident.iter().cloned());
+                f.state_dir = vec![
+                    // A tiled map is restored from its journal alone: it is never compacted.
+                    part(
+                        "fusion journal and ingest outbox",
+                        frames_n * (journal_frame_bytes(cfg) + 6 * cells_per_frame(cfg) * F64),
+                    ),
+                    part(
+                        "recorder and executor logs",
+                        frames_n * RECORD_FRAME_BYTES + 4 * n * F64,
+                    ),
+                ];
+                f.run_dir = run_dir(1);
+            }
             Workload::Mission | Workload::Stress { .. } => {
                 f.memory.push(part(
                     "fusion: covariance and checkpoint copies",
@@ -438,21 +487,8 @@ impl Footprint {
                 }
             }
             Workload::Sim if tiled => {
-                let w = cfg
-                    .planning
-                    .field_window_cells
-                    .min(cfg.grid.rows.max(cfg.grid.cols)) as u128;
-                let window = (w * w).pow(2) * F64;
-                let boxes = if 2 * window * 2 <= PLANNER_BOXES_MAX_BYTES {
-                    copies::PLANNER_BOXES * window
-                } else {
-                    0
-                };
                 f.memory.push(part("tiled map", tiled_memory));
-                f.memory.push(part(
-                    "planner: the window's covariance and its copies",
-                    (copies::PLANNER + 1) * window + boxes,
-                ));
+                f.memory.push(window_planner());
                 f.memory
                     .push(part("process code and buffers", PROCESS_BASE_BYTES));
                 f.run_dir = run_dir(1);

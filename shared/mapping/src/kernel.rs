@@ -78,7 +78,7 @@ pub enum PriorError {
     )]
     NotPositiveDefinite { index: usize },
     #[error(
-        "mapping.representation = \"tiled\": this command needs the dense map; sim, survey and replay run on a tiled one"
+        "mapping.representation = \"tiled\": this command needs the dense map; mission, sim, survey and replay run on a tiled one"
     )]
     NotDense,
 }

@@ -88,6 +88,14 @@ impl FieldMap {
         }
     }
 
+    /// Batches fused so far.
+    pub fn frames_fused(&self) -> u64 {
+        match self {
+            FieldMap::Dense(m) => m.frames_fused,
+            FieldMap::Tiled(m) => m.frames_fused,
+        }
+    }
+
     /// Fuses one frame; on error the map is unchanged.
     pub fn fuse(&mut self, batch: &[Measurement]) -> Result<(), FusionError> {
         match self {

@@ -132,6 +132,42 @@ pub fn choose_window(
     }
 }
 
+/// The window a replan from `position` plans on, as the config sets the global stage
+/// (`planning.field_window_cells`, `planning.max_speed_mps`): what `sim` and the pipeline's
+/// planner both call.
+pub fn window_for(
+    config: &terrain_config::Config,
+    grid: &Grid,
+    mean: &[f64],
+    variances: &[f64],
+    threshold: Option<f64>,
+    position: [f64; 3],
+) -> Window {
+    choose_window(
+        grid,
+        mean,
+        variances,
+        threshold,
+        position,
+        config.planning.field_window_cells,
+        config.planning.max_speed_mps,
+    )
+}
+
+/// The local stage on window `w` of `grid`: the window's own grid and the planner's settings
+/// within it (lattice, search box and trajectory check kept to the window's bounds).
+pub fn local_stage(
+    config: &terrain_config::Config,
+    grid: &Grid,
+    sensor: &terrain_mapping::SensorModel,
+    w: &Window,
+) -> (Grid, terrain_planning::planner::ReplanSettings) {
+    let wgrid = w.grid(grid);
+    let bounds = w.bounds(grid, &crate::settings::flight_bounds(config));
+    let settings = crate::settings::replan_settings_within(config, &wgrid, sensor, bounds);
+    (wgrid, settings)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

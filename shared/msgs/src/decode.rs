@@ -3,7 +3,7 @@
 
 use crate::{
     BatchHeader, CONTRACT_VERSION, FrameHeader, ImageHeader, MEASUREMENT_F64S, PlanHeader,
-    SnapshotHeader, WireMeasurement,
+    SnapshotHeader, WindowHeader, WindowRequest, WireMeasurement, snapshot_layout,
 };
 
 /// A message that breaks the contract.
@@ -293,11 +293,59 @@ pub fn decode_snapshot<'a>(
     payload: &'a [f64],
     grid: &MapShape,
 ) -> Result<(&'a [f64], &'a [f64]), WireError> {
-    check_contract("snapshot", header.contract)?;
     let n = grid.cells();
+    snapshot_checks(header, payload, grid, snapshot_layout::DENSE, n + n * n)?;
+    Ok(payload.split_at(n))
+}
+
+/// A tiled map's snapshot: its mean and variances (every variance finite and > 0).
+pub fn decode_tiled_snapshot<'a>(
+    header: &SnapshotHeader,
+    payload: &'a [f64],
+    grid: &MapShape,
+) -> Result<(&'a [f64], &'a [f64]), WireError> {
+    let n = grid.cells();
+    snapshot_checks(header, payload, grid, snapshot_layout::TILED, 2 * n)?;
+    let (mean, variances) = payload.split_at(n);
+    if let Some(i) = variances.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+        return Err(WireError::Field {
+            what: "snapshot",
+            field: format!("variance of cell {i}"),
+            value: variances[i].to_string(),
+            reason: "must be finite and > 0",
+        });
+    }
+    Ok((mean, variances))
+}
+
+fn snapshot_checks(
+    header: &SnapshotHeader,
+    payload: &[f64],
+    grid: &MapShape,
+    layout: u32,
+    want_len: usize,
+) -> Result<(), WireError> {
+    check_contract("snapshot", header.contract)?;
+    if header.layout != layout {
+        let name = |l: u32| match l {
+            snapshot_layout::DENSE => "dense",
+            snapshot_layout::TILED => "tiled",
+            _ => "unknown",
+        };
+        return Err(WireError::Field {
+            what: "snapshot",
+            field: "layout".into(),
+            value: format!("{} ({})", header.layout, name(header.layout)),
+            reason: if layout == snapshot_layout::DENSE {
+                "this map is dense (mapping.representation), expected 0"
+            } else {
+                "this map is tiled (mapping.representation), expected 1"
+            },
+        });
+    }
     if header.rows != grid.rows as u64
         || header.cols != grid.cols as u64
-        || payload.len() != n + n * n
+        || payload.len() != want_len
     {
         return Err(WireError::SnapshotSize {
             rows: header.rows,
@@ -305,10 +353,98 @@ pub fn decode_snapshot<'a>(
             len: payload.len(),
             want_rows: grid.rows,
             want_cols: grid.cols,
-            want_len: n + n * n,
+            want_len,
         });
     }
-    Ok(payload.split_at(n))
+    Ok(())
+}
+
+/// A window request fits the map (at least one cell, within its rows and columns) and holds
+/// at most `max_cells` cells (what the `window` service is sized for).
+pub fn check_window_request(
+    r: &WindowRequest,
+    grid: &MapShape,
+    max_cells: usize,
+) -> Result<(), WireError> {
+    const WHAT: &str = "window request";
+    check_contract(WHAT, r.contract)?;
+    window_on_map(WHAT, [r.row, r.col, r.rows, r.cols], grid)?;
+    // Within the map, so the product cannot overflow.
+    if r.rows * r.cols > max_cells as u64 {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: "rows x cols".into(),
+            value: format!("{} x {}", r.rows, r.cols),
+            reason: "more cells than the window service holds (planning.field_window_cells squared)",
+        });
+    }
+    Ok(())
+}
+
+fn window_on_map(
+    what: &'static str,
+    [row, col, rows, cols]: [u64; 4],
+    grid: &MapShape,
+) -> Result<(), WireError> {
+    let axis = |start: u64, extent: u64, limit: usize, field: &'static str| {
+        if extent == 0 || start.checked_add(extent).is_none_or(|e| e > limit as u64) {
+            Err(WireError::Field {
+                what,
+                field: field.into(),
+                value: format!("{start} + {extent}"),
+                reason: if field == "row + rows" {
+                    "the window must hold a row and end within the map's rows"
+                } else {
+                    "the window must hold a column and end within the map's columns"
+                },
+            })
+        } else {
+            Ok(())
+        }
+    };
+    axis(row, rows, grid.rows, "row + rows")?;
+    axis(col, cols, grid.cols, "col + cols")
+}
+
+/// Fusion's answer to `request`: the window's mean and covariance. The window must be the one
+/// asked for, and the payload hold w + w^2 finite values.
+pub fn decode_window<'a>(
+    header: &WindowHeader,
+    payload: &'a [f64],
+    request: &WindowRequest,
+    grid: &MapShape,
+) -> Result<(&'a [f64], &'a [f64]), WireError> {
+    const WHAT: &str = "window";
+    check_contract(WHAT, header.contract)?;
+    let geometry = [header.row, header.col, header.rows, header.cols];
+    window_on_map(WHAT, geometry, grid)?;
+    let asked = [request.row, request.col, request.rows, request.cols];
+    if header.plan != request.plan || geometry != asked {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: "plan, row, col, rows, cols".into(),
+            value: format!("{}, {geometry:?}", header.plan),
+            reason: "not the window asked for",
+        });
+    }
+    let w = (header.rows * header.cols) as usize;
+    if payload.len() != w + w * w {
+        return Err(WireError::Length {
+            what: WHAT,
+            field: "rows x cols (mean, then covariance)",
+            header: (w + w * w) as u64,
+            payload: payload.len(),
+        });
+    }
+    if let Some(i) = payload.iter().position(|v| !v.is_finite()) {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: format!("value {i}"),
+            value: payload[i].to_string(),
+            reason: "must be finite",
+        });
+    }
+    Ok(payload.split_at(w))
 }
 
 /// A frame report's payload, checked.

@@ -131,7 +131,7 @@ pub fn layouts() -> Vec<Layout> {
         }),
         layout!(SnapshotHeader {
             contract,
-            _reserved,
+            layout,
             version,
             frames_fused,
             next_frame,
@@ -147,6 +147,31 @@ pub fn layouts() -> Vec<Layout> {
             capture_ns,
             published_ns,
             prior_build_s
+        }),
+        layout!(WindowRequest {
+            contract,
+            _reserved,
+            plan,
+            frames_required,
+            row,
+            col,
+            rows,
+            cols
+        }),
+        layout!(WindowHeader {
+            contract,
+            _reserved,
+            plan,
+            snapshot_version,
+            frames_fused,
+            next_frame,
+            epoch,
+            row,
+            col,
+            rows,
+            cols,
+            capture_ns,
+            published_ns
         }),
         layout!(PlanRequest {
             contract,
@@ -248,6 +273,7 @@ pub fn codes() -> Vec<(&'static str, Vec<(&'static str, u32)>)> {
             PAUSED, RESUMED, RECORDED),
         group!(ending: BUDGET, PILOT, LINK_LOST, INTERRUPTED),
         group!(executor_kind: SIM, MAVLINK, IMAGES),
+        group!(snapshot_layout: DENSE, TILED),
         ("role", roles),
     ]
 }

@@ -18,7 +18,7 @@
 //! | `capture` | [`CaptureEvent`] | executor -> ingest |
 //! | `measurements` | [`BatchHeader`] + `[WireMeasurement]` | ingest -> fusion, recorder |
 //! | `frames` | [`FrameHeader`] + `[f64]` (mean, variances, 6 per measurement) | fusion -> recorder |
-//! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major) | fusion -> planner, executor, recorder |
+//! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major; on a tiled map mean, then variances) | fusion -> planner, executor, recorder |
 //! | `plan_request` | [`PlanRequest`] | executor -> planner |
 //! | `plan` | [`PlanHeader`] + `[f64]` (waypoints, lattice waypoints, segment durations, coefficients) | planner -> executor, recorder |
 //! | `ack` | [`AckEvent`] | fusion -> ingest |
@@ -26,6 +26,8 @@
 //! | `tracking` | [`TrackingSample`] | executor -> recorder |
 //! | `executor_report` | [`ExecutorReport`] | executor -> recorder |
 //! | `images` | [`ImageHeader`] + `[u8]` (pixels) | a camera driver (the `images` executor) -> ingest; only in image mode |
+//! | `window_request` | [`WindowRequest`] | planner -> fusion; only on a tiled map |
+//! | `window` | [`WindowHeader`] + `[f64]` (the window's mean, then covariance row-major) | fusion -> planner; only on a tiled map |
 //! | `wake` | an iceoryx2 event service (no payload) | every publisher -> every waiting process |
 //!
 //! # Quality of service
@@ -79,7 +81,7 @@ pub use decode::*;
 pub use payload::*;
 
 /// Bumped whenever a payload's layout or meaning changes; part of every service name.
-pub const CONTRACT_VERSION: u32 = 4;
+pub const CONTRACT_VERSION: u32 = 5;
 
 /// First part of every service name.
 pub const SERVICE_PREFIX: &str = "terrain-ipp";
@@ -99,12 +101,16 @@ pub enum Service {
     ExecutorReport,
     /// Camera images, in image mode only.
     Images,
+    /// A planner's window requests, on a tiled map only.
+    WindowRequest,
+    /// Fusion's windows, on a tiled map only.
+    Window,
     /// An event service, not a stream: publishers notify it so that waiting peers wake.
     Wake,
 }
 
 impl Service {
-    pub const ALL: [Service; 12] = [
+    pub const ALL: [Service; 14] = [
         Service::Capture,
         Service::Measurements,
         Service::Frames,
@@ -116,6 +122,8 @@ impl Service {
         Service::Tracking,
         Service::ExecutorReport,
         Service::Images,
+        Service::WindowRequest,
+        Service::Window,
         Service::Wake,
     ];
 
@@ -133,6 +141,8 @@ impl Service {
             Service::Tracking => "tracking",
             Service::ExecutorReport => "executor_report",
             Service::Images => "images",
+            Service::WindowRequest => "window_request",
+            Service::Window => "window",
             Service::Wake => "wake",
         }
     }

@@ -108,13 +108,25 @@ pub struct ImageHeader {
 /// f64 values per measurement in a frame report.
 pub const MEASUREMENT_F64S: usize = 6;
 
-/// Header of a map snapshot; payload: mean (n) then the full covariance (n x n, row-major).
+/// How a snapshot's payload is laid out ([`SnapshotHeader::layout`]), as
+/// `mapping.representation` says.
+pub mod snapshot_layout {
+    /// Mean (n), then the full covariance (n x n, row-major).
+    pub const DENSE: u32 = 0;
+    /// Mean (n), then the variances (n): a tiled map's covariance never crosses the bus whole;
+    /// a planner asks fusion for the window it plans on (`window_request`, `window`).
+    pub const TILED: u32 = 1;
+}
+
+/// Header of a map snapshot; payload as [`snapshot_layout`] says: mean then covariance (dense),
+/// or mean then variances (tiled).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("terrain_ipp::SnapshotHeader")]
 pub struct SnapshotHeader {
     pub contract: u32,
-    pub _reserved: u32,
+    /// [`snapshot_layout::DENSE`] or [`snapshot_layout::TILED`].
+    pub layout: u32,
     /// 0 for the prior, +1 per published snapshot (restarts at 0 when fusion restarts without
     /// a state directory; with one it continues where it left off, from its checkpoint and journal).
     pub version: u64,
@@ -157,6 +169,47 @@ pub struct PlanRequest {
     pub start: [f64; 3],
     pub frames_required: u64,
     pub remaining_budget_s: f64,
+}
+
+/// A planner asks fusion for the dense mean and covariance of a window of a tiled map: cells
+/// `row .. row + rows` by `col .. col + cols`, once `frames_required` frames are handled.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::WindowRequest")]
+pub struct WindowRequest {
+    pub contract: u32,
+    pub _reserved: u32,
+    /// The plan the window is for (echoed in the answer).
+    pub plan: u64,
+    pub frames_required: u64,
+    pub row: u64,
+    pub col: u64,
+    pub rows: u64,
+    pub cols: u64,
+}
+
+/// Fusion's answer to a [`WindowRequest`]; payload: the window's mean (w = rows x cols, the
+/// window's cells row-major), then its covariance (w x w, row-major).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("terrain_ipp::WindowHeader")]
+pub struct WindowHeader {
+    pub contract: u32,
+    pub _reserved: u32,
+    pub plan: u64,
+    /// The map's state: the version of the newest snapshot published, and its counters.
+    pub snapshot_version: u64,
+    pub frames_fused: u64,
+    pub next_frame: u64,
+    pub epoch: u64,
+    pub row: u64,
+    pub col: u64,
+    pub rows: u64,
+    pub cols: u64,
+    /// Capture time of the newest fused frame (0 for the prior).
+    pub capture_ns: u64,
+    /// When the window was sent, its payload already written (monotonic ns).
+    pub published_ns: u64,
 }
 
 /// Length of [`PlanHeader::note`].

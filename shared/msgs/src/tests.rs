@@ -144,7 +144,7 @@ fn snapshots_of_the_wrong_size_are_refused() {
     let n = g.cells();
     let h = SnapshotHeader {
         contract: CONTRACT_VERSION,
-        _reserved: 0,
+        layout: snapshot_layout::DENSE,
         version: 1,
         frames_fused: 0,
         t_s: 0.0,
@@ -163,6 +163,105 @@ fn snapshots_of_the_wrong_size_are_refused() {
     let wrong = SnapshotHeader { rows: 5, ..h };
     let e = decode_snapshot(&wrong, &ok, &g).unwrap_err().to_string();
     assert!(e.contains("rows = 5, cols = 5"), "{e}");
+}
+
+#[test]
+fn a_snapshot_of_the_other_layout_is_refused_by_name() {
+    let g = grid();
+    let n = g.cells();
+    let h = SnapshotHeader {
+        contract: CONTRACT_VERSION,
+        layout: snapshot_layout::TILED,
+        rows: 4,
+        cols: 5,
+        ..Default::default()
+    };
+    let mut tiled = vec![0.5; 2 * n];
+    let (mean, variances) = decode_tiled_snapshot(&h, &tiled, &g).unwrap();
+    assert_eq!((mean.len(), variances.len()), (n, n));
+    // The dense decoder refuses it whatever its length: the layout says what it is.
+    let e = decode_snapshot(&h, &vec![0.0; n + n * n], &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("layout = 1 (tiled)"), "{e}");
+    let dense = SnapshotHeader {
+        layout: snapshot_layout::DENSE,
+        ..h
+    };
+    let e = decode_tiled_snapshot(&dense, &tiled, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("layout = 0 (dense)"), "{e}");
+    assert!(decode_tiled_snapshot(&h, &tiled[1..], &g).is_err());
+    tiled[n + 7] = 0.0;
+    let e = decode_tiled_snapshot(&h, &tiled, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("variance of cell 7 = 0"), "{e}");
+}
+
+#[test]
+fn windows_must_lie_on_the_map_and_be_the_one_asked_for() {
+    let g = grid();
+    let request = WindowRequest {
+        contract: CONTRACT_VERSION,
+        plan: 3,
+        row: 1,
+        col: 2,
+        rows: 3,
+        cols: 2,
+        ..Default::default()
+    };
+    check_window_request(&request, &g, 6).unwrap();
+    let e = check_window_request(&request, &g, 5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rows x cols = 3 x 2: more cells than"), "{e}");
+    for (bad, field) in [
+        (WindowRequest { rows: 4, ..request }, "row + rows = 1 + 4"),
+        (WindowRequest { cols: 0, ..request }, "col + cols = 2 + 0"),
+        (
+            WindowRequest {
+                col: u64::MAX,
+                ..request
+            },
+            "col + cols",
+        ),
+    ] {
+        let e = check_window_request(&bad, &g, 20).unwrap_err().to_string();
+        assert!(e.contains(field), "{e}");
+    }
+    let other = WindowRequest {
+        contract: CONTRACT_VERSION + 1,
+        ..request
+    };
+    assert!(check_window_request(&other, &g, 20).is_err());
+    let h = WindowHeader {
+        contract: CONTRACT_VERSION,
+        plan: 3,
+        row: 1,
+        col: 2,
+        rows: 3,
+        cols: 2,
+        ..Default::default()
+    };
+    let mut payload = vec![0.25; 6 + 36];
+    let (mean, cov) = decode_window(&h, &payload, &request, &g).unwrap();
+    assert_eq!((mean.len(), cov.len()), (6, 36));
+    let e = decode_window(&h, &payload[1..], &request, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("payload holds 41"), "{e}");
+    let moved = WindowHeader { row: 0, ..h };
+    let e = decode_window(&moved, &payload, &request, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not the window asked for"), "{e}");
+    payload[9] = f64::NAN;
+    let e = decode_window(&h, &payload, &request, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("value 9 = NaN"), "{e}");
 }
 
 #[test]

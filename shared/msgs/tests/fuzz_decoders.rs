@@ -18,7 +18,8 @@ use proptest::test_runner::FileFailurePersistence;
 use std::path::{Path, PathBuf};
 use terrain_msgs::{
     BatchHeader, CONTRACT_VERSION, FrameHeader, MapShape, NOTE_BYTES, PlanHeader, SnapshotHeader,
-    WireMeasurement, decode_batch, decode_frame, decode_plan, decode_snapshot,
+    WindowHeader, WindowRequest, WireMeasurement, decode_batch, decode_frame, decode_plan,
+    decode_snapshot, decode_window,
 };
 
 const REGRESSIONS: &str = concat!(
@@ -326,7 +327,7 @@ fn snapshot_case() -> impl Strategy<Value = (usize, usize, SnapshotHeader, Vec<f
                 .prop_map(|(contract, rows, cols, version, t_s, resolution_m)| {
                     SnapshotHeader {
                         contract,
-                        _reserved: 0,
+                        layout: 0,
                         version,
                         frames_fused: version / 2,
                         t_s,
@@ -381,6 +382,61 @@ fn frame_case() -> impl Strategy<Value = (usize, usize, FrameHeader, Vec<f64>)> 
 
 /// A payload of `len` values for the decoders that check only its size: one hostile value
 /// everywhere and a few arbitrary bit patterns (generating each value separately is slow in debug).
+/// A window asked of a small map, and an answer whose geometry, plan and length may differ.
+fn window_case() -> impl Strategy<Value = (usize, usize, WindowRequest, WindowHeader, Vec<f64>)> {
+    (1..6usize, 1..6usize).prop_flat_map(|(rows, cols)| {
+        let geometry = || {
+            (
+                prop_oneof![4 => 0..rows as u64, 1 => any::<u64>()],
+                prop_oneof![4 => 0..cols as u64, 1 => any::<u64>()],
+                prop_oneof![4 => 1..=rows as u64, 1 => 0..8u64, 1 => any::<u64>()],
+                prop_oneof![4 => 1..=cols as u64, 1 => 0..8u64, 1 => any::<u64>()],
+            )
+        };
+        (
+            Just(rows),
+            Just(cols),
+            geometry(),
+            any::<bool>(),
+            geometry(),
+            contract(),
+            0..3u64,
+        )
+            .prop_flat_map(|(rows, cols, asked, same, other, contract, plan)| {
+                let (row, col, r, c) = asked;
+                let request = WindowRequest {
+                    contract: CONTRACT_VERSION,
+                    plan: 1,
+                    row,
+                    col,
+                    rows: r,
+                    cols: c,
+                    ..Default::default()
+                };
+                let (hr, hc, hrows, hcols) = if same { asked } else { other };
+                let header = WindowHeader {
+                    contract,
+                    plan,
+                    row: hr,
+                    col: hc,
+                    rows: hrows,
+                    cols: hcols,
+                    ..Default::default()
+                };
+                let w = (hrows.min(8) * hcols.min(8)) as usize;
+                let want = w + w * w;
+                (
+                    Just(rows),
+                    Just(cols),
+                    Just(request),
+                    Just(header),
+                    prop_oneof![6 => Just(want), 1 => Just(want + 1), 1 => 0..want + 4]
+                        .prop_flat_map(filled),
+                )
+            })
+    })
+}
+
 fn filled(len: usize) -> impl Strategy<Value = Vec<f64>> {
     (
         hostile_f64(),
@@ -494,6 +550,38 @@ proptest! {
                 prop_assert!(false, "a hostile batch was accepted: {:?} -> {:?}", header, ms);
             }
             (Verdict::Refuse(check), Err(e)) => check(&e.to_string()),
+        }
+    }
+
+    #[test]
+    fn windows_are_accepted_only_as_asked_and_whole(
+        (rows, cols, request, header, payload) in window_case()
+    ) {
+        let g = grid(rows, cols);
+        let on_map = |start: u64, extent: u64, limit: usize| {
+            extent > 0 && start.checked_add(extent).is_some_and(|e| e <= limit as u64)
+        };
+        let got = decode_window(&header, &payload, &request, &g);
+        let w = (header.rows as u128 * header.cols as u128) as usize;
+        let ok = header.contract == CONTRACT_VERSION
+            && on_map(header.row, header.rows, rows)
+            && on_map(header.col, header.cols, cols)
+            && header.plan == request.plan
+            && [header.row, header.col, header.rows, header.cols]
+                == [request.row, request.col, request.rows, request.cols]
+            && payload.len() == w + w * w
+            && payload.iter().all(|v| v.is_finite());
+        match got {
+            Ok((mean, cov)) => {
+                prop_assert!(ok, "accepted {:?} for {:?}", header, request);
+                prop_assert_eq!((mean.len(), cov.len()), (w, w * w));
+                prop_assert!(std::ptr::eq(mean.as_ptr(), payload.as_ptr()));
+            }
+            Err(e) => {
+                prop_assert!(!ok, "refused a good window: {}", e);
+                let e = e.to_string();
+                prop_assert!(e.starts_with("window: "), "{}", e);
+            }
         }
     }
 

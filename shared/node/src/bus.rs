@@ -25,7 +25,7 @@ use terrain_config::footprint::{Qos, cells_per_frame};
 use terrain_msgs::{
     AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, ImageHeader,
     MEASUREMENT_F64S, PlanHeader, PlanRequest, Service, SnapshotHeader, StatusEvent,
-    TrackingSample, WireMeasurement,
+    TrackingSample, WindowHeader, WindowRequest, WireMeasurement,
 };
 
 pub type Svc = ipc::Service;
@@ -74,6 +74,9 @@ pub const SMALL_STREAM_BUFFER: usize = 256;
 /// they come, so a driver a few frames ahead waits rather than filling shared memory.
 pub const IMAGE_BUFFER: usize = 4;
 
+/// Windows each reader may have waiting: one per plan request, each tens of megabytes.
+pub const WINDOW_BUFFER: usize = 2;
+
 /// The processes of a mission, which open every service.
 const MISSION_PROCESSES: usize = 5;
 
@@ -96,12 +99,19 @@ pub struct Sizing {
     pub plan_values: usize,
     /// Bytes of the largest image on the `images` service; 0 when ingest does not read images.
     pub image_bytes: usize,
+    /// `mapping.representation = "tiled"`: snapshots carry mean and variances, and the
+    /// planner asks fusion for windows.
+    pub tiled: bool,
+    /// Cells of the largest window a planner asks for (`planning.field_window_cells` squared,
+    /// cut to the map); 0 on a dense map.
+    pub window_cells: usize,
 }
 
 impl Sizing {
     /// A mission's sizing.
     pub fn mission(cfg: &terrain_config::Config) -> Self {
         let cells = cfg.cells();
+        let tiled = cfg.mapping.representation == terrain_config::Representation::Tiled;
         Self {
             spare_ports: cfg.pipeline.spare_ports,
             stream_buffer: cfg.pipeline.stream_buffer,
@@ -110,6 +120,13 @@ impl Sizing {
             frame_measurements: usize::try_from(cells_per_frame(cfg)).unwrap_or(cells),
             plan_values: plan_values(cfg),
             image_bytes: image_bytes(cfg),
+            tiled,
+            window_cells: if tiled {
+                let side = cfg.planning.field_window_cells;
+                side.min(cfg.grid.rows) * side.min(cfg.grid.cols)
+            } else {
+                0
+            },
         }
     }
 
@@ -142,6 +159,8 @@ impl Sizing {
             Service::Plan => 2,
             // ingest, in image mode
             Service::Images => 1,
+            // fusion, and the planner (tiled maps only)
+            Service::WindowRequest | Service::Window => 1,
             Service::Status => MISSION_PROCESSES,
             Service::Wake => 0,
         };
@@ -176,6 +195,7 @@ impl Sizing {
             Service::Snapshot => 1,
             Service::Frames | Service::Plan => self.stream_buffer,
             Service::Images => IMAGE_BUFFER,
+            Service::Window => WINDOW_BUFFER,
             _ => SMALL_STREAM_BUFFER,
         }
     }
@@ -199,7 +219,9 @@ impl Sizing {
         let n = self.cells;
         let m = self.frame_measurements;
         match service {
+            Service::Snapshot if self.tiled => 2 * n,
             Service::Snapshot => n + n * n,
+            Service::Window => self.window_cells + self.window_cells * self.window_cells,
             // Mean and variances, then the batch's measurements: fusion reports any batch the
             // decoder accepts, up to one block per cell (a swapped-in ingest is not bound by
             // this sizing), so a frame holds n of them, not m.
@@ -444,6 +466,16 @@ impl Bus {
 
     pub fn executor_reports(&self) -> Result<PortFactory<Svc, ExecutorReport, ()>, BusError> {
         stream!(self, ExecutorReport, (), Service::ExecutorReport)
+    }
+
+    /// Window requests (tiled maps only: nothing opens it otherwise).
+    pub fn window_requests(&self) -> Result<PortFactory<Svc, WindowRequest, ()>, BusError> {
+        stream!(self, WindowRequest, (), Service::WindowRequest)
+    }
+
+    /// Windows of a tiled map (tiled maps only).
+    pub fn windows(&self) -> Result<PortFactory<Svc, [f64], WindowHeader>, BusError> {
+        stream!(self, [f64], WindowHeader, Service::Window)
     }
 
     /// Camera images (image mode only: nothing opens it otherwise).

@@ -11,7 +11,7 @@ use terrain_config::footprint::{Disk, DoesNotFit, Footprint, Machine, Segment, W
 use terrain_msgs::{
     AckEvent, BatchHeader, CaptureEvent, ExecutorReport, FrameHeader, ImageHeader,
     MEASUREMENT_F64S, PlanHeader, PlanRequest, SnapshotHeader, StatusEvent, TrackingSample,
-    WireMeasurement,
+    WindowHeader, WindowRequest, WireMeasurement,
 };
 
 use crate::bus::Sizing;
@@ -94,7 +94,7 @@ pub fn segments(cfg: &Config, sizing: &Sizing, snapshot_readers: u64) -> Vec<Seg
                 publishers: 1,
                 subscribers: snapshot_readers,
                 chunk: chunk_bytes::<f64, SnapshotHeader>,
-                len: n + n * n,
+                len: sizing.max_len(Service::Snapshot),
             },
         ),
         segment(
@@ -139,6 +139,25 @@ pub fn segments(cfg: &Config, sizing: &Sizing, snapshot_readers: u64) -> Vec<Seg
             chunk_bytes::<ExecutorReport, ()>,
         ),
     ];
+    // Tiled maps only: fusion's windows and the planner's requests for them.
+    if sizing.tiled {
+        all.push(segment(
+            sizing,
+            Spec {
+                service: Service::Window,
+                publishers: 1,
+                subscribers: 1,
+                chunk: chunk_bytes::<f64, WindowHeader>,
+                len: sizing.max_len(Service::Window),
+            },
+        ));
+        all.push(small(
+            Service::WindowRequest,
+            1,
+            1,
+            chunk_bytes::<WindowRequest, ()>,
+        ));
+    }
     // Image mode only: the `images` executor's publisher of megabyte samples.
     if sizing.image_bytes > 0 {
         all.push(segment(
@@ -326,8 +345,9 @@ mod tests {
             check!(bus.status(), Service::Status);
             check!(bus.tracking(), Service::Tracking);
             check!(bus.executor_reports(), Service::ExecutorReport);
-            // All but `wake` (an event service) and `images` (image mode only, below).
-            assert_eq!(seen.len(), Service::ALL.len() - 2, "every stream checked");
+            // All but `wake` (an event service), `images` (image mode only, below) and the
+            // windows (tiled maps only, `tiled_services_match_the_estimate`).
+            assert_eq!(seen.len(), Service::ALL.len() - 4, "every stream checked");
             // Real publishers reserve what the estimate says (the snapshot's override included).
             let estimate = segments(&cfg, &sizing, 2);
             let file_of = |service: Service| {
@@ -343,26 +363,74 @@ mod tests {
             let r =
                 crate::bus::slice_publisher(&frames, "t", sizing.max_len(Service::Frames), true)
                     .unwrap();
-            let mut sizes: Vec<u128> = data_files(&domain)
-                .into_iter()
-                .filter(|(f, _)| !before.iter().any(|(b, _)| b == f))
-                .map(|(_, len)| len)
-                .collect();
-            sizes.sort();
-            let mut want: Vec<u128> = [Service::Snapshot, Service::Plan, Service::Frames]
+            let want = [Service::Snapshot, Service::Plan, Service::Frames]
                 .into_iter()
                 .map(|s| file_of(s).bytes())
                 .collect();
-            want.sort();
-            assert_eq!(sizes.len(), 3, "{sizes:?}");
-            for (a, e) in sizes.iter().zip(&want) {
-                assert!(
-                    a.abs_diff(*e) * 100 <= *e,
-                    "segment {a} bytes, estimated {e}"
-                );
-            }
+            assert_new_segments(&domain, &before, want);
             drop((p, q, r, snap, frames, plans, bus));
             crate::bus::close_domain(&domain);
+        }
+    }
+
+    /// On a tiled map the snapshot is mean and variances, and the window service is sized for
+    /// one window: the real publishers' segments are what the estimate says.
+    #[test]
+    fn tiled_services_match_the_estimate() {
+        let mut cfg = Config::paper_sim();
+        cfg.mapping.representation = terrain_config::Representation::Tiled;
+        cfg.planning.field_window_cells = 24;
+        let sizing = Sizing::mission(&cfg);
+        let n = cfg.cells();
+        assert_eq!(sizing.max_len(Service::Snapshot), 2 * n);
+        assert_eq!(sizing.max_len(Service::Window), 576 + 576 * 576);
+        let domain = format!("fittiled{}", std::process::id());
+        let bus = Bus::new(&domain, "fit", sizing).unwrap();
+        let snap = bus.snapshots().unwrap();
+        let windows = bus.windows().unwrap();
+        let requests = bus.window_requests().unwrap();
+        assert_eq!(qos_of(windows.static_config()), sizing.qos(Service::Window));
+        assert_eq!(
+            qos_of(requests.static_config()),
+            sizing.qos(Service::WindowRequest)
+        );
+        let estimate = segments(&cfg, &sizing, 2);
+        let bytes = |service: Service| {
+            estimate
+                .iter()
+                .find(|s| s.service == service.leaf())
+                .unwrap()
+                .bytes()
+        };
+        let before = data_files(&domain);
+        let p = crate::bus::slice_publisher(&snap, "t", sizing.max_len(Service::Snapshot), false)
+            .unwrap();
+        let q = crate::bus::slice_publisher(&windows, "t", sizing.max_len(Service::Window), true)
+            .unwrap();
+        assert_new_segments(
+            &domain,
+            &before,
+            vec![bytes(Service::Snapshot), bytes(Service::Window)],
+        );
+        drop((p, q, snap, windows, requests, bus));
+        crate::bus::close_domain(&domain);
+    }
+
+    /// The data segments created since `before` are, within 1 %, the sizes `want` (any order).
+    fn assert_new_segments(domain: &str, before: &[(PathBuf, u128)], mut want: Vec<u128>) {
+        let mut sizes: Vec<u128> = data_files(domain)
+            .into_iter()
+            .filter(|(f, _)| !before.iter().any(|(b, _)| b == f))
+            .map(|(_, len)| len)
+            .collect();
+        sizes.sort();
+        want.sort();
+        assert_eq!(sizes.len(), want.len(), "{sizes:?}");
+        for (a, e) in sizes.iter().zip(&want) {
+            assert!(
+                a.abs_diff(*e) * 100 <= *e,
+                "segment {a} bytes, estimated {e}"
+            );
         }
     }
 

@@ -223,14 +223,26 @@ pub struct RecordedFrame {
 /// Reads a run's `measurements.csv` back into frames, in file order (frames with no
 /// measurement have no rows, so they are not there). Every error names the file and line.
 pub fn read_measurements(path: &Path) -> Result<Vec<RecordedFrame>, IoError> {
+    let reader = csv::Reader::from_path(path).map_err(|e| IoError::Io {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    parse_measurements(reader, path)
+}
+
+/// [`read_measurements`] of rows held in memory (header first); `path` names them in errors.
+pub fn read_measurements_from(bytes: &[u8], path: &Path) -> Result<Vec<RecordedFrame>, IoError> {
+    parse_measurements(csv::Reader::from_reader(bytes), path)
+}
+
+fn parse_measurements<R: std::io::Read>(
+    mut reader: csv::Reader<R>,
+    path: &Path,
+) -> Result<Vec<RecordedFrame>, IoError> {
     let bad = |line: u64, reason: String| IoError::Format {
         path: path.to_path_buf(),
         reason: format!("line {line}: {reason}"),
     };
-    let mut reader = csv::Reader::from_path(path).map_err(|e| IoError::Io {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
     let header = reader
         .headers()
         .map_err(|e| bad(1, e.to_string()))?
