@@ -305,7 +305,10 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(ok_p, "{err_p}");
     assert!(err_p.contains("refused snapshot"), "{err_p}");
     assert!(err_p.contains("value 1607 = NaN is not finite"), "{err_p}");
-    assert!(err_p.contains("2 snapshots and 0 windows refused"), "{err_p}");
+    assert!(
+        err_p.contains("2 snapshots and 0 windows refused"),
+        "{err_p}"
+    );
     let stale = terrain_node::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
     assert!(terrain_node::bus::domain_files(&dom).is_empty());

@@ -232,7 +232,7 @@ pub fn frames(cfg: &Config) -> u128 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TiledBytes {
     /// Blocks the captures can touch (each the tiles within the band of a footprint at the
-    /// highest altitude), never more than the whole field's.
+    /// highest altitude), never more than the flight box's or the whole field's.
     pub touched: u128,
     /// The prior's representative blocks.
     pub prior: u128,
@@ -317,7 +317,17 @@ pub fn tiled_map_bytes(cfg: &Config, frames: u128) -> TiledBytes {
         .max()
         .unwrap_or(1);
     let window = (edge.div_ceil(tile) + 1 + 2 * reach).pow(2);
-    let touched = field.min(frames.saturating_mul(window * half * block));
+    // Captures stay within the flight box: its tiles, a footprint and the band around them.
+    let span_tiles = |span_m: f64, tiles: u128| {
+        let cells = (span_m.max(0.0) / cfg.grid.resolution_m).ceil() as u128 + edge;
+        (cells.div_ceil(tile) + 1 + 2 * reach).min(tiles)
+    };
+    let flight = &cfg.flight;
+    let in_box = span_tiles(flight.x_max_m - flight.x_min_m, tcols)
+        * span_tiles(flight.y_max_m - flight.y_min_m, trows);
+    let touched = field
+        .min(in_box * half * block)
+        .min(frames.saturating_mul(window * half * block));
     let rep = |t: u128| t.min(2 * (reach + 1) + 1);
     let prior = rep(trows) * rep(tcols) * half * block;
     // Mean and variances twice over (the map's, a frame's metrics); a slot per kept pair; one
@@ -685,6 +695,32 @@ mod tests {
         c.grid.rows = rows;
         c.grid.cols = cols;
         c
+    }
+
+    /// The blocks a tiled map's captures can touch are bounded by the flight box: a square
+    /// kilometre flown only over one hectare needs about what the hectare does.
+    #[test]
+    fn tiled_blocks_are_bounded_by_the_flight_box() {
+        let mut ha = grid(133, 133);
+        ha.mapping.representation = crate::Representation::Tiled;
+        ha.flight.budget_s = 3600.0;
+        let half = 49.875;
+        (ha.flight.x_min_m, ha.flight.x_max_m) = (-half, half);
+        (ha.flight.y_min_m, ha.flight.y_max_m) = (-half, half);
+        let mut km = ha.clone();
+        (km.grid.rows, km.grid.cols) = (1333, 1333);
+        let frames = frames(&ha);
+        let (a, b) = (tiled_map_bytes(&ha, frames), tiled_map_bytes(&km, frames));
+        // The box's tiles and the band around it, all their blocks: a bound, within a few
+        // times the hectare's own (whose edge tiles keep fewer pairs).
+        assert!(
+            b.touched >= a.touched && b.touched < 4 * a.touched,
+            "{a:?} {b:?}"
+        );
+        // Over the whole kilometre the same captures may touch far more.
+        (km.flight.x_min_m, km.flight.x_max_m) = (-500.0, 500.0);
+        (km.flight.y_min_m, km.flight.y_max_m) = (-500.0, 500.0);
+        assert!(tiled_map_bytes(&km, frames).touched > 10 * b.touched);
     }
 
     fn snapshot(n: u64) -> Segment {

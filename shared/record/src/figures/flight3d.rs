@@ -381,21 +381,24 @@ pub(crate) fn draw_ground<DB: DrawingBackend>(
         let period = f64::from(cells.hatch_period) / a.0.hypot(a.1).max(1e-9);
         let line = HATCH_LINE.mix(0.6).stroke_width(cells.hatch_width as u32);
         let res = grid.resolution_m;
-        for row in 0..grid.rows {
+        let k = cells.block();
+        for row in (0..grid.rows).step_by(k) {
+            let row_end = (row + k).min(grid.rows);
             let y0 = (gy0 + row as f64 * res).max(blo[1]);
-            let y1 = (gy0 + (row + 1) as f64 * res).min(bhi[1]).min(gy1);
-            for col in 0..grid.cols {
+            let y1 = (gy0 + row_end as f64 * res).min(bhi[1]).min(gy1);
+            for col in (0..grid.cols).step_by(k) {
+                let col_end = (col + k).min(grid.cols);
                 let x0 = (gx0 + col as f64 * res).max(blo[0]);
-                let x1 = (gx0 + (col + 1) as f64 * res).min(bhi[0]).min(gx1);
+                let x1 = (gx0 + col_end as f64 * res).min(bhi[0]).min(gx1);
                 if !(x0 < x1 && y0 < y1) {
                     continue;
                 }
-                let index = row * grid.cols + col;
+                let (colour, hatched) = cells.block_colour(row..row_end, col..col_end);
                 let corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)];
                 let quad = corners.map(|(x, y)| plot3([x, y, blo[2]]));
                 let area = chart.plotting_area();
-                area.draw(&Polygon::new(quad.to_vec(), cells.colour(index).filled()))?;
-                if cells.hatched(index) {
+                area.draw(&Polygon::new(quad.to_vec(), colour.filled()))?;
+                if hatched {
                     for (p, q) in hatch_segments([(x0, y0), (x1, y1)], period, 0.0) {
                         let ends = vec![plot3([p.0, p.1, blo[2]]), plot3([q.0, q.1, blo[2]])];
                         area.draw(&PathElement::new(ends, line))?;

@@ -225,6 +225,55 @@ impl<'a> CellPainter<'a> {
         self.mask.is_some_and(|m| m[index])
     }
 
+    /// Cells per side of the blocks the shapes are drawn in: 1 up to [`MAX_SHAPE_BLOCKS`] cells
+    /// a side; beyond, blocks that keep the figure to that many shapes a side (a square
+    /// kilometre's 1,333 x 1,333 cells would otherwise be a 30 MB SVG of sub-pixel shapes).
+    pub(crate) fn block(&self) -> usize {
+        self.grid
+            .rows
+            .max(self.grid.cols)
+            .div_ceil(MAX_SHAPE_BLOCKS)
+            .max(1)
+    }
+
+    /// The colour of the block of cells `rows` x `cols` (the colour of its finite values' mean)
+    /// and whether it is hatched (most of its cells are). A single cell is [`Self::colour`].
+    pub(crate) fn block_colour(
+        &self,
+        rows: std::ops::Range<usize>,
+        cols: std::ops::Range<usize>,
+    ) -> (RGBColor, bool) {
+        if rows.len() == 1 && cols.len() == 1 {
+            let index = rows.start * self.grid.cols + cols.start;
+            return (self.colour(index), self.hatched(index));
+        }
+        let (mut sum, mut finite, mut hatched, mut all) = (0.0, 0usize, 0usize, 0usize);
+        for r in rows {
+            for c in cols.clone() {
+                let index = r * self.grid.cols + c;
+                let v = self.values[index];
+                if v.is_finite() {
+                    sum += v;
+                    finite += 1;
+                }
+                hatched += usize::from(self.hatched(index));
+                all += 1;
+            }
+        }
+        let (lo, hi) = self.range;
+        let colour = if finite > 0 {
+            self.colormap.colour((sum / finite as f64 - lo) / (hi - lo))
+        } else {
+            MISSING
+        };
+        let hatched = 2 * hatched > all;
+        if hatched {
+            (blend(colour, WHITE, 0.4), true)
+        } else {
+            (colour, false)
+        }
+    }
+
     /// The colour of a pixel showing cell `index` at pixel (u, v), hatch lines included.
     pub(crate) fn pixel(&self, index: usize, (u, v): (i32, i32)) -> RGBColor {
         let colour = self.colour(index);
@@ -267,19 +316,22 @@ impl<'a> CellPainter<'a> {
         };
         let res = grid.resolution_m;
         let line = HATCH_LINE.mix(0.6).stroke_width(self.hatch_width as u32);
-        for row in 0..grid.rows {
-            let top = edge(extent_h - (row + 1) as f64 * res, extent_h, ph);
+        let k = self.block();
+        for row in (0..grid.rows).step_by(k) {
+            let row_end = (row + k).min(grid.rows);
+            let top = edge(extent_h - row_end as f64 * res, extent_h, ph);
             let bottom = edge(extent_h - row as f64 * res, extent_h, ph);
-            for col in 0..grid.cols {
+            for col in (0..grid.cols).step_by(k) {
+                let col_end = (col + k).min(grid.cols);
                 let left = edge(col as f64 * res, extent_w, pw);
-                let right = edge((col + 1) as f64 * res, extent_w, pw);
+                let right = edge(col_end as f64 * res, extent_w, pw);
                 if left >= right || top >= bottom {
                     continue;
                 }
-                let index = row * grid.cols + col;
+                let (colour, hatched) = self.block_colour(row..row_end, col..col_end);
                 let corners = [(left, top), (right, bottom)];
-                plot.draw(&Rectangle::new(corners, self.colour(index).filled()))?;
-                if self.hatched(index) {
+                plot.draw(&Rectangle::new(corners, colour.filled()))?;
+                if hatched {
                     // Centred on the pixel bands `CellPainter::pixel` darkens.
                     let band_centre = f64::from(self.hatch_width + 1) / 2.0;
                     let rect = [

@@ -345,6 +345,51 @@ fn paper_map_svgs_are_small() {
     }
 }
 
+/// A square kilometre's map (1,333 x 1,333 cells) is drawn in the SVG as blocks of 9 x 9 cells,
+/// at most 149 x 149 shapes, each the colour of its cells' mean, hatched when most of them are; its PNG
+/// stays pixel by pixel.
+#[test]
+fn large_map_svgs_are_drawn_in_blocks() {
+    let dir = TempDir::new("svg-large");
+    let grid = Grid::new(1333, 1333, 0.75, -499.5, -499.5);
+    // Columns alternate 0 and 1: every block's mean is near 0.5, no block is a single colour.
+    let values: Vec<f64> = (0..grid.cells()).map(|i| (i % 2) as f64).collect();
+    let mut spec = sample_map_spec(&values);
+    spec.path.clear();
+    spec.points.clear();
+    spec.range = Some((0.0, 1.0));
+    let path = dir.file("map.png");
+    map_png(&path, &grid, &values, &spec).unwrap();
+    let svg = read_svg(&path);
+    // The last row and column of blocks are one cell wide: narrower than a pixel, they cover
+    // no pixel's centre and are left out, as cells that small are on any map.
+    let blocks = 149 * 149;
+    let rects = filled(&svg, "rect") - 2 - BAR_STEPS as usize;
+    assert!((148 * 148..=blocks).contains(&rects), "{rects}");
+    assert!(svg.len() < 5_000_000, "{} bytes", svg.len());
+    let painter = CellPainter::new(
+        &grid,
+        &values,
+        None,
+        spec.colormap,
+        (0.0, 1.0),
+        &Fonts::for_area((800, 700), (800.0, 700.0)),
+    );
+    assert_eq!(painter.block(), 9);
+    let (colour, hatched) = painter.block_colour(0..9, 0..9);
+    assert_eq!(colour, spec.colormap.colour(40.0 / 81.0));
+    assert!(!hatched);
+    let flight = dir.file("flight.png");
+    flight_3d_png(&flight, &grid, &values, &Flight3dSpec::default()).unwrap();
+    let svg = read_svg(&flight);
+    assert!(
+        filled(&svg, "polygon") <= blocks + 3,
+        "{}",
+        filled(&svg, "polygon")
+    );
+    assert!(svg.len() < 5_000_000, "{} bytes", svg.len());
+}
+
 /// Panels tile into one image of cols x rows panel sizes; unused cells stay white.
 #[test]
 fn panels_png_writes_a_grid_of_panels() {
