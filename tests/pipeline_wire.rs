@@ -305,10 +305,7 @@ fn fusion_publishes_newer_maps_while_the_planner_evaluates() {
     assert!(ok_p, "{err_p}");
     assert!(err_p.contains("refused snapshot"), "{err_p}");
     assert!(err_p.contains("value 1607 = NaN is not finite"), "{err_p}");
-    assert!(
-        err_p.contains("2 snapshots and 0 windows refused"),
-        "{err_p}"
-    );
+    assert!(err_p.contains("2 snapshots refused"), "{err_p}");
     let stale = terrain_node::bus::close_domain(&dom);
     assert!(stale.is_empty(), "stale shared memory: {stale:?}");
     assert!(terrain_node::bus::domain_files(&dom).is_empty());
@@ -478,9 +475,10 @@ fn fusion_state_files_survive_corruption_or_refuse_it_clearly() {
 }
 
 /// On a tiled map fusion answers a planner's window request once its map holds the frames asked
-/// for, with the window's mean and covariance exactly as the map has them; a request repeated
-/// while it waits is answered once; an oversized, off-map or foreign request is refused and
-/// named, and fusion carries on.
+/// for, with the window's mean and covariance exactly as the map has them; a newer request
+/// replaces one still waiting, and a repeat is answered once; an oversized, off-map or foreign
+/// request is refused, named in the log and answered with an empty window, and fusion carries
+/// on.
 #[test]
 fn fusion_answers_window_requests_and_refuses_hostile_ones() {
     use terrain_msgs::{WindowHeader, WindowRequest};
@@ -562,9 +560,9 @@ fn fusion_answers_window_requests_and_refuses_hostile_ones() {
             while let Some(s) = windows.receive().unwrap() {
                 got.push((*s.user_header(), s.payload().to_vec()));
             }
-            !got.is_empty()
+            got.iter().any(|(h, _)| h.rows > 0)
         });
-        // Anything more (the repeat, the one waiting on frame 5) would come at once.
+        // Anything more (the repeat, the replaced one waiting on frame 5) would come at once.
         std::thread::sleep(Duration::from_millis(300));
         while let Some(s) = windows.receive().unwrap() {
             got.push((*s.user_header(), s.payload().to_vec()));
@@ -575,19 +573,24 @@ fn fusion_answers_window_requests_and_refuses_hostile_ones() {
             panic!("the config is tiled");
         };
         let (mean, cov) = map.window((2, 3), (10, 10));
-        assert_eq!(
-            got.len(),
-            1,
-            "{:?}",
-            got.iter().map(|g| g.0).collect::<Vec<_>>()
-        );
-        let (h, payload) = &got[0];
+        let headers: Vec<WindowHeader> = got.iter().map(|g| g.0).collect();
+        assert_eq!(got.len(), 4, "{headers:?}");
+        // The three refusals first, in order: empty windows of the plan asked for.
+        for ((h, payload), row) in got.iter().zip([0, 12, 2]) {
+            assert_eq!(
+                (h.plan, h.row, h.rows, h.cols),
+                (1, row, 0, 0),
+                "{headers:?}"
+            );
+            assert!(payload.is_empty());
+        }
+        let (h, payload) = &got[3];
         assert_eq!((h.plan, h.next_frame, h.frames_fused), (1, 1, 1));
         assert_eq!([h.row, h.col, h.rows, h.cols], [2, 3, 10, 10]);
         assert_eq!(&payload[..100], &mean[..]);
         assert_eq!(&payload[100..], &cov[..]);
         done(&status_pub);
-        got.len()
+        got.iter().filter(|(h, _)| h.rows > 0).count()
     };
     let (ok, err) = finish(fusion);
     assert!(ok, "{err}");

@@ -255,6 +255,26 @@ impl Fusion {
         Ok(())
     }
 
+    /// Tells the planner its window request was refused: a window of no cells.
+    fn refuse_window(&self, ports: &Ports, r: &WindowRequest) -> anyhow::Result<()> {
+        let Some((_, windows)) = &ports.windows else {
+            return Ok(());
+        };
+        let sample = windows.loan_slice_uninit(0)?;
+        let mut sample = sample.write_from_fn(|_| 0.0);
+        *sample.user_header_mut() = WindowHeader {
+            contract: CONTRACT_VERSION,
+            plan: r.plan,
+            row: r.row,
+            col: r.col,
+            published_ns: monotonic_ns(),
+            ..WindowHeader::default()
+        };
+        sample.send()?;
+        terrain_node::wake_peers();
+        Ok(())
+    }
+
     fn ack(&self, ports: &Ports, kind: u32, frame: u64) -> anyhow::Result<()> {
         ports.acks.send_copy(AckEvent {
             contract: CONTRACT_VERSION,
@@ -664,8 +684,8 @@ struct FusionProcess {
     batches: Sub<[WireMeasurement], BatchHeader>,
     shape: MapShape,
     held: BTreeMap<u64, (BatchHeader, Vec<WireMeasurement>)>,
-    /// Window requests waiting for the frames they require.
-    window_requests: Vec<WindowRequest>,
+    /// The window request waiting for the frames it requires.
+    window_request: Option<WindowRequest>,
     /// Cells of the largest window the `window` service holds.
     window_cells: usize,
     gap_since: Option<Instant>,
@@ -723,7 +743,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             fsync,
         },
         held: BTreeMap::new(),
-        window_requests: Vec::new(),
+        window_request: None,
         window_cells: node.bus.sizing.window_cells,
         gap_since: None,
         gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
@@ -881,25 +901,27 @@ impl Process for FusionProcess {
             }
             break;
         }
-        // Window requests, each answered once the map holds the frames it requires.
+        // The newest window request (a planner waits on one at a time), answered once the map
+        // holds the frames it requires; a refused one is answered with an empty window.
         if let Some((requests, _)) = &ports.windows {
             while let Some(r) = requests.receive()? {
                 let r = *r.payload();
                 match check_window_request(&r, &self.shape, self.window_cells) {
-                    // A request sent again (the planner heard fusion restart) is answered once.
-                    Ok(()) if self.window_requests.contains(&r) => {}
-                    Ok(()) => self.window_requests.push(r),
-                    Err(e) => tracing::error!("fusion: refused window request: {e}"),
+                    // Sent again (the planner heard fusion restart): answered once.
+                    Ok(()) if self.window_request == Some(r) => {}
+                    Ok(()) => self.window_request = Some(r),
+                    Err(e) => {
+                        tracing::error!("fusion: refused window request: {e}");
+                        f.refuse_window(ports, &r)?;
+                    }
                 }
             }
         }
-        let next = f.seq.next_frame;
-        let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.window_requests)
-            .into_iter()
-            .partition(|r| r.frames_required <= next);
-        self.window_requests = waiting;
-        for r in &ready {
-            f.window(ports, r)?;
+        if let Some(r) = self.window_request
+            && r.frames_required <= f.seq.next_frame
+        {
+            self.window_request = None;
+            f.window(ports, &r)?;
         }
         // Hands the newest snapshot (history 1) to subscribers that connected since.
         ports.snapshots.update_connections()?;

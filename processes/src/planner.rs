@@ -152,7 +152,6 @@ struct Planner<'a> {
     /// Tiled maps only.
     window_ports: Option<WindowPorts>,
     awaiting: Option<Awaiting>,
-    refused_windows: u64,
 }
 
 pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
@@ -188,7 +187,6 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
             None
         },
         awaiting: None,
-        refused_windows: 0,
     };
     if let Some(dir) = &node.state {
         p.restore(&dir.join("plans.bin"))?;
@@ -197,9 +195,8 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
     let outcome = terrain_node::run(&mut node, &mut p)?;
     if outcome == Outcome::Done {
         tracing::info!(
-            "planner: mission over, {} snapshots and {} windows refused",
-            p.latest.refused,
-            p.refused_windows
+            "planner: mission over, {} snapshots refused",
+            p.latest.refused
         );
     }
     Ok(outcome)
@@ -453,8 +450,8 @@ impl Process for Planner<'_> {
 
 impl Planner<'_> {
     /// Plans on the window fusion sent for the request waiting on one. Windows asked for
-    /// earlier (by a predecessor, or for a request since replaced) are dropped; one that breaks
-    /// the contract is refused and logged, and the planner goes on waiting.
+    /// earlier (by a predecessor, or for a request since replaced) are dropped; a refusal, or a
+    /// window that breaks the contract, ends the planner with the reason (nothing would come).
     fn take_window(&mut self) -> anyhow::Result<Option<Flow>> {
         loop {
             let Some(ports) = &self.window_ports else {
@@ -468,6 +465,18 @@ impl Planner<'_> {
             };
             let h = *sample.user_header();
             let asked = &a.window;
+            // Fusion refused the request: planning cannot go on; the launcher restarts the
+            // planner (which asks again) or stops the mission, naming it.
+            if h.rows == 0 && [h.plan, h.row, h.col] == [asked.plan, asked.row, asked.col] {
+                anyhow::bail!(
+                    "fusion refused the window request for plan {} ({} x {} cells at ({}, {})); its log says why",
+                    asked.plan,
+                    asked.rows,
+                    asked.cols,
+                    asked.row,
+                    asked.col
+                );
+            }
             if [h.plan, h.row, h.col, h.rows, h.cols]
                 != [asked.plan, asked.row, asked.col, asked.rows, asked.cols]
                 || h.next_frame < asked.frames_required
@@ -478,14 +487,9 @@ impl Planner<'_> {
                 );
                 continue;
             }
-            let (mean, cov) = match decode_window(&h, sample.payload(), asked, &shape(&self.grid)) {
-                Ok(v) => v,
-                Err(e) => {
-                    self.refused_windows += 1;
-                    tracing::error!("planner: refused window: {e}");
-                    continue;
-                }
-            };
+            // A broken window is not sent again: fail, so a restarted planner asks afresh.
+            let (mean, cov) = decode_window(&h, sample.payload(), asked, &shape(&self.grid))
+                .map_err(|e| anyhow::anyhow!("refused the window for plan {}: {e}", h.plan))?;
             let a = self.awaiting.take().expect("checked above");
             self.answer_window(a, &h, mean, cov)?;
             drop(sample);

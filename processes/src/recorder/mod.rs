@@ -818,7 +818,6 @@ fn finish(
         FieldMap::Dense(map)
     };
     drop(snapshot);
-    csv.finish(&ranges)?;
     let prior_build_s = r.prior_build_s;
     // The prior snapshot can be overwritten by a newer one before it is read (the snapshot
     // service keeps only the newest): then rebuild the same prior here.
@@ -952,6 +951,9 @@ fn finish(
     let result = write_outcome(&run_dir, config, &mut outcome, "mission", extra);
     match result {
         Ok((final_metrics, averaged)) => {
+            // Last, just before the run appears: until then the rows stay where the journal
+            // says, so a recorder restarted meanwhile finds them.
+            csv.finish(&ranges)?;
             if config.pipeline.fsync {
                 run_dir.sync()?;
             }

@@ -232,7 +232,8 @@ pub fn frames(cfg: &Config) -> u128 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TiledBytes {
     /// Blocks the captures can touch (each the tiles within the band of a footprint at the
-    /// highest altitude), never more than the flight box's or the whole field's.
+    /// highest altitude), never more than the whole field's (nor, for captures kept to the
+    /// flight box, the box's).
     pub touched: u128,
     /// The prior's representative blocks.
     pub prior: u128,
@@ -253,8 +254,19 @@ impl TiledBytes {
     }
 }
 
-/// The tiled map of `cfg` after `frames` captures.
+/// The tiled map of `cfg` after `frames` captures anywhere on the field.
 pub fn tiled_map_bytes(cfg: &Config, frames: u128) -> TiledBytes {
+    tiled_bytes(cfg, frames, false)
+}
+
+/// The same when every capture is taken inside the flight box, as the planners' are (`sim`, and
+/// `mission` with the simulated vehicle): recorded images and an autopilot's reported poses
+/// may lie anywhere.
+pub fn tiled_map_bytes_in_box(cfg: &Config, frames: u128) -> TiledBytes {
+    tiled_bytes(cfg, frames, true)
+}
+
+fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
     let m = &cfg.mapping;
     let tile = m.tile() as u128;
     let band = m.band(cfg.gp.length_scale_m) / cfg.grid.resolution_m;
@@ -317,17 +329,21 @@ pub fn tiled_map_bytes(cfg: &Config, frames: u128) -> TiledBytes {
         .max()
         .unwrap_or(1);
     let window = (edge.div_ceil(tile) + 1 + 2 * reach).pow(2);
-    // Captures stay within the flight box: its tiles, a footprint and the band around them.
+    // Captures within the flight box: its tiles, a footprint and the band around them, and a
+    // tile more on each side.
     let span_tiles = |span_m: f64, tiles: u128| {
         let cells = (span_m.max(0.0) / cfg.grid.resolution_m).ceil() as u128 + edge;
-        (cells.div_ceil(tile) + 1 + 2 * reach).min(tiles)
+        (cells.div_ceil(tile) + 3 + 2 * reach).min(tiles)
     };
     let flight = &cfg.flight;
-    let in_box = span_tiles(flight.x_max_m - flight.x_min_m, tcols)
+    let box_tiles = span_tiles(flight.x_max_m - flight.x_min_m, tcols)
         * span_tiles(flight.y_max_m - flight.y_min_m, trows);
-    let touched = field
-        .min(in_box * half * block)
-        .min(frames.saturating_mul(window * half * block));
+    let reachable = if in_box {
+        field.min(box_tiles * half * block)
+    } else {
+        field
+    };
+    let touched = reachable.min(frames.saturating_mul(window * half * block));
     let rep = |t: u128| t.min(2 * (reach + 1) + 1);
     let prior = rep(trows) * rep(tcols) * half * block;
     // Mean and variances twice over (the map's, a frame's metrics); a slot per kept pair; one
@@ -367,7 +383,13 @@ impl Footprint {
             Workload::Survey { frames } => frames as u128,
             _ => frames(cfg),
         };
-        let tiled_bytes = tiled_map_bytes(cfg, frames_n);
+        // The planners' captures stay in the flight box; images and autopilots need not.
+        let in_box = match workload {
+            Workload::Sim => true,
+            Workload::Mission => cfg.executor.kind == crate::ExecutorKind::Sim,
+            _ => false,
+        };
+        let tiled_bytes = tiled_bytes(cfg, frames_n, in_box);
         let tiled_memory = tiled_bytes.memory();
         let cov = n * n * F64;
         let planner_boxes = if 2 * cov * 2 <= PLANNER_BOXES_MAX_BYTES {
@@ -710,16 +732,23 @@ mod tests {
         let mut km = ha.clone();
         (km.grid.rows, km.grid.cols) = (1333, 1333);
         let frames = frames(&ha);
-        let (a, b) = (tiled_map_bytes(&ha, frames), tiled_map_bytes(&km, frames));
+        let (a, b) = (
+            tiled_map_bytes_in_box(&ha, frames),
+            tiled_map_bytes_in_box(&km, frames),
+        );
         // The box's tiles and the band around it, all their blocks: a bound, within a few
         // times the hectare's own (whose edge tiles keep fewer pairs).
         assert!(
-            b.touched >= a.touched && b.touched < 4 * a.touched,
+            b.touched >= a.touched && b.touched < 5 * a.touched,
             "{a:?} {b:?}"
         );
         // Over the whole kilometre the same captures may touch far more.
         (km.flight.x_min_m, km.flight.x_max_m) = (-500.0, 500.0);
         (km.flight.y_min_m, km.flight.y_max_m) = (-500.0, 500.0);
+        assert!(tiled_map_bytes_in_box(&km, frames).touched > 10 * b.touched);
+        // Poses that need not keep to the box (images, an autopilot) are not bounded by it.
+        (km.flight.x_min_m, km.flight.x_max_m) = (-half, half);
+        (km.flight.y_min_m, km.flight.y_max_m) = (-half, half);
         assert!(tiled_map_bytes(&km, frames).touched > 10 * b.touched);
     }
 

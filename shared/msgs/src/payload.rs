@@ -189,7 +189,8 @@ pub struct WindowRequest {
 }
 
 /// Fusion's answer to a [`WindowRequest`]; payload: the window's mean (w = rows x cols, the
-/// window's cells row-major), then its covariance (w x w, row-major).
+/// window's cells row-major), then its covariance (w x w, row-major). A refused request is
+/// answered with `rows` = `cols` = 0 and no values (fusion's log says why).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("terrain_ipp::WindowHeader")]

@@ -74,8 +74,9 @@ pub const SMALL_STREAM_BUFFER: usize = 256;
 /// they come, so a driver a few frames ahead waits rather than filling shared memory.
 pub const IMAGE_BUFFER: usize = 4;
 
-/// Windows each reader may have waiting: one per plan request, each tens of megabytes.
-pub const WINDOW_BUFFER: usize = 2;
+/// Windows each reader may have waiting: the planner asks for one per plan; answers to a
+/// predecessor's requests and refusals can come besides. Each is up to tens of megabytes.
+pub const WINDOW_BUFFER: usize = 4;
 
 /// The processes of a mission, which open every service.
 const MISSION_PROCESSES: usize = 5;

@@ -381,13 +381,13 @@ pub(crate) fn draw_ground<DB: DrawingBackend>(
         let period = f64::from(cells.hatch_period) / a.0.hypot(a.1).max(1e-9);
         let line = HATCH_LINE.mix(0.6).stroke_width(cells.hatch_width as u32);
         let res = grid.resolution_m;
-        let k = cells.block();
-        for row in (0..grid.rows).step_by(k) {
-            let row_end = (row + k).min(grid.rows);
+        let (kr, kc) = cells.block();
+        for row in (0..grid.rows).step_by(kr) {
+            let row_end = (row + kr).min(grid.rows);
             let y0 = (gy0 + row as f64 * res).max(blo[1]);
             let y1 = (gy0 + row_end as f64 * res).min(bhi[1]).min(gy1);
-            for col in (0..grid.cols).step_by(k) {
-                let col_end = (col + k).min(grid.cols);
+            for col in (0..grid.cols).step_by(kc) {
+                let col_end = (col + kc).min(grid.cols);
                 let x0 = (gx0 + col as f64 * res).max(blo[0]);
                 let x1 = (gx0 + col_end as f64 * res).min(bhi[0]).min(gx1);
                 if !(x0 < x1 && y0 < y1) {

@@ -225,15 +225,12 @@ impl<'a> CellPainter<'a> {
         self.mask.is_some_and(|m| m[index])
     }
 
-    /// Cells per side of the blocks the shapes are drawn in: 1 up to [`MAX_SHAPE_BLOCKS`] cells
-    /// a side; beyond, blocks that keep the figure to that many shapes a side (a square
-    /// kilometre's 1,333 x 1,333 cells would otherwise be a 30 MB SVG of sub-pixel shapes).
-    pub(crate) fn block(&self) -> usize {
-        self.grid
-            .rows
-            .max(self.grid.cols)
-            .div_ceil(MAX_SHAPE_BLOCKS)
-            .max(1)
+    /// Cells per block (rows, columns) the shapes are drawn in: 1 up to [`MAX_SHAPE_BLOCKS`]
+    /// cells along an axis; beyond, blocks that keep the figure to that many shapes along it (a
+    /// square kilometre's 1,333 x 1,333 cells would otherwise be a 30 MB SVG of sub-pixel shapes).
+    pub(crate) fn block(&self) -> (usize, usize) {
+        let along = |n: usize| n.div_ceil(MAX_SHAPE_BLOCKS).max(1);
+        (along(self.grid.rows), along(self.grid.cols))
     }
 
     /// The colour of the block of cells `rows` x `cols` (the colour of its finite values' mean)
@@ -316,13 +313,13 @@ impl<'a> CellPainter<'a> {
         };
         let res = grid.resolution_m;
         let line = HATCH_LINE.mix(0.6).stroke_width(self.hatch_width as u32);
-        let k = self.block();
-        for row in (0..grid.rows).step_by(k) {
-            let row_end = (row + k).min(grid.rows);
+        let (kr, kc) = self.block();
+        for row in (0..grid.rows).step_by(kr) {
+            let row_end = (row + kr).min(grid.rows);
             let top = edge(extent_h - row_end as f64 * res, extent_h, ph);
             let bottom = edge(extent_h - row as f64 * res, extent_h, ph);
-            for col in (0..grid.cols).step_by(k) {
-                let col_end = (col + k).min(grid.cols);
+            for col in (0..grid.cols).step_by(kc) {
+                let col_end = (col + kc).min(grid.cols);
                 let left = edge(col as f64 * res, extent_w, pw);
                 let right = edge(col_end as f64 * res, extent_w, pw);
                 if left >= right || top >= bottom {

@@ -375,7 +375,20 @@ fn large_map_svgs_are_drawn_in_blocks() {
         (0.0, 1.0),
         &Fonts::for_area((800, 700), (800.0, 700.0)),
     );
-    assert_eq!(painter.block(), 9);
+    assert_eq!(painter.block(), (9, 9));
+    // Along each axis on its own: a long strip keeps its short side whole.
+    let strip = Grid::new(40, 4000, 0.75, 0.0, 0.0);
+    let strip_values = vec![0.5; strip.cells()];
+    let fonts = Fonts::for_area((800, 700), (800.0, 700.0));
+    let strip_painter = CellPainter::new(
+        &strip,
+        &strip_values,
+        None,
+        spec.colormap,
+        (0.0, 1.0),
+        &fonts,
+    );
+    assert_eq!(strip_painter.block(), (1, 25));
     let (colour, hatched) = painter.block_colour(0..9, 0..9);
     assert_eq!(colour, spec.colormap.colour(40.0 / 81.0));
     assert!(!hatched);
