@@ -250,3 +250,34 @@ fn a_hectare_mission_flies_through_the_pipeline() {
     check_rundir(&out);
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// In realtime the planner plans on the newest tiled map, as on a dense one: the mission flies to
+/// the end of its budget and records every capture.
+#[test]
+fn a_tiled_realtime_mission_flies_its_budget() {
+    let d = common::scratch("terrain-tiled", "realtime");
+    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
+        .unwrap()
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
+    let config = d.join("tiled.toml");
+    std::fs::write(
+        &config,
+        format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n"),
+    )
+    .unwrap();
+    let out = d.join("run");
+    let args = ["--clock", "realtime", "--speed", "4", "--seed", "2"];
+    let o = common::run_config("mission", &args, &config, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = common::json(&out.join("summary.json"));
+    assert_eq!(summary["clock"], "realtime");
+    assert!(
+        summary["mission_time_s"].as_f64().unwrap() >= 40.0 - 1e-9,
+        "{summary}"
+    );
+    let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
+    assert_eq!(frames.len() as u64, summary["frames"].as_u64().unwrap());
+    assert!(frames.len() >= 15, "{}", frames.len());
+    check_rundir(&out);
+    std::fs::remove_dir_all(&d).unwrap();
+}
