@@ -1,6 +1,8 @@
 //! The real fusion and planner processes against hostile and concurrent input on the wire: the
 //! test itself is an iceoryx2 participant in the processes' domain.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -485,15 +487,7 @@ fn fusion_answers_window_requests_and_refuses_hostile_ones() {
     let dom = domain("w");
     let dir = std::env::temp_dir().join(format!("tipp-window-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
-        .unwrap()
-        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
-    let path = dir.join("tiled.toml");
-    std::fs::write(
-        &path,
-        format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n"),
-    )
-    .unwrap();
+    let path = common::tiled_quick(&dir, "");
     let config = Config::load(&path).unwrap();
     let grid = Grid::from_config(&config.grid);
     let fusion = spawn("fusion", path.to_str().unwrap(), &dom, &[]);

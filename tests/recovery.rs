@@ -151,13 +151,7 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
 fn every_process_killed_mid_mission_on_a_tiled_map_is_restarted_and_nothing_is_lost() {
     let _serial = one_at_a_time();
     let d = scratch("tiled");
-    let extra = "\n[pipeline]\nstartup_timeout_s = 30\n\n[mapping]\nrepresentation = \"tiled\"\n";
-    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
-        .unwrap()
-        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n")
-        + extra;
-    let config = d.join("tiled.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = tiled_quick(&d, "\n[pipeline]\nstartup_timeout_s = 30\n");
     kill_each_role(
         &d,
         &config,

@@ -179,13 +179,7 @@ fn cmaes_plans_on_windows_of_a_tiled_map() {
 #[test]
 fn a_tiled_lockstep_mission_equals_sim() {
     let d = common::scratch("terrain-tiled", "pipeline");
-    // 10-cell windows on the 16 x 16 quick map: the global stage has somewhere to move.
-    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
-        .unwrap()
-        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
-    let text = format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n");
-    let config = d.join("tiled.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = common::tiled_quick(&d, "");
     for planner in ["lattice", "cmaes"] {
         let (m, s) = (
             d.join(format!("m-{planner}")),
@@ -256,15 +250,7 @@ fn a_hectare_mission_flies_through_the_pipeline() {
 #[test]
 fn a_tiled_realtime_mission_flies_its_budget() {
     let d = common::scratch("terrain-tiled", "realtime");
-    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
-        .unwrap()
-        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
-    let config = d.join("tiled.toml");
-    std::fs::write(
-        &config,
-        format!("{text}\n[mapping]\nrepresentation = \"tiled\"\n"),
-    )
-    .unwrap();
+    let config = common::tiled_quick(&d, "");
     let out = d.join("run");
     let args = ["--clock", "realtime", "--speed", "4", "--seed", "2"];
     let o = common::run_config("mission", &args, &config, &out);

@@ -29,6 +29,19 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `configs/quick.toml` on the tiled map with 10-cell planning windows (the global stage has
+/// somewhere to move on its 16 x 16 cells), and `extra` TOML after it, written to
+/// `dir/tiled.toml`.
+pub fn tiled_quick(dir: &Path, extra: &str) -> PathBuf {
+    let text = std::fs::read_to_string(root().join("configs/quick.toml"))
+        .unwrap()
+        .replace("[planning]\n", "[planning]\nfield_window_cells = 10\n");
+    let path = dir.join("tiled.toml");
+    let tiled = "[mapping]\nrepresentation = \"tiled\"\n";
+    std::fs::write(&path, format!("{text}\n{tiled}{extra}")).unwrap();
+    path
+}
+
 /// Runs `terrain-ipp COMMAND --config configs/quick.toml ARGS --out OUT` to completion.
 pub fn run_quick(command: &str, args: &[&str], out: &Path) -> std::process::Output {
     run_config(command, args, &root().join("configs/quick.toml"), out)
