@@ -591,7 +591,7 @@ fn fusion_answers_window_requests_and_refuses_hostile_ones() {
     assert_eq!(answers, 1);
     for want in [
         "refused window request: window request: rows x cols = 16 x 16: more cells than",
-        "refused window request: window request: row + rows = 12 + 10",
+        "refused window request: window request: row, col, rows, cols = rows 12+10 cols 3+10: not a block on the map",
         "refused window request: window request: contract version 99",
         "window 10 x 10 at (2, 3) for plan 1 sent",
     ] {

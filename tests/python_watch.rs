@@ -14,10 +14,24 @@ use common::{json, npy, scratch, worst_difference};
 #[test]
 fn watch_map_reads_the_final_map_in_place() {
     let dir = scratch("pywatch", "final");
+    watch_and_compare(&dir, &common::root().join("configs/quick.toml"));
+}
+
+/// On a tiled map the snapshot holds the variances instead of the covariance; the watcher's
+/// Tr(P) and last mean are the run's all the same.
+#[test]
+fn watch_map_reads_a_tiled_map_in_place() {
+    let dir = scratch("pywatch", "tiled");
+    let config = common::tiled_quick(&dir, "");
+    watch_and_compare(&dir, &config);
+}
+
+fn watch_and_compare(dir: &std::path::Path, config: &std::path::Path) {
     let out = dir.join("run");
     let saved = dir.join("watched_mean.npy");
     let saved_arg = saved.to_string_lossy().into_owned();
-    let flown = python_common::fly_with_peer(
+    let flown = python_common::fly_with_peer_on(
+        config,
         "python/examples/watch_map.py",
         &["--save-mean", &saved_arg],
         &out,

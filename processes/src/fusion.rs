@@ -167,20 +167,28 @@ struct Fusion {
 }
 
 impl Fusion {
-    fn snapshot(&mut self, ports: &Ports) -> anyhow::Result<()> {
+    /// Publishes the map; `variances`, when the caller has them already, spare a tiled map
+    /// computing them again.
+    fn snapshot(&mut self, ports: &Ports, variances: Option<&[f64]>) -> anyhow::Result<()> {
         let grid = self.map.grid();
         let n = grid.cells();
         let frames_fused = self.map.frames_fused();
         // A tiled map publishes its variances; its covariance goes out by windows.
-        let variances;
+        let computed;
         let (layout, mean, second) = match &mut self.map {
             FieldMap::Dense(m) => {
                 let (mean, cov) = m.mean_and_covariance();
                 (snapshot_layout::DENSE, mean, cov)
             }
             FieldMap::Tiled(m) => {
-                variances = m.variances();
-                (snapshot_layout::TILED, &m.mean[..], &variances[..])
+                let v = match variances {
+                    Some(v) => v,
+                    None => {
+                        computed = m.variances();
+                        &computed[..]
+                    }
+                };
+                (snapshot_layout::TILED, &m.mean[..], v)
             }
         };
         let mut sample = ports.snapshots.loan_slice_uninit(n + second.len())?;
@@ -307,7 +315,7 @@ impl Fusion {
         }
         self.ack(ports, ack::REFUSED, header.frame)?;
         // Subscribers count refusals too, so waiting on frames never hangs.
-        self.snapshot(ports)
+        self.snapshot(ports, None)
     }
 
     /// Fuses the next frame: journal, frame report, snapshot, acknowledgement, checkpoint.
@@ -348,7 +356,10 @@ impl Fusion {
             std::process::abort();
         }
         publish_report(ports, &record, self.map.grid().cells())?;
-        self.snapshot(ports)?;
+        let JournalRecord::Fused { variances, .. } = &record else {
+            unreachable!("built as Fused above");
+        };
+        self.snapshot(ports, Some(variances))?;
         self.ack(ports, ack::FUSED, header.frame)?;
         self.since_checkpoint += 1;
         if self.since_checkpoint >= self.checkpoint_every {
@@ -749,7 +760,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
     };
-    p.f.snapshot(&p.ports)?;
+    p.f.snapshot(&p.ports, None)?;
     p.f.ack(&p.ports, ack::STATE, 0)?;
     node.announce(p.f.seq.next_frame)?;
     tracing::info!(
@@ -907,7 +918,7 @@ impl Process for FusionProcess {
             while let Some(r) = requests.receive()? {
                 let r = *r.payload();
                 match check_window_request(&r, &self.shape, self.window_cells) {
-                    // Sent again (the planner heard fusion restart): answered once.
+                    // Sent again while it waits (the planner heard fusion restart): answered once.
                     Ok(()) if self.window_request == Some(r) => {}
                     Ok(()) => self.window_request = Some(r),
                     Err(e) => {

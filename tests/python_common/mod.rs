@@ -29,6 +29,12 @@ pub fn require_python_packages() {
 /// Flies configs/quick.toml in lockstep into `out` with `python3 SCRIPT --domain - ARGS`
 /// attached; asserts that the launcher and the peer both succeed.
 pub fn fly_with_peer(script: &str, args: &[&str], out: &Path) -> Flown {
+    let quick = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/quick.toml");
+    fly_with_peer_on(&quick, script, args, out)
+}
+
+/// [`fly_with_peer`] with another config.
+pub fn fly_with_peer_on(config: &Path, script: &str, args: &[&str], out: &Path) -> Flown {
     require_python_packages();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut peer = Command::new("python3")
@@ -42,7 +48,7 @@ pub fn fly_with_peer(script: &str, args: &[&str], out: &Path) -> Flown {
         .unwrap();
     let mut launcher = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
         .args(["mission", "--clock", "lockstep", "--config"])
-        .arg(root.join("configs/quick.toml"))
+        .arg(config)
         .arg("--out")
         .arg(out)
         .stdout(Stdio::null())

@@ -577,28 +577,32 @@ impl Recorder<'_> {
         }
         while let Some(s) = self.snapshots.receive()? {
             let h = *s.user_header();
+            // The prior's metrics from the first snapshot; every later one is only checked.
+            let prior = h.version == 0 && h.epoch == 0;
+            let metrics = |mean: &[f64], variances: &[f64]| {
+                metrics::compute(mean, variances, &self.truth.values, self.threshold)
+            };
             let decoded = if self.tiled {
                 decode_tiled_snapshot(&h, s.payload(), &self.shape)
-                    .map(|(mean, variances)| (mean, variances.to_vec()))
+                    .map(|(mean, variances)| prior.then(|| metrics(mean, variances)))
             } else {
                 decode_snapshot(&h, s.payload(), &self.shape).map(|(mean, cov)| {
-                    (
-                        mean,
-                        terrain_mapping::fusion::diagonal(cov, self.grid.cells()),
-                    )
+                    prior.then(|| {
+                        metrics(
+                            mean,
+                            &terrain_mapping::fusion::diagonal(cov, self.grid.cells()),
+                        )
+                    })
                 })
             };
-            let (mean, variances) = match decoded {
-                Ok(v) => v,
+            match decoded {
+                Ok(None) => {}
+                Ok(Some(m)) => self.r.prior = Some(m),
                 Err(e) => {
                     self.r.refused += 1;
                     tracing::error!("recorder: refused snapshot: {e}");
                     continue;
                 }
-            };
-            if h.version == 0 && h.epoch == 0 {
-                let m = metrics::compute(mean, &variances, &self.truth.values, self.threshold);
-                self.r.prior = Some(m);
             }
             self.r.prior_build_s = h.prior_build_s;
             // The newest map; the one that includes the last frame closes the mission.

@@ -381,29 +381,24 @@ pub fn check_window_request(
     Ok(())
 }
 
+/// The window is a block on the map ([`MapShape::holds`]).
 fn window_on_map(
     what: &'static str,
     [row, col, rows, cols]: [u64; 4],
     grid: &MapShape,
 ) -> Result<(), WireError> {
-    let axis = |start: u64, extent: u64, limit: usize, field: &'static str| {
-        if extent == 0 || start.checked_add(extent).is_none_or(|e| e > limit as u64) {
-            Err(WireError::Field {
-                what,
-                field: field.into(),
-                value: format!("{start} + {extent}"),
-                reason: if field == "row + rows" {
-                    "the window must hold a row and end within the map's rows"
-                } else {
-                    "the window must hold a column and end within the map's columns"
-                },
-            })
-        } else {
-            Ok(())
-        }
-    };
-    axis(row, rows, grid.rows, "row + rows")?;
-    axis(col, cols, grid.cols, "col + cols")
+    let block = [row, col, rows, cols].map(|v| u32::try_from(v).ok());
+    if let [Some(r), Some(c), Some(h), Some(w)] = block
+        && grid.holds([r, c, h, w])
+    {
+        return Ok(());
+    }
+    Err(WireError::Field {
+        what,
+        field: "row, col, rows, cols".into(),
+        value: format!("rows {row}+{rows} cols {col}+{cols}"),
+        reason: "not a block on the map",
+    })
 }
 
 /// Fusion's answer to `request`: the window's mean and covariance. The window must be the one

@@ -218,14 +218,14 @@ fn windows_must_lie_on_the_map_and_be_the_one_asked_for() {
         .to_string();
     assert!(e.contains("rows x cols = 3 x 2: more cells than"), "{e}");
     for (bad, field) in [
-        (WindowRequest { rows: 4, ..request }, "row + rows = 1 + 4"),
-        (WindowRequest { cols: 0, ..request }, "col + cols = 2 + 0"),
+        (WindowRequest { rows: 4, ..request }, "rows 1+4 cols 2+2"),
+        (WindowRequest { cols: 0, ..request }, "rows 1+3 cols 2+0"),
         (
             WindowRequest {
                 col: u64::MAX,
                 ..request
             },
-            "col + cols",
+            "cols 18446744073709551615+2: not a block on the map",
         ),
     ] {
         let e = check_window_request(&bad, &g, 20).unwrap_err().to_string();

@@ -206,14 +206,18 @@ impl<'a> CellPainter<'a> {
 
     /// The colour of cell `index`, lightened if it is hatched (without the hatch lines).
     pub(crate) fn colour(&self, index: usize) -> RGBColor {
+        self.shade(self.values[index], self.hatched(index))
+    }
+
+    /// The colour of value `v`, lightened when hatched.
+    fn shade(&self, v: f64, hatched: bool) -> RGBColor {
         let (lo, hi) = self.range;
-        let v = self.values[index];
         let colour = if v.is_finite() {
             self.colormap.colour((v - lo) / (hi - lo))
         } else {
             MISSING
         };
-        if self.hatched(index) {
+        if hatched {
             blend(colour, WHITE, 0.4)
         } else {
             colour
@@ -240,10 +244,6 @@ impl<'a> CellPainter<'a> {
         rows: std::ops::Range<usize>,
         cols: std::ops::Range<usize>,
     ) -> (RGBColor, bool) {
-        if rows.len() == 1 && cols.len() == 1 {
-            let index = rows.start * self.grid.cols + cols.start;
-            return (self.colour(index), self.hatched(index));
-        }
         let (mut sum, mut finite, mut hatched, mut all) = (0.0, 0usize, 0usize, 0usize);
         for r in rows {
             for c in cols.clone() {
@@ -257,18 +257,14 @@ impl<'a> CellPainter<'a> {
                 all += 1;
             }
         }
-        let (lo, hi) = self.range;
-        let colour = if finite > 0 {
-            self.colormap.colour((sum / finite as f64 - lo) / (hi - lo))
+        // One finite value's mean is the value itself, so a single cell keeps its colour.
+        let mean = if finite > 0 {
+            sum / finite as f64
         } else {
-            MISSING
+            f64::NAN
         };
         let hatched = 2 * hatched > all;
-        if hatched {
-            (blend(colour, WHITE, 0.4), true)
-        } else {
-            (colour, false)
-        }
+        (self.shade(mean, hatched), hatched)
     }
 
     /// The colour of a pixel showing cell `index` at pixel (u, v), hatch lines included.

@@ -423,14 +423,14 @@ pub enum Panel<'a> {
 pub(crate) enum Paint {
     /// Pixel by pixel, for the PNG: every pixel takes the colour of the cell under its centre.
     Pixels,
-    /// One filled shape per map cell (per block of cells beyond [`MAX_SHAPE_BLOCKS`] cells a
-    /// side) and per colour-bar step, for the SVG: a pixel-by-pixel vector image would hold one
+    /// One filled shape per map cell (per block of cells beyond [`MAX_SHAPE_BLOCKS`] cells along
+    /// an axis) and per colour-bar step, for the SVG: a pixel-by-pixel vector image would hold one
     /// element per pixel.
     Shapes,
 }
 
-/// Shapes a side a heat map is drawn with in [`Paint::Shapes`] at most: larger maps are drawn
-/// in blocks of cells ([`map::CellPainter::block`]).
+/// Shapes along each axis a heat map is drawn with in [`Paint::Shapes`] at most: larger maps
+/// are drawn in blocks of cells ([`map::CellPainter::block`]).
 pub(crate) const MAX_SHAPE_BLOCKS: usize = 160;
 
 /// Number of bands the colour bar is drawn with in [`Paint::Shapes`].

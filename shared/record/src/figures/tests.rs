@@ -392,6 +392,30 @@ fn large_map_svgs_are_drawn_in_blocks() {
     let (colour, hatched) = painter.block_colour(0..9, 0..9);
     assert_eq!(colour, spec.colormap.colour(40.0 / 81.0));
     assert!(!hatched);
+    // A block of one cell is that cell, hatched or not, missing or not: small maps' SVGs are
+    // drawn as before.
+    let small = Grid::new(2, 2, 1.0, 0.0, 0.0);
+    let small_values = [0.2, f64::NAN, 0.7, 0.9];
+    let mask = [true, true, false, false];
+    let small_painter = CellPainter::new(
+        &small,
+        &small_values,
+        Some(&mask),
+        spec.colormap,
+        (0.0, 1.0),
+        &fonts,
+    );
+    for (i, &hatched) in mask.iter().enumerate() {
+        let (r, c) = (i / 2, i % 2);
+        assert_eq!(
+            small_painter.block_colour(r..r + 1, c..c + 1),
+            (small_painter.colour(i), hatched),
+            "cell {i}"
+        );
+    }
+    // Most of a block hatched hatches it; half does not.
+    assert!(small_painter.block_colour(0..1, 0..2).1);
+    assert!(!small_painter.block_colour(0..2, 0..2).1);
     let flight = dir.file("flight.png");
     flight_3d_png(&flight, &grid, &values, &Flight3dSpec::default()).unwrap();
     let svg = read_svg(&flight);
