@@ -24,7 +24,7 @@ import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
 from terrain_ipp import contract as c  # noqa: E402
-from terrain_ipp.bus import node, open_service  # noqa: E402
+from terrain_ipp.bus import Snapshot, SnapshotError, node, open_service, open_snapshots  # noqa: E402
 
 # Map colours: bare soil to full green for the mean (the paper's units, 0..1), dark to bright
 # for the variance (log scale).
@@ -66,6 +66,12 @@ class Viewer:
         self.plan_sub = plans.subscriber_builder().create()
         self.status = open_service(n, "status", c.StatusEvent).subscriber_builder().create()
         self.finished = False
+        # A tiled map's frame reports carry only the cells their frame changed: applied in
+        # fusion's order to the whole map, which the first snapshot gives.
+        self.tiled = config.get("mapping", {}).get("representation") == "tiled"
+        self.snapshots = open_snapshots(n).subscriber_builder().create() if self.tiled else None
+        self.mean = self.var = None
+        self.applied = 0
 
     def log_static(self):
         g = self.grid
@@ -75,20 +81,67 @@ class Viewer:
         corners = [[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]
         rr.log("world/field", rr.LineStrips3D([corners], colors=[[200, 200, 200]]), static=True)
 
+    def adopt_snapshot(self, frames_fused):
+        """Takes the newest snapshot as the map if it is the one after `frames_fused` fused
+        frames or the one before (a tiled map's snapshot holds mean and variances)."""
+        sample = self.snapshots.receive()
+        if sample is None:
+            return False
+        try:
+            snap = Snapshot(sample)
+        except SnapshotError as e:
+            print(f"viewer: skipped snapshot: {e}", file=sys.stderr)
+            sample.delete()
+            return False
+        have = snap.header.frames_fused
+        adopted = snap.tiled and have in (frames_fused - 1, frames_fused)
+        if adopted:
+            self.mean, self.var = snap.mean.copy(), snap.variance.copy()
+            self.applied = have
+        snap.release()
+        return adopted
+
     def on_frame(self, sample):
         h = c.FrameHeader.from_buffer_copy(sample.user_header().contents)
         g = self.grid
+        k = h.rows * h.cols
         count = sample.header.number_of_elements
-        if h.contract != c.CONTRACT_VERSION or count < 2 * g.n:
-            print(f"viewer: skipped frame {h.frame}: contract {h.contract}, {count} values",
-                  file=sys.stderr)
+        if (h.contract != c.CONTRACT_VERSION or count < 2 * k
+                or h.row + h.rows > g.rows or h.col + h.cols > g.cols):
+            print(f"viewer: skipped frame {h.frame}: contract {h.contract}, {count} values, "
+                  f"{h.rows} x {h.cols} cells at ({h.row}, {h.col})", file=sys.stderr)
+            sample.delete()
             return
         values = np.ctypeslib.as_array(
-            (ctypes.c_double * (2 * g.n)).from_address(sample.payload().as_ptr())
-        ).copy()
+            (ctypes.c_double * (2 * k)).from_address(sample.payload().as_ptr())
+        ).copy() if k else np.zeros(0)
         sample.delete()
-        mean = values[: g.n].reshape(g.rows, g.cols)
-        var = values[g.n:].reshape(g.rows, g.cols)
+        rows, cols = slice(h.row, h.row + h.rows), slice(h.col, h.col + h.cols)
+        if self.tiled:
+            # The cells the frame changed, applied in fusion's order to the map held.
+            adopted = False
+            if self.mean is None or h.frames_fused > self.applied + 1:
+                adopted = self.adopt_snapshot(h.frames_fused)
+            if self.mean is None or h.frames_fused > self.applied + 1:
+                print(f"viewer: skipped frame {h.frame}: it changes part of a map this viewer "
+                      f"does not hold yet (fused frame {h.frames_fused})", file=sys.stderr)
+                return
+            if h.frames_fused == self.applied + 1:
+                self.mean[rows, cols] = values[:k].reshape(h.rows, h.cols)
+                self.var[rows, cols] = values[k:].reshape(h.rows, h.cols)
+                self.applied = h.frames_fused
+            elif not (adopted and self.applied == h.frames_fused):
+                return  # a replay of a frame shown
+            mean, var = self.mean, self.var
+        elif k == g.n:
+            # A dense map's report is the whole map after its frame.
+            mean = values[:k].reshape(g.rows, g.cols)
+            var = values[k:].reshape(g.rows, g.cols)
+            self.var = var
+        else:
+            print(f"viewer: skipped frame {h.frame}: {h.rows} x {h.cols} cells of a dense map, "
+                  "which reports every cell", file=sys.stderr)
+            return
         rr.set_time("mission_time", duration=h.t_s)
         rr.set_time("frame", sequence=h.frame)
         # Row 0 is the map's southmost row; an image's first row is its top.
@@ -203,7 +256,9 @@ def main():
     v.poll()
     # Flushes the sinks: the recording is whole when the process ends.
     rr.rerun_shutdown()
-    print(f"viewer: {v.frames} frames, {v.plans} plans recorded", file=sys.stderr, flush=True)
+    trace = "none" if v.var is None else f"{v.var.sum():.6f}"
+    print(f"viewer: {v.frames} frames, {v.plans} plans recorded, last Tr(P) = {trace}",
+          file=sys.stderr, flush=True)
     return 0
 
 

@@ -223,12 +223,13 @@ fn a_tiled_lockstep_mission_equals_sim() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
-/// The hectare field flies through the pipeline and writes a run directory numpy reads.
+/// The hectare field flies through the pipeline and writes a run directory numpy reads; the
+/// viewer follows it from frame reports of the cells each frame changed.
 #[test]
 fn a_hectare_mission_flies_through_the_pipeline() {
     let d = common::scratch("terrain-tiled", "hectare-mission");
     let out = d.join("run");
-    let args = ["--planner", "lattice", "--budget-s", "120"];
+    let args = ["--planner", "lattice", "--budget-s", "120", "--viewer"];
     let o = common::run_config(
         "mission",
         &args,
@@ -242,6 +243,23 @@ fn a_hectare_mission_flies_through_the_pipeline() {
     let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
     assert!(frames.len() >= 20, "{}", frames.len());
     check_rundir(&out);
+    // The viewer's map after the last frame is the recorder's: its Tr(P) is the last row's.
+    let log = std::fs::read_to_string(out.join("logs/viewer.log")).unwrap();
+    assert!(!log.contains("skipped"), "{log}");
+    let trace = rows(&out.join("metrics.csv")).last().unwrap()[1];
+    let want = format!(
+        "viewer: {} frames, {} plans recorded, last Tr(P) = ",
+        summary["frames"], summary["plans"]
+    );
+    let seen: f64 = log
+        .split_once(&want)
+        .and_then(|(_, rest)| rest.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{want:?} not in\n{log}"));
+    // numpy sums in another order than the recorder.
+    assert!(
+        (seen - trace).abs() < 1e-9 * trace,
+        "{seen} against {trace}"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }
 

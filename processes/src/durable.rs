@@ -27,7 +27,7 @@ const STATE_MAGIC: &[u8; 8] = b"TIPPSTAT";
 const LOG_HEADER: usize = 16;
 const RECORD_HEADER: usize = 12;
 /// Format version of every durable file; a file of another version is refused.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 /// Largest record or state payload accepted (a covariance of n = 6400 is 328 MB).
 const MAX_PAYLOAD: u64 = 1 << 31;
 
@@ -548,10 +548,13 @@ mod tests {
         assert!(e.contains("header checksum"), "{e}");
         let e = format!("{:#}", parse_log::<u64>(&good, b"OTHR").unwrap_err());
         assert!(e.contains("kind `TEST`, expected `OTHR`"), "{e}");
-        let mut v2 = good.clone();
-        v2[12] = 2;
-        let e = format!("{:#}", parse_log::<u64>(&v2, b"TEST").unwrap_err());
-        assert!(e.contains("format version 2"), "{e}");
+        let mut other = good.clone();
+        other[12] = FORMAT_VERSION as u8 + 1;
+        let e = format!("{:#}", parse_log::<u64>(&other, b"TEST").unwrap_err());
+        assert!(
+            e.contains(&format!("format version {}", FORMAT_VERSION + 1)),
+            "{e}"
+        );
         let e = format!(
             "{:#}",
             parse_log::<u64>(b"garbage garbage!", b"TEST").unwrap_err()

@@ -1,7 +1,7 @@
 //! **fusion**: owns the map. Builds the GP prior, validates every measurement batch and fuses
-//! them in frame order, and after each one publishes a frame report (mean, variances and the
-//! frame's measurements, for the recorder), a map snapshot (mean and full covariance) written
-//! into loaned shared memory, and an acknowledgement to ingest.
+//! them in frame order, and after each one publishes a frame report (the mean and variances of
+//! the cells the frame changed, and its measurements, for the recorder), a map snapshot (mean
+//! and full covariance) written into loaned shared memory, and an acknowledgement to ingest.
 //!
 //! Supervised (`--state-dir`), every handled batch is appended to a journal before it is
 //! acknowledged, and a checkpoint of mean and covariance replaces the last one every
@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 use terrain_config::Config;
-use terrain_mapping::{FieldMap, GaussianMap, Measurement, Par, field_map};
+use terrain_mapping::{CellRect, FieldMap, GaussianMap, Measurement, Par, field_map};
 use terrain_msgs::{
     AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, MapShape, Role,
     SnapshotHeader, StatusEvent, WindowHeader, WindowRequest, WireMeasurement, ack,
@@ -39,8 +39,8 @@ use terrain_node::{CommonArgs, Flow, Node, Outcome, Process, monotonic_ns};
 const ABOUT: &str =
     "Pipeline process: Kalman fusion of measurement batches; publishes map snapshots";
 const LONG_ABOUT: &str = "Subscribes `measurements` and `status`; publishes \
-                  `frames` (FrameHeader + mean, variances and measurements after \
-                  each fused batch), `snapshot` (SnapshotHeader + mean then \
+                  `frames` (FrameHeader + the changed cells' mean and variances, and the \
+                  measurements, after each fused batch), `snapshot` (SnapshotHeader + mean then \
                   covariance, history 1, safe overflow: subscribers always see the newest map and \
                   can never block fusion), `ack` and `status`. \
                   Batches are fused in frame order (later ones wait, up to \
@@ -67,7 +67,8 @@ const MAX_HELD: usize = 4096;
 /// One handled batch, as journaled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum JournalRecord {
-    /// Fused; with the map's mean and variances after it (replayed to a restarted recorder).
+    /// Fused; with the mean and variances after it of the cells it changed, `rect` (row, col,
+    /// rows, cols: the whole map when dense), replayed to a restarted recorder.
     Fused {
         frame: u64,
         plan: u64,
@@ -76,6 +77,9 @@ pub enum JournalRecord {
         capture_ns: u64,
         update_s: f64,
         measurements: Vec<[f64; MEASUREMENT_F64S]>,
+        /// Frames fused with this one.
+        frames_fused: u64,
+        rect: [u64; 4],
         mean: Vec<f64>,
         variances: Vec<f64>,
     },
@@ -150,6 +154,8 @@ type WindowPorts = (Sub<WindowRequest>, Pub<[f64], WindowHeader>);
 
 struct Fusion {
     map: FieldMap,
+    /// Every cell's variance, kept up to date a frame's rectangle at a time.
+    variances: Vec<f64>,
     seq: Sequence,
     version: u64,
     epoch: u64,
@@ -167,29 +173,18 @@ struct Fusion {
 }
 
 impl Fusion {
-    /// Publishes the map; `variances`, when the caller has them already, spare a tiled map
-    /// computing them again.
-    fn snapshot(&mut self, ports: &Ports, variances: Option<&[f64]>) -> anyhow::Result<()> {
+    /// Publishes the map.
+    fn snapshot(&mut self, ports: &Ports) -> anyhow::Result<()> {
         let grid = self.map.grid();
         let n = grid.cells();
         let frames_fused = self.map.frames_fused();
         // A tiled map publishes its variances; its covariance goes out by windows.
-        let computed;
         let (layout, mean, second) = match &mut self.map {
             FieldMap::Dense(m) => {
                 let (mean, cov) = m.mean_and_covariance();
                 (snapshot_layout::DENSE, mean, cov)
             }
-            FieldMap::Tiled(m) => {
-                let v = match variances {
-                    Some(v) => v,
-                    None => {
-                        computed = m.variances();
-                        &computed[..]
-                    }
-                };
-                (snapshot_layout::TILED, &m.mean[..], v)
-            }
+            FieldMap::Tiled(m) => (snapshot_layout::TILED, &m.mean[..], &self.variances[..]),
         };
         let mut sample = ports.snapshots.loan_slice_uninit(n + second.len())?;
         *sample.user_header_mut() = SnapshotHeader {
@@ -315,7 +310,7 @@ impl Fusion {
         }
         self.ack(ports, ack::REFUSED, header.frame)?;
         // Subscribers count refusals too, so waiting on frames never hangs.
-        self.snapshot(ports, None)
+        self.snapshot(ports)
     }
 
     /// Fuses the next frame: journal, frame report, snapshot, acknowledgement, checkpoint.
@@ -333,7 +328,10 @@ impl Fusion {
         self.seq.next_frame += 1;
         self.seq.last_t = header.t_s;
         self.seq.last_capture_ns = header.capture_ns;
-        let variances = self.map.variances();
+        let rect = self.map.last_changed();
+        let variances = self.map.variances_in(rect);
+        let cols = self.map.grid().cols;
+        rect.scatter(&variances, &mut self.variances, cols);
         let measurements: Vec<[f64; MEASUREMENT_F64S]> =
             batch.iter().map(measurement_f64s).collect();
         let record = JournalRecord::Fused {
@@ -344,7 +342,9 @@ impl Fusion {
             capture_ns: header.capture_ns,
             update_s,
             measurements,
-            mean: self.map.mean().to_vec(),
+            frames_fused: self.map.frames_fused(),
+            rect: rect_words(rect),
+            mean: rect.gather(self.map.mean(), cols),
             variances,
         };
         self.journal(&record)?;
@@ -356,10 +356,7 @@ impl Fusion {
             std::process::abort();
         }
         publish_report(ports, &record, self.map.grid().cells())?;
-        let JournalRecord::Fused { variances, .. } = &record else {
-            unreachable!("built as Fused above");
-        };
-        self.snapshot(ports, Some(variances))?;
+        self.snapshot(ports)?;
         self.ack(ports, ack::FUSED, header.frame)?;
         self.since_checkpoint += 1;
         if self.since_checkpoint >= self.checkpoint_every {
@@ -457,6 +454,11 @@ fn abort_after_journal() -> Option<u64> {
     *FRAME.get_or_init(|| std::env::var(ABORT_AFTER_JOURNAL_ENV).ok()?.parse().ok())
 }
 
+/// A rectangle as journaled and sent: row, col, rows, cols.
+fn rect_words(r: CellRect) -> [u64; 4] {
+    [r.row, r.col, r.rows, r.cols].map(|v| v as u64)
+}
+
 fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Result<()> {
     let JournalRecord::Fused {
         frame,
@@ -466,13 +468,16 @@ fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Re
         capture_ns,
         update_s,
         measurements,
+        frames_fused,
+        rect,
         mean,
         variances,
     } = record
     else {
         return Ok(());
     };
-    let len = 2 * n + MEASUREMENT_F64S * measurements.len();
+    let k = mean.len();
+    let len = 2 * k + MEASUREMENT_F64S * measurements.len();
     let mut report = ports.frames.loan_slice_uninit(len)?;
     *report.user_header_mut() = FrameHeader {
         contract: CONTRACT_VERSION,
@@ -486,16 +491,21 @@ fn publish_report(ports: &Ports, record: &JournalRecord, n: usize) -> anyhow::Re
         measurements: measurements.len() as u64,
         capture_ns: *capture_ns,
         fused_ns: monotonic_ns(),
+        frames_fused: *frames_fused,
+        row: rect[0],
+        col: rect[1],
+        rows: rect[2],
+        cols: rect[3],
     };
     report
         .write_from_fn(|i| {
-            if i < n {
+            if i < k {
                 mean[i]
-            } else if i < 2 * n {
-                variances[i - n]
+            } else if i < 2 * k {
+                variances[i - k]
             } else {
-                let k = i - 2 * n;
-                measurements[k / MEASUREMENT_F64S][k % MEASUREMENT_F64S]
+                let j = i - 2 * k;
+                measurements[j / MEASUREMENT_F64S][j % MEASUREMENT_F64S]
             }
         })
         .send()?;
@@ -587,6 +597,8 @@ fn restore(
                 t_s,
                 capture_ns,
                 measurements,
+                frames_fused,
+                rect,
                 mean,
                 ..
             } => {
@@ -601,9 +613,13 @@ fn restore(
                 if let FieldMap::Dense(m) = &mut map {
                     m.covariance();
                 }
-                if map.mean() != &mean[..] {
+                let changed = map.last_changed();
+                if rect_words(changed) != *rect
+                    || map.frames_fused() != *frames_fused
+                    || changed.gather(map.mean(), grid.cols) != *mean
+                {
                     anyhow::bail!(
-                        "journal record {k} (frame {frame}): re-fusing gives another mean than recorded: the journal does not belong to this config"
+                        "journal record {k} (frame {frame}): re-fusing gives another map than recorded (the changed cells, their mean, or the count of fused frames): the journal does not belong to this config"
                     );
                 }
                 seq.next_frame = frame + 1;
@@ -740,6 +756,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
             windows,
         },
         f: Fusion {
+            variances: map.variances(),
             map,
             seq,
             version,
@@ -760,7 +777,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
     };
-    p.f.snapshot(&p.ports, None)?;
+    p.f.snapshot(&p.ports)?;
     p.f.ack(&p.ports, ack::STATE, 0)?;
     node.announce(p.f.seq.next_frame)?;
     tracing::info!(
@@ -965,8 +982,10 @@ mod tests {
         );
         let (journal, _) =
             LogWriter::open::<JournalRecord>(&dir.join(JOURNAL_FILE), JOURNAL_KIND, false).unwrap();
+        let map = field_map(&config, Par::Seq).unwrap();
         let mut f = Fusion {
-            map: field_map(&config, Par::Seq).unwrap(),
+            variances: map.variances(),
+            map,
             seq: Sequence::default(),
             version: 1,
             epoch: 0,
@@ -996,6 +1015,8 @@ mod tests {
                     .iter()
                     .map(|m| measurement_f64s(&crate::convert::wire(m)))
                     .collect(),
+                frames_fused: f.map.frames_fused(),
+                rect: rect_words(f.map.last_changed()),
                 mean: f.map.mean().to_vec(),
                 variances: f.map.variances(),
             };

@@ -8,7 +8,7 @@ mirror here against the layout the Rust crate prints, so a drift fails the test 
 
 import ctypes
 
-CONTRACT_VERSION = 5
+CONTRACT_VERSION = 6
 SERVICE_PREFIX = "terrain-ipp"
 SERVICE_ROOT = f"{SERVICE_PREFIX}/v{CONTRACT_VERSION}"
 
@@ -139,6 +139,11 @@ class FrameHeader(Payload):
         ("measurements", u64),
         ("capture_ns", u64),
         ("fused_ns", u64),
+        ("frames_fused", u64),
+        ("row", u64),
+        ("col", u64),
+        ("rows", u64),
+        ("cols", u64),
     ]
 
 

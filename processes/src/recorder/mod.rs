@@ -10,11 +10,13 @@
 //! Subscribes `frames`, `snapshot`, `plan`, `status`, `tracking`, `executor_report`; publishes
 //! `status`.
 
+mod map_copy;
 mod measurements;
 
 use crate::convert::{measurement, shape};
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
+use map_copy::{MapCopy, Taken};
 use measurements::{MeasurementsFile, Rows};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -406,6 +408,9 @@ struct Recorder<'a> {
     journal: Option<LogWriter>,
     /// The run's measurements.csv, written as frames arrive.
     csv: Option<MeasurementsFile>,
+    /// A tiled map's mean and variances, from the frame reports (a dense map's report carries
+    /// the whole map).
+    map: Option<MapCopy>,
     /// The watermark last announced (RECORDED).
     recorded_sent: u64,
     waited_final: Duration,
@@ -417,12 +422,25 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
     let bus = &node.bus;
     // Keyed by the mission, so a restarted recorder finds the rows it streamed.
     let run_dir = RunDir::create_keyed(&args.out, &args.common.domain, node.state.is_some())?;
+    let tiled = config.mapping.representation == Representation::Tiled;
+    // A tiled map's reports carry the cells their frame changed: they are applied to the prior,
+    // built as fusion builds it.
+    let map = if tiled {
+        let prior = terrain_mapping::field_map(config, terrain_mapping::Par::Seq)?;
+        Some(MapCopy::new(
+            prior.mean().to_vec(),
+            prior.variances(),
+            grid.cols,
+        ))
+    } else {
+        None
+    };
     let mut rec = Recorder {
         args,
         config,
         grid,
         shape: shape(&grid),
-        tiled: config.mapping.representation == Representation::Tiled,
+        tiled,
         truth: GroundTruth::from_config(config, args.common.seed)?,
         threshold: config.metrics.interesting_threshold,
         run_dir: Some(run_dir),
@@ -437,6 +455,7 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         },
         journal: None,
         csv: None,
+        map,
         recorded_sent: 0,
         waited_final: Duration::ZERO,
     };
@@ -462,14 +481,24 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
 }
 
 impl Recorder<'_> {
-    /// STARTED with where the record resumes: `frames` the first frame report it lacks, `plan`
-    /// the first plan it lacks or whose status it lacks (so peers resend only from there).
+    /// STARTED with where the record resumes: `frames` the first frame report it or its copy
+    /// of the map lacks, `plan` the first plan it lacks or whose status it lacks (so peers
+    /// resend only from there).
     fn announce(&self, node: &Node) -> anyhow::Result<()> {
         node.send(StatusEvent {
-            frames: self.r.first_missing(),
+            frames: self.first_report_missing(),
             plan: self.r.first_plan_missing(),
             ..node.event(status::STARTED)
         })
+    }
+
+    /// A tiled map's copy needs every report since the last it applied (after a restart, all of
+    /// them); a dense map's record only those not on it.
+    fn first_report_missing(&self) -> u64 {
+        let record = self.r.first_missing();
+        self.map
+            .as_ref()
+            .map_or(record, |copy| record.min(copy.next_frame()))
     }
 
     fn csv_path(&self) -> PathBuf {
@@ -528,52 +557,7 @@ impl Recorder<'_> {
     fn take_inputs(&mut self) -> anyhow::Result<()> {
         while let Some(s) = self.frames.receive()? {
             let h = *s.user_header();
-            if self.r.frames.contains_key(&h.frame) {
-                continue; // a replay of a frame on record
-            }
-            match decode_frame(&h, s.payload(), &self.shape) {
-                Ok(parts) => {
-                    let m = metrics::compute(
-                        parts.mean,
-                        parts.variances,
-                        &self.truth.values,
-                        self.threshold,
-                    );
-                    let batch: Vec<Measurement> =
-                        parts.measurements.iter().map(measurement).collect();
-                    let pose = (h.pose[0], h.pose[1], h.pose[2]);
-                    let text = measurement_rows(h.frame, h.t_s, pose, &batch);
-                    let Some(csv) = &mut self.csv else {
-                        anyhow::bail!("recorder: measurements.csv is not open");
-                    };
-                    // The rows first: a journaled frame always has its rows in the file.
-                    let rows = csv.append(&text)?;
-                    let map = self
-                        .r
-                        .wants_map(h.frame, h.t_s)
-                        .then(|| (parts.mean.to_vec(), parts.variances.to_vec()));
-                    self.keep(Received::Frame {
-                        frame: h.frame,
-                        row: FrameRow {
-                            plan: h.plan,
-                            t_s: h.t_s,
-                            pose: h.pose,
-                            update_s: h.update_s,
-                            metrics: metrics_words(&m),
-                            measurements: batch.len() as u64,
-                            rows,
-                            capture_ns: h.capture_ns,
-                            fused_ns: h.fused_ns,
-                            received_ns: terrain_node::monotonic_ns(),
-                        },
-                        map,
-                    })?;
-                }
-                Err(e) => {
-                    self.r.refused += 1;
-                    tracing::error!("recorder: refused frame report: {e}");
-                }
-            }
+            self.take_report(&h, s.payload())?;
         }
         while let Some(s) = self.snapshots.receive()? {
             let h = *s.user_header();
@@ -642,6 +626,78 @@ impl Recorder<'_> {
         Ok(())
     }
 
+    /// Applies a frame report to the map and, the first time it arrives, records the frame: its
+    /// measurement rows, then the map's metrics after it.
+    fn take_report(&mut self, h: &FrameHeader, payload: &[f64]) -> anyhow::Result<()> {
+        let parts = match decode_frame(h, payload, &self.shape) {
+            Ok(parts) => parts,
+            Err(e) => {
+                self.r.refused += 1;
+                tracing::error!("recorder: refused frame report: {e}");
+                return Ok(());
+            }
+        };
+        let whole = parts.rect == [0, 0, self.grid.rows, self.grid.cols];
+        // The map after the frame: the report's own on a dense map, the copy on a tiled one.
+        let (mean, variances) = match &mut self.map {
+            None if !whole => {
+                self.r.refused += 1;
+                tracing::error!(
+                    "recorder: refused frame report (frame {}): rectangle {:?} on a dense map, which reports every cell",
+                    h.frame,
+                    parts.rect
+                );
+                return Ok(());
+            }
+            None => (parts.mean, parts.variances),
+            Some(copy) => match copy.take(h, &parts) {
+                Taken::Applied => (&copy.mean[..], &copy.variances[..]),
+                Taken::Stale => return Ok(()),
+                Taken::Early => {
+                    tracing::debug!(
+                        "recorder: frame report {} (fused frame {}) before fused frame {}: dropped, it is replayed in order",
+                        h.frame,
+                        h.frames_fused,
+                        copy.applied + 1
+                    );
+                    return Ok(());
+                }
+            },
+        };
+        if self.r.frames.contains_key(&h.frame) {
+            return Ok(()); // a replay of a frame on record
+        }
+        let m = metrics::compute(mean, variances, &self.truth.values, self.threshold);
+        let batch: Vec<Measurement> = parts.measurements.iter().map(measurement).collect();
+        let pose = (h.pose[0], h.pose[1], h.pose[2]);
+        let text = measurement_rows(h.frame, h.t_s, pose, &batch);
+        let Some(csv) = &mut self.csv else {
+            anyhow::bail!("recorder: measurements.csv is not open");
+        };
+        // The rows first: a journaled frame always has its rows in the file.
+        let rows = csv.append(&text)?;
+        let map = self
+            .r
+            .wants_map(h.frame, h.t_s)
+            .then(|| (mean.to_vec(), variances.to_vec()));
+        self.keep(Received::Frame {
+            frame: h.frame,
+            row: FrameRow {
+                plan: h.plan,
+                t_s: h.t_s,
+                pose: h.pose,
+                update_s: h.update_s,
+                metrics: metrics_words(&m),
+                measurements: batch.len() as u64,
+                rows,
+                capture_ns: h.capture_ns,
+                fused_ns: h.fused_ns,
+                received_ns: terrain_node::monotonic_ns(),
+            },
+            map,
+        })
+    }
+
     /// Everything is in: DONE, the snapshot with the last frame, every frame and flown plan,
     /// and the executor's report with every tracking sample it counts. The report and the
     /// samples are waited for a while only (an executor that sends none still finishes).
@@ -650,9 +706,17 @@ impl Recorder<'_> {
         let patience = self.waited_final >= REPORT_GRACE;
         let executor_in = (self.r.report.is_some() || patience)
             && (self.r.tracking_complete() || self.waited_final >= self.tracking_grace());
+        // A tiled map's copy holds every fused frame (a restarted recorder's is rebuilt by a
+        // replay while its frames are already on record).
+        let copied = |h: &SnapshotHeader| {
+            self.map
+                .as_ref()
+                .is_none_or(|c| c.applied >= h.frames_fused)
+        };
         matches!((self.r.done, closing), (Some((_, frames_total, _)), Some(h))
             if h.next_frame >= frames_total
                 && self.r.frames.len() as u64 >= h.frames_fused
+                && copied(&h)
                 && self.r.plans_missing().is_empty()
                 && executor_in)
     }
@@ -669,7 +733,7 @@ impl Process for Recorder<'_> {
         // A fusion killed after journaling a frame but before publishing its report restores
         // the frame without sending it; announcing again makes it replay what is missing.
         if s.kind == status::STARTED && s.sender() == Some(Role::Fusion) && s.incarnation > 0 {
-            let from = self.r.first_missing();
+            let from = self.first_report_missing();
             tracing::info!("recorder: fusion restarted; asking for frame reports from {from}");
             self.announce(node)?;
         }
@@ -723,7 +787,15 @@ impl Process for Recorder<'_> {
                 .csv
                 .take()
                 .ok_or_else(|| anyhow::anyhow!("recorder: measurements.csv is not open"))?;
-            let outcome = finish(self.args, self.config, run_dir, csv, r, truth, self.grid)?;
+            let outcome = finish(
+                self.args,
+                self.config,
+                run_dir,
+                csv,
+                r,
+                truth,
+                self.map.as_ref(),
+            )?;
             node.send(node.event(status::FINISHED))?;
             // A dropped publisher takes its unread samples along: stay until the others, who
             // leave on FINISHED, have read it (or a few seconds).
@@ -774,7 +846,6 @@ fn rebuild_tiled(
         })?;
     }
     let ours = map.variances();
-    let differs = |a: &[f64], b: &[f64]| a.iter().zip(b).position(|(x, y)| x != y);
     if let Some(i) = differs(map.mean(), mean).or_else(|| differs(&ours, variances)) {
         anyhow::bail!(
             "recorder: the map rebuilt from {} frames of recorded measurements differs from fusion's final snapshot at cell {i} (mean {} against {}, variance {} against {}): fusion did not fuse what it reported",
@@ -793,6 +864,28 @@ fn rebuild_tiled(
     Ok(map)
 }
 
+/// The first cell where `a` and `b` differ, bit for bit.
+fn differs(a: &[f64], b: &[f64]) -> Option<usize> {
+    a.iter()
+        .zip(b)
+        .position(|(x, y)| x.to_bits() != y.to_bits())
+}
+
+/// The tiled map the frame reports built must be fusion's final one, bit for bit: the metrics of
+/// every frame were computed on it.
+fn check_copy(copy: &MapCopy, mean: &[f64], variances: &[f64]) -> anyhow::Result<()> {
+    if let Some(i) = differs(&copy.mean, mean).or_else(|| differs(&copy.variances, variances)) {
+        anyhow::bail!(
+            "recorder: the map built from the frame reports differs from fusion's final snapshot at cell {i} (mean {} against {}, variance {} against {}): a frame report did not carry every cell its frame changed",
+            copy.mean[i],
+            mean[i],
+            copy.variances[i],
+            variances[i]
+        );
+    }
+    Ok(())
+}
+
 fn finish(
     args: &RecorderArgs,
     config: &Config,
@@ -800,8 +893,9 @@ fn finish(
     mut csv: MeasurementsFile,
     mut r: Record,
     truth: GroundTruth,
-    grid: Grid,
+    copy: Option<&MapCopy>,
 ) -> anyhow::Result<Outcome> {
+    let grid = Grid::from_config(&config.grid);
     let (mission_time_s, frames_total, ended) = r.done.expect("finish after DONE");
     let snapshot = r.final_map.take().expect("finish with the final map");
     let final_header = *snapshot.user_header();
@@ -813,6 +907,8 @@ fn finish(
         // Read in place: the file is put in frame order only once the map is known good, so
         // a recorder restarted after a refusal finds its rows where its journal says.
         let rows = csv.rows_in_order(&ranges)?;
+        let copy = copy.expect("a tiled map's recorder keeps a copy");
+        check_copy(copy, mean, variances)?;
         rebuild_tiled(config, csv.path(), &rows, mean, variances)?
     } else {
         let (mean, cov) =

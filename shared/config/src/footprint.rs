@@ -266,25 +266,59 @@ pub fn tiled_map_bytes_in_box(cfg: &Config, frames: u128) -> TiledBytes {
     tiled_bytes(cfg, frames, true)
 }
 
-fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
-    let m = &cfg.mapping;
-    let tile = m.tile() as u128;
-    let band = m.band(cfg.gp.length_scale_m) / cfg.grid.resolution_m;
-    // As terrain_mapping::tiled: tiles d apart have nearest cells (|d| - 1) tile + 1 apart.
-    let gap = |d: u128| {
-        if d == 0 {
-            0.0
-        } else {
-            ((d - 1) * tile + 1) as f64
-        }
-    };
+/// As terrain_mapping::tiled: tiles d apart have nearest cells (|d| - 1) tile + 1 apart.
+fn tile_gap(tile: u128, d: u128) -> f64 {
+    if d == 0 {
+        0.0
+    } else {
+        ((d - 1) * tile + 1) as f64
+    }
+}
+
+/// The tiled map's tile edge and the band's reach in tiles (never past the field).
+fn tile_reach(cfg: &Config) -> (u128, u128) {
+    let tile = cfg.mapping.tile() as u128;
+    let band = cfg.mapping.band(cfg.gp.length_scale_m) / cfg.grid.resolution_m;
     let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
-    let (trows, tcols) = (rows.div_ceil(tile), cols.div_ceil(tile));
-    let widest = trows.max(tcols).saturating_sub(1);
+    let widest = rows
+        .div_ceil(tile)
+        .max(cols.div_ceil(tile))
+        .saturating_sub(1);
     let reach = (0..=widest)
-        .take_while(|&d| gap(d) <= band)
+        .take_while(|&d| tile_gap(tile, d) <= band)
         .last()
         .unwrap_or(0);
+    (tile, reach)
+}
+
+/// Cells a footprint spans along its wider side at altitude `h`, plus one for straddling.
+fn footprint_edge(cfg: &Config, h: f64) -> u128 {
+    let f = &cfg.sensor;
+    (2.0 * h * (f.fov_x_deg.max(f.fov_y_deg).to_radians() / 2.0).tan() / cfg.grid.resolution_m)
+        .ceil()
+        .max(1.0) as u128
+        + 1
+}
+
+/// Cells whose mean and variance one frame changes at most, as its frame report and journal
+/// record carry them: a dense map's every cell; on a tiled map the tiles a footprint at the top
+/// of the flight box spans, and the band's reach around them, within the map.
+pub fn changed_cells_per_frame(cfg: &Config) -> u128 {
+    let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
+    if cfg.mapping.representation != crate::Representation::Tiled {
+        return rows * cols;
+    }
+    let (tile, reach) = tile_reach(cfg);
+    let tiles = footprint_edge(cfg, cfg.flight.altitude_max_m).div_ceil(tile) + 1 + 2 * reach;
+    (tiles * tile).min(rows) * (tiles * tile).min(cols)
+}
+
+fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
+    let band = cfg.mapping.band(cfg.gp.length_scale_m) / cfg.grid.resolution_m;
+    let (tile, reach) = tile_reach(cfg);
+    let gap = |d: u128| tile_gap(tile, d);
+    let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
+    let (trows, tcols) = (rows.div_ceil(tile), cols.div_ceil(tile));
     // The stored half of the kept offsets (dr > 0, or dr = 0 and dc >= 0), and how many tile
     // pairs of the field each joins.
     let (mut half, mut pairs) = (0u128, 0u128);
@@ -302,12 +336,7 @@ fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
     let block = (tile * tile).pow(2) * F64;
     let field = pairs * block;
     let f = &cfg.sensor;
-    let edge_at = |h: f64| {
-        (2.0 * h * (f.fov_x_deg.max(f.fov_y_deg).to_radians() / 2.0).tan() / cfg.grid.resolution_m)
-            .ceil()
-            .max(1.0) as u128
-            + 1
-    };
+    let edge_at = |h: f64| footprint_edge(cfg, h);
     let top = cfg.flight.altitude_max_m;
     let edge = edge_at(top);
     // Measurements of the largest capture: at the top, or just below an envelope's altitude.
@@ -357,10 +386,10 @@ fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
     }
 }
 
-/// One fused frame in fusion's journal: the mean and variances after it and its measurements
-/// (six f64 each).
+/// One fused frame in fusion's journal: the mean and variances after it of the cells it changed
+/// and its measurements (six f64 each).
 pub fn journal_frame_bytes(cfg: &Config) -> u128 {
-    (2 * cfg.cells() as u128 + 6 * cells_per_frame(cfg)) * F64 + 64
+    (2 * changed_cells_per_frame(cfg) + 6 * cells_per_frame(cfg)) * F64 + 96
 }
 
 /// Frames behind the newest a compacted log may still hold: the ones since the last
@@ -452,6 +481,10 @@ impl Footprint {
                 f.memory.push(window_planner());
                 f.memory
                     .push(part("recorder: the tiled map rebuilt", tiled_memory));
+                f.memory.push(part(
+                    "recorder: its copy of the mean and variances, and two for the figure",
+                    6 * n * F64,
+                ));
                 // Never compacted on a tiled map, and read whole by a restarted fusion.
                 f.memory.push(part(
                     "fusion: its journal read back after a restart",
@@ -875,6 +908,24 @@ mod tests {
         let state = total(&f.state_dir);
         assert!(state > 36_001 * RECORD_FRAME_BYTES, "{state}");
         assert!(state < 200 << 20, "{state}");
+    }
+
+    #[test]
+    fn a_tiled_frame_changes_the_band_around_its_footprint_not_the_field() {
+        let mut c = Config::paper_sim();
+        assert_eq!(changed_cells_per_frame(&c), 1600);
+        c.mapping.representation = crate::Representation::Tiled;
+        // 30 m wide: the band reaches past the field.
+        assert_eq!(changed_cells_per_frame(&c), 1600);
+        // At 26 m a footprint spans 42 cells (8 tiles of 6), and the band 5 tiles each way.
+        c.flight.altitude_max_m = 26.0;
+        for side in [133, 1333] {
+            c.grid.rows = side;
+            c.grid.cols = side;
+            assert_eq!(changed_cells_per_frame(&c), 108 * 108);
+        }
+        let per_frame = journal_frame_bytes(&c);
+        assert!(per_frame < 2 * 108 * 108 * 8 + 6 * cells_per_frame(&c) * 8 + 100);
     }
 
     #[test]

@@ -95,6 +95,54 @@ impl Grid {
     }
 }
 
+/// A rectangle of a grid's cells: `rows` x `cols` from (`row`, `col`); empty when either is 0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CellRect {
+    pub row: usize,
+    pub col: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl CellRect {
+    /// Every cell of `grid`.
+    pub fn whole(grid: &Grid) -> Self {
+        Self {
+            row: 0,
+            col: 0,
+            rows: grid.rows,
+            cols: grid.cols,
+        }
+    }
+
+    pub fn cells(&self) -> usize {
+        self.rows * self.cols
+    }
+
+    /// The rectangle's cells as indices into a row-major map `cols` wide, row by row.
+    pub fn indices(&self, cols: usize) -> impl Iterator<Item = usize> + '_ {
+        (self.row..self.row + self.rows)
+            .flat_map(move |r| (self.col..self.col + self.cols).map(move |c| r * cols + c))
+    }
+
+    /// Copies the rectangle's values (row-major, `self.cells()` of them) into a row-major map
+    /// `cols` wide.
+    pub fn scatter(&self, values: &[f64], map: &mut [f64], cols: usize) {
+        if self.cols == 0 {
+            return;
+        }
+        for (k, line) in values.chunks_exact(self.cols).enumerate() {
+            let at = (self.row + k) * cols + self.col;
+            map[at..at + self.cols].copy_from_slice(line);
+        }
+    }
+
+    /// The rectangle's values of a row-major map `cols` wide, row by row.
+    pub fn gather(&self, map: &[f64], cols: usize) -> Vec<f64> {
+        self.indices(cols).map(|i| map[i]).collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

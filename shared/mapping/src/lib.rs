@@ -10,7 +10,7 @@ pub mod sensor;
 pub mod tiled;
 
 pub use fusion::{FusionError, GaussianMap, Observation, Workspace};
-pub use grid::Grid;
+pub use grid::{CellRect, Grid};
 pub use kernel::{Kernel, PriorError, prior_covariance};
 pub use sensor::{Block, Measurement, SensorModel};
 pub use tiled::{TiledMap, TiledSpec};
@@ -85,6 +85,23 @@ impl FieldMap {
         match self {
             FieldMap::Dense(m) => m.variances(),
             FieldMap::Tiled(m) => m.variances(),
+        }
+    }
+
+    /// Variances of the cells of `rect`, row by row.
+    pub fn variances_in(&self, rect: CellRect) -> Vec<f64> {
+        match self {
+            FieldMap::Dense(m) => rect.gather(&m.variances(), m.grid.cols),
+            FieldMap::Tiled(m) => m.variances_in(rect),
+        }
+    }
+
+    /// The cells whose mean or variance the last fused frame may have changed: a dense map's
+    /// every cell; on a tiled map the tiles within the band of the frame's measurements.
+    pub fn last_changed(&self) -> CellRect {
+        match self {
+            FieldMap::Dense(m) => CellRect::whole(&m.grid),
+            FieldMap::Tiled(m) => m.last_changed,
         }
     }
 

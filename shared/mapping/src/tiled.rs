@@ -21,7 +21,7 @@
 use crate::fusion::{
     FusionError, Observation, average_triangles, row_chunks, validate, validate_observation,
 };
-use crate::grid::Grid;
+use crate::grid::{CellRect, Grid};
 use crate::kernel::{Kernel, PriorError};
 use crate::sensor::{Block, Measurement};
 use faer::{Accum, MatMut, MatRef, Par, Side};
@@ -225,6 +225,10 @@ pub struct TiledMap {
     /// Batches and measurements fused so far.
     pub frames_fused: u64,
     pub measurements_fused: u64,
+    /// The cells the last fused frame may have changed (mean and variance): every tile within
+    /// the band of a measured tile, as one rectangle clipped to the map. Cells outside it kept
+    /// their values bit for bit.
+    pub last_changed: CellRect,
     layout: Layout,
     /// `[tile * half + h]`; `None` while the block is still the prior's.
     blocks: Vec<Option<Box<[f64]>>>,
@@ -368,6 +372,7 @@ impl TiledMap {
             grid,
             frames_fused: 0,
             measurements_fused: 0,
+            last_changed: CellRect::default(),
             blocks: vec![None; layout.tiles() * layout.half.len()],
             layout,
             prior,
@@ -453,10 +458,15 @@ impl TiledMap {
 
     /// Variance of every cell.
     pub fn variances(&self) -> Vec<f64> {
+        self.variances_in(CellRect::whole(&self.grid))
+    }
+
+    /// Variances of the cells of `rect`, row by row.
+    pub fn variances_in(&self, rect: CellRect) -> Vec<f64> {
         let cpt = self.layout.cells_per_tile();
-        let mut out = Vec::with_capacity(self.cells());
-        for r in 0..self.grid.rows {
-            for c in 0..self.grid.cols {
+        let mut out = Vec::with_capacity(rect.cells());
+        for r in rect.row..rect.row + rect.rows {
+            for c in rect.col..rect.col + rect.cols {
                 let (t, l) = self.locate(r, c);
                 out.push(self.block(t, 0)[l * cpt + l]);
             }
@@ -517,7 +527,7 @@ impl TiledMap {
     pub fn fuse(&mut self, batch: &[Measurement]) -> Result<(), FusionError> {
         validate(&self.grid, batch)?;
         let values: Vec<f64> = batch.iter().map(|m| m.value).collect();
-        self.update(batch, Some(&values))?;
+        self.last_changed = self.update(batch, Some(&values))?;
         self.frames_fused += 1;
         self.measurements_fused += batch.len() as u64;
         Ok(())
@@ -528,17 +538,18 @@ impl TiledMap {
         for (index, o) in obs.iter().enumerate() {
             validate_observation(&self.grid, index, o)?;
         }
-        self.update(obs, None)
+        self.update(obs, None).map(|_| ())
     }
 
+    /// The update; returns the rectangle of the tiles it may have changed.
     fn update<O: Observation>(
         &mut self,
         obs: &[O],
         values: Option<&[f64]>,
-    ) -> Result<(), FusionError> {
+    ) -> Result<CellRect, FusionError> {
         let m = obs.len();
         if m == 0 {
-            return Ok(());
+            return Ok(CellRect::default());
         }
         let layout = self.layout.clone();
         let layout = &layout;
@@ -569,6 +580,21 @@ impl TiledMap {
         for (k, &u) in sc.window.iter().enumerate() {
             sc.slot[u] = k as u32;
         }
+        let changed = {
+            let (mut lo, mut hi) = ((usize::MAX, usize::MAX), (0, 0));
+            for &t in &sc.window {
+                let (tr, tc) = (t / layout.tcols, t % layout.tcols);
+                lo = (lo.0.min(tr), lo.1.min(tc));
+                hi = (hi.0.max(tr), hi.1.max(tc));
+            }
+            let (row, col) = (lo.0 * tile, lo.1 * tile);
+            CellRect {
+                row,
+                col,
+                rows: ((hi.0 + 1) * tile).min(self.grid.rows) - row,
+                cols: ((hi.1 + 1) * tile).min(self.grid.cols) - col,
+            }
+        };
         let rows = sc.window.len() * cpt;
 
         // P H^T over the window, row-major (rows x m): column j sums P's columns over block j.
@@ -723,7 +749,7 @@ impl TiledMap {
             }
         });
         self.scratch = sc;
-        Ok(())
+        Ok(changed)
     }
 }
 
@@ -734,6 +760,7 @@ impl Clone for TiledMap {
             mean: self.mean.clone(),
             frames_fused: self.frames_fused,
             measurements_fused: self.measurements_fused,
+            last_changed: self.last_changed,
             layout: self.layout.clone(),
             blocks: self.blocks.clone(),
             prior: Arc::clone(&self.prior),
@@ -1020,6 +1047,13 @@ mod tests {
             (4 + 2 * l.reach as usize).pow(2) * l.half.len() * l.cells_per_tile().pow(2) * 8;
         let stored = t.stored_bytes();
         assert!(stored > 0 && stored <= bound, "{stored} > {bound}");
+        // What a frame report carries: those tiles' cells, not the field's 1.8 M.
+        let side = (4 + 2 * l.reach as usize) * l.tile;
+        assert!(
+            t.last_changed.cells() <= side * side,
+            "{:?}",
+            t.last_changed
+        );
         t.fuse(&batch).unwrap();
         assert_eq!(t.stored_bytes(), stored);
         let v = t.variances();
@@ -1028,6 +1062,44 @@ mod tests {
         assert!(t.mean[grid.index(centre.0, centre.1)] > 0.85);
         // Far away, the prior.
         assert_eq!(t.mean[grid.index(10, 10)], 0.5);
+    }
+
+    #[test]
+    fn a_frame_changes_nothing_outside_its_rectangle() {
+        // A map several bands wide, so most frames leave most cells alone.
+        let grid = Grid::new(90, 75, 0.75, 0.0, 0.0);
+        let mut t = tiled(grid, 1);
+        let (mut mean, mut var) = (t.mean.clone(), t.variances());
+        let mut smaller = 0;
+        for batch in captures(&grid, 12, 5) {
+            t.fuse(&batch).unwrap();
+            let r = t.last_changed;
+            let (new_mean, new_var) = (t.mean.clone(), t.variances());
+            let inside: std::collections::HashSet<usize> = r.indices(grid.cols).collect();
+            for i in (0..grid.cells()).filter(|i| !inside.contains(i)) {
+                assert_eq!(
+                    new_mean[i].to_bits(),
+                    mean[i].to_bits(),
+                    "mean of cell {i}, {r:?}"
+                );
+                assert_eq!(
+                    new_var[i].to_bits(),
+                    var[i].to_bits(),
+                    "variance of cell {i}"
+                );
+            }
+            // Applying the rectangle alone rebuilds the map.
+            r.scatter(&r.gather(&new_mean, grid.cols), &mut mean, grid.cols);
+            r.scatter(&t.variances_in(r), &mut var, grid.cols);
+            assert_eq!((&mean, &var), (&new_mean, &new_var));
+            smaller += usize::from(r.cells() < grid.cells());
+        }
+        assert!(
+            smaller >= 6,
+            "{smaller} of 12 frames changed less than the map"
+        );
+        t.fuse(&[]).unwrap();
+        assert_eq!(t.last_changed.cells(), 0);
     }
 
     #[test]

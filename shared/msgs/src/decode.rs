@@ -38,6 +38,7 @@ pub enum WireError {
         measurements: u64,
         len: usize,
         want_cells: usize,
+        rect_cells: usize,
         want_len: usize,
     },
     PlanLength {
@@ -87,10 +88,11 @@ impl std::fmt::Display for WireError {
                 measurements,
                 len,
                 want_cells,
+                rect_cells,
                 want_len,
             } => write!(
                 f,
-                "frame report: header says cells = {cells}, measurements = {measurements} and the payload holds {len} values; this map has {want_cells} cells ({want_len} values: mean, variances, then 6 per measurement)"
+                "frame report: header says cells = {cells}, measurements = {measurements} and the payload holds {len} values; this map has {want_cells} cells, the rectangle {rect_cells} ({want_len} values: the rectangle's mean, its variances, then 6 per measurement)"
             ),
             Self::PlanLength {
                 waypoints,
@@ -445,12 +447,16 @@ pub fn decode_window<'a>(
 /// A frame report's payload, checked.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameParts<'a> {
+    /// The rectangle the frame changed: row, col, rows, cols (0 x 0 when nothing changed).
+    pub rect: [usize; 4],
+    /// Mean and variances of the rectangle's cells, row by row.
     pub mean: &'a [f64],
     pub variances: &'a [f64],
     pub measurements: Vec<WireMeasurement>,
 }
 
-/// Checks a frame report against the map: sizes, and every measurement as in [`decode_batch`].
+/// Checks a frame report against the map: the rectangle on it, sizes, and every measurement as
+/// in [`decode_batch`].
 pub fn decode_frame<'a>(
     header: &FrameHeader,
     payload: &'a [f64],
@@ -459,20 +465,46 @@ pub fn decode_frame<'a>(
     const WHAT: &str = "frame report";
     check_contract(WHAT, header.contract)?;
     let n = grid.cells();
+    if header.frames_fused == 0 {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: "frames_fused".into(),
+            value: "0".into(),
+            reason: "a fused frame counts itself: at least 1",
+        });
+    }
+    let corners = [header.row, header.col, header.rows, header.cols];
+    let empty = corners == [0; 4];
+    let on_map =
+        corners.iter().all(|&v| v <= u64::from(u32::MAX)) && grid.holds(corners.map(|v| v as u32));
+    if !(empty || on_map) {
+        return Err(WireError::Field {
+            what: WHAT,
+            field: "row, col, rows, cols".into(),
+            value: format!(
+                "{}, {}, {}, {} (map {} x {})",
+                header.row, header.col, header.rows, header.cols, grid.rows, grid.cols
+            ),
+            reason: "the rectangle must lie on the map, or be 0 x 0",
+        });
+    }
+    // On the map, so the product is at most n.
+    let k = (header.rows * header.cols) as usize;
     let want = (header.measurements as usize)
         .checked_mul(MEASUREMENT_F64S)
-        .and_then(|m| m.checked_add(2 * n));
+        .and_then(|m| m.checked_add(2 * k));
     if header.cells != n as u64 || want != Some(payload.len()) {
         return Err(WireError::FrameSize {
             cells: header.cells,
             measurements: header.measurements,
             len: payload.len(),
             want_cells: n,
+            rect_cells: k,
             want_len: want.unwrap_or(usize::MAX),
         });
     }
-    let (mean, rest) = payload.split_at(n);
-    let (variances, wire) = rest.split_at(n);
+    let (mean, rest) = payload.split_at(k);
+    let (variances, wire) = rest.split_at(k);
     let measurements = wire
         .chunks_exact(MEASUREMENT_F64S)
         .enumerate()
@@ -507,6 +539,7 @@ pub fn decode_frame<'a>(
         })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(FrameParts {
+        rect: corners.map(|v| v as usize),
         mean,
         variances,
         measurements,

@@ -114,7 +114,12 @@ pub fn layouts() -> Vec<Layout> {
             cells,
             measurements,
             capture_ns,
-            fused_ns
+            fused_ns,
+            frames_fused,
+            row,
+            col,
+            rows,
+            cols
         }),
         layout!(ImageHeader {
             contract,

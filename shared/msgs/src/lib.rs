@@ -81,7 +81,7 @@ pub use decode::*;
 pub use payload::*;
 
 /// Bumped whenever a payload's layout or meaning changes; part of every service name.
-pub const CONTRACT_VERSION: u32 = 5;
+pub const CONTRACT_VERSION: u32 = 6;
 
 /// First part of every service name.
 pub const SERVICE_PREFIX: &str = "terrain-ipp";

@@ -54,10 +54,13 @@ pub struct WireMeasurement {
     pub variance: f64,
 }
 
-/// Header of a fused frame's report to the recorder; payload: mean (n), variances (n), then
-/// the frame's measurements, [`MEASUREMENT_F64S`] values each (row, col, rows, cols, value,
+/// Header of a fused frame's report to the recorder; payload: the mean, then the variances, of
+/// the rectangle of cells the frame changed (`row`, `col`, `rows` x `cols`, row-major), then the
+/// frame's measurements, [`MEASUREMENT_F64S`] values each (row, col, rows, cols, value,
 /// variance): everything the run directory needs about a frame, in one message that fusion
-/// can replay from its journal.
+/// can replay from its journal. On a dense map the rectangle is the whole map; on a tiled map
+/// it is the tiles within the band of the frame's measurements, so a subscriber keeps the
+/// whole map by applying every report in order (`frames_fused` counts them: 1 for the first).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("terrain_ipp::FrameHeader")]
@@ -70,11 +73,19 @@ pub struct FrameHeader {
     pub pose: [f64; 3],
     /// Wall time of the Kalman update (s).
     pub update_s: f64,
+    /// Cells of the whole map.
     pub cells: u64,
     pub measurements: u64,
     pub capture_ns: u64,
     /// When the frame was fused (monotonic ns).
     pub fused_ns: u64,
+    /// Frames fused with this one (refused and skipped frames are not counted).
+    pub frames_fused: u64,
+    /// The rectangle of cells whose mean or variance the frame changed.
+    pub row: u64,
+    pub col: u64,
+    pub rows: u64,
+    pub cols: u64,
 }
 
 /// Header of one camera image; payload: its pixels as `[u8]`, row-major from the image's top

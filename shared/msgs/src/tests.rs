@@ -117,12 +117,16 @@ fn frame_reports_carry_their_measurements_and_are_checked() {
         contract: CONTRACT_VERSION,
         cells: n as u64,
         measurements: 1,
+        frames_fused: 1,
+        rows: g.rows as u64,
+        cols: g.cols as u64,
         ..Default::default()
     };
     let parts = decode_frame(&h, &payload, &g).unwrap();
     assert_eq!(parts.measurements, m);
     assert_eq!(measurement_from_f64s(&measurement_f64s(&m[0])), m[0]);
     assert_eq!(parts.mean.len(), n);
+    assert_eq!(parts.rect, [0, 0, g.rows, g.cols]);
     let mut frac = payload.clone();
     frac[2 * n] = 1.5;
     let e = decode_frame(&h, &frac, &g).unwrap_err().to_string();
@@ -136,6 +140,55 @@ fn frame_reports_carry_their_measurements_and_are_checked() {
         ..h
     };
     assert!(decode_frame(&long, &payload, &g).is_err());
+    let uncounted = FrameHeader {
+        frames_fused: 0,
+        ..h
+    };
+    let e = decode_frame(&uncounted, &payload, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frames_fused = 0"), "{e}");
+
+    // A tiled map's report: the 2 x 3 cells the frame changed.
+    let part = FrameHeader {
+        row: 1,
+        col: 2,
+        rows: 2,
+        cols: 3,
+        ..h
+    };
+    let mut small = vec![0.25; 12];
+    small.extend(measurement_f64s(&m[0]));
+    let parts = decode_frame(&part, &small, &g).unwrap();
+    assert_eq!(parts.rect, [1, 2, 2, 3]);
+    assert_eq!((parts.mean.len(), parts.variances.len()), (6, 6));
+    // The whole map's values with a smaller rectangle: the sizes disagree.
+    let e = decode_frame(&part, &payload, &g).unwrap_err().to_string();
+    assert!(e.contains("the rectangle 6"), "{e}");
+    // Nothing changed (an empty batch): no map values.
+    let none = FrameHeader {
+        rows: 0,
+        cols: 0,
+        measurements: 0,
+        ..h
+    };
+    assert_eq!(decode_frame(&none, &[], &g).unwrap().rect, [0; 4]);
+    for (row, col, rows, cols) in [
+        (0, 0, g.rows as u64 + 1, 1),
+        (g.rows as u64, 0, 1, 1),
+        (0, 1, 0, 2),
+        (0, u64::MAX, 1, 1),
+    ] {
+        let off = FrameHeader {
+            row,
+            col,
+            rows,
+            cols,
+            ..h
+        };
+        let e = decode_frame(&off, &payload, &g).unwrap_err().to_string();
+        assert!(e.contains("row, col, rows, cols"), "{e}");
+    }
 }
 
 #[test]

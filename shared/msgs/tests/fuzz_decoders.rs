@@ -351,32 +351,55 @@ fn snapshot_case() -> impl Strategy<Value = (usize, usize, SnapshotHeader, Vec<f
     })
 }
 
+/// A frame report of a small map: its changed rectangle mostly on the map (sometimes empty,
+/// sometimes off it), its payload mostly the rectangle's size.
 fn frame_case() -> impl Strategy<Value = (usize, usize, FrameHeader, Vec<f64>)> {
     (1..8usize, 1..8usize).prop_flat_map(|(rows, cols)| {
         let n = rows * cols;
+        let rect = prop_oneof![
+            6 => (0..rows as u64, 0..cols as u64).prop_flat_map(move |(r, c)| {
+                (Just(r), Just(c), 1..=rows as u64 - r, 1..=cols as u64 - c)
+            }),
+            1 => Just((0, 0, 0, 0)),
+            1 => (0..9u64, 0..9u64, 0..9u64, 0..9u64),
+            1 => (any::<u64>(), any::<u64>(), any::<u64>(), any::<u64>()),
+        ];
         (
             Just(rows),
             Just(cols),
-            (contract(), count_for(n), any::<u64>(), hostile_f64()).prop_map(
-                |(contract, cells, frame, t_s)| FrameHeader {
+            (contract(), count_for(n), any::<u64>(), hostile_f64(), rect).prop_map(
+                |(contract, cells, frame, t_s, (row, col, r, c))| FrameHeader {
                     contract,
                     _reserved: 0,
                     frame,
+                    frames_fused: 1 + frame % 5,
                     t_s,
                     pose: [t_s; 3],
                     update_s: t_s,
                     cells,
+                    row,
+                    col,
+                    rows: r,
+                    cols: c,
                     ..Default::default()
                 },
             ),
-            prop_oneof![
-                6 => Just(2 * n),
-                1 => Just(n),
-                1 => Just(2 * n + 1),
-                1 => 0..2 * n + 3,
-            ]
-            .prop_flat_map(filled),
         )
+            .prop_flat_map(move |(rows, cols, h)| {
+                let k = h.rows.saturating_mul(h.cols).min(64) as usize;
+                (
+                    Just(rows),
+                    Just(cols),
+                    Just(h),
+                    prop_oneof![
+                        6 => Just(2 * k),
+                        1 => Just(2 * n),
+                        1 => Just(2 * k + 1),
+                        1 => 0..2 * n + 3,
+                    ]
+                    .prop_flat_map(filled),
+                )
+            })
     })
 }
 
@@ -614,16 +637,29 @@ proptest! {
     ) {
         let g = grid(rows, cols);
         let n = rows * cols;
-        let wrong_size = header.cells != n as u64 || payload.len() != 2 * n;
+        let rect = [header.row, header.col, header.rows, header.cols];
+        let on_map = rect == [0; 4]
+            || (header.rows > 0
+                && header.cols > 0
+                && header.row.checked_add(header.rows).is_some_and(|e| e <= rows as u64)
+                && header.col.checked_add(header.cols).is_some_and(|e| e <= cols as u64));
+        let got = decode_frame(&header, &payload, &g);
+        if header.contract == CONTRACT_VERSION && !on_map {
+            let e = got.expect_err("a rectangle off the map accepted").to_string();
+            prop_assert!(e.contains("row, col, rows, cols"), "{}", e);
+            return Ok(());
+        }
+        let k = header.rows.saturating_mul(header.cols) as usize;
+        let wrong_size = header.cells != n as u64 || Some(payload.len()) != k.checked_mul(2);
         let size_words = [
             format!("cells = {}", header.cells),
             format!("holds {} values", payload.len()),
-            format!("has {n} cells"),
+            format!("has {n} cells, the rectangle {k}"),
         ];
-        let got = decode_frame(&header, &payload, &g);
         if let Some(got) = past_common_refusals(got, header.contract, wrong_size, &size_words)? {
             let parts = got.expect("a frame of the right size was refused");
-            prop_assert_eq!((parts.mean.len(), parts.variances.len()), (n, n));
+            prop_assert_eq!((parts.mean.len(), parts.variances.len()), (k, k));
+            prop_assert_eq!(parts.rect, rect.map(|v| v as usize));
             prop_assert!(parts.measurements.is_empty());
             prop_assert!(std::ptr::eq(parts.mean.as_ptr(), payload.as_ptr()));
         }
@@ -867,14 +903,21 @@ impl Case {
             }
             "frame" => {
                 let g = self.grid();
+                // A dense map's report (the whole map), of the first fused frame.
                 let mut h = FrameHeader {
                     contract: CONTRACT_VERSION,
                     cells: g.cells() as u64,
+                    frames_fused: 1,
+                    rows: g.rows as u64,
+                    cols: g.cols as u64,
                     ..FrameHeader::default()
                 };
                 self.apply(&mut [
                     ("contract", U32(&mut h.contract)),
                     ("cells", U64(&mut h.cells)),
+                    ("frames_fused", U64(&mut h.frames_fused)),
+                    ("row", U64(&mut h.row)),
+                    ("rows", U64(&mut h.rows)),
                 ]);
                 decode_frame(&h, &self.payload, &g).map(|p| format!("{p:?}"))
             }
