@@ -67,7 +67,8 @@ class Viewer:
         self.status = open_service(n, "status", c.StatusEvent).subscriber_builder().create()
         self.finished = False
         # A tiled map's frame reports carry only the cells their frame changed: applied in
-        # fusion's order to the whole map, which the first snapshot gives.
+        # fusion's order to the whole map, which a key frame (a whole-map snapshot) of the
+        # frame before, or of the frame itself, gives.
         self.tiled = config.get("mapping", {}).get("representation") == "tiled"
         self.snapshots = open_snapshots(n).subscriber_builder().create() if self.tiled else None
         self.mean = self.var = None
@@ -82,23 +83,22 @@ class Viewer:
         rr.log("world/field", rr.LineStrips3D([corners], colors=[[200, 200, 200]]), static=True)
 
     def adopt_snapshot(self, frames_fused):
-        """Takes the newest snapshot as the map if it is the one after `frames_fused` fused
-        frames or the one before (a tiled map's snapshot holds mean and variances)."""
-        sample = self.snapshots.receive()
-        if sample is None:
-            return False
-        try:
-            snap = Snapshot(sample)
-        except SnapshotError as e:
-            print(f"viewer: skipped snapshot: {e}", file=sys.stderr)
-            sample.delete()
-            return False
-        have = snap.header.frames_fused
-        adopted = snap.tiled and have in (frames_fused - 1, frames_fused)
-        if adopted:
-            self.mean, self.var = snap.mean.copy(), snap.variance.copy()
-            self.applied = have
-        snap.release()
+        """Takes as the map the newest key frame waiting (a tiled map's snapshot of the whole
+        map) if it is the map after `frames_fused` fused frames or the one before."""
+        adopted = False
+        while (sample := self.snapshots.receive()) is not None:
+            try:
+                snap = Snapshot(sample)
+            except SnapshotError as e:
+                print(f"viewer: skipped snapshot: {e}", file=sys.stderr)
+                sample.delete()
+                continue
+            have = snap.header.frames_fused
+            if snap.tiled and snap.whole and have in (frames_fused - 1, frames_fused):
+                self.mean, self.var = snap.mean.copy(), snap.variance.copy()
+                self.applied = have
+                adopted = True
+            snap.release()
         return adopted
 
     def on_frame(self, sample):

@@ -406,7 +406,7 @@ fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
         }
         let mut s = publisher.loan_slice_uninit(1).unwrap();
         *s.user_header_mut() = BatchHeader {
-            contract: 7,
+            contract: CONTRACT_VERSION + 1,
             frame: 10_003,
             count: 1,
             ..Default::default()
@@ -418,12 +418,8 @@ fn hostile_batches_injected_into_a_running_mission_are_refused_and_counted() {
     assert!(child.wait().unwrap().success(), "{}", rest.join("\n"));
     drop(intruder);
     let log = rest.join("\n");
-    for want in [
-        "value = NaN",
-        "variance = -0.5",
-        "block",
-        "contract version 7",
-    ] {
+    let other = format!("contract version {}", CONTRACT_VERSION + 1);
+    for want in ["value = NaN", "variance = -0.5", "block", other.as_str()] {
         assert!(log.contains(want), "log lacks `{want}`:\n{log}");
     }
     let s = json(&d.join("m/summary.json"));

@@ -600,3 +600,137 @@ fn fusion_answers_window_requests_and_refuses_hostile_ones() {
     assert!(terrain_node::bus::close_domain(&dom).is_empty());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A tiled map's snapshots are the cells each version changed. A reader that keeps up applies
+/// every one and holds fusion's map bit for bit; one that falls more than a buffer behind finds
+/// a key frame among the versions it still has; one that joins late asks with MAP_WANTED and is
+/// sent the whole map at once.
+#[test]
+fn a_tiled_reader_that_falls_behind_asks_for_the_whole_map_and_gets_it() {
+    use terrain_msgs::{KEYFRAME_EVERY, SnapshotHeader, decode_tiled_snapshot};
+    type Snapshots = terrain_node::bus::Sub<[f64], SnapshotHeader>;
+    /// A reader's copy of the map: mean, variances, the version held.
+    struct Copy {
+        mean: Vec<f64>,
+        var: Vec<f64>,
+        held: Option<u64>,
+        gaps: usize,
+    }
+    impl Copy {
+        fn read(&mut self, sub: &Snapshots, grid: &Grid) {
+            let shape = terrain_msgs::MapShape {
+                rows: grid.rows,
+                cols: grid.cols,
+            };
+            while let Some(s) = sub.receive().unwrap() {
+                let h = *s.user_header();
+                let t = decode_tiled_snapshot(&h, s.payload(), &shape).unwrap();
+                if t.whole || self.held == Some(h.version.wrapping_sub(1)) {
+                    let rect = terrain_mapping::CellRect::from(t.rect);
+                    rect.scatter(t.mean, &mut self.mean, grid.cols);
+                    rect.scatter(t.variances, &mut self.var, grid.cols);
+                    self.held = Some(h.version);
+                } else if self.held.is_none_or(|v| h.version > v) {
+                    self.gaps += 1;
+                    self.held = None;
+                }
+            }
+        }
+    }
+    let dom = domain("k");
+    let dir = std::env::temp_dir().join(format!("tipp-keyframe-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = common::tiled_wide(&dir, "");
+    let config = Config::load(&path).unwrap();
+    let grid = Grid::from_config(&config.grid);
+    let n = grid.cells();
+    let fusion = spawn("fusion", path.to_str().unwrap(), &dom, &[]);
+    let bus = Bus::new(&dom, "test", Sizing::mission(&config)).unwrap();
+    let wake = terrain_node::open_wake(&bus).unwrap();
+    let batches =
+        slice_publisher(&bus.measurements().unwrap(), "test", grid.cells(), true).unwrap();
+    let acks = subscriber(&bus.acks().unwrap(), "test").unwrap();
+    let status_pub = stream_publisher(&bus.status().unwrap(), "test").unwrap();
+    let snapshots = subscriber(&bus.snapshots().unwrap(), "test").unwrap();
+    let factory = bus.measurements().unwrap();
+    wait_for("fusion to subscribe", 60.0, || subscribers(&factory) >= 1);
+    let truth = GroundTruth::from_config(&config, 4).unwrap();
+    let mut camera = Camera::new(
+        SensorModel::from_config(&config.sensor),
+        config.sensor.noise_model,
+        4,
+    );
+    let mut map = terrain_mapping::field_map(&config, Par::Seq).unwrap();
+    let mut fly = |frames: std::ops::Range<u64>, map: &mut terrain_mapping::FieldMap| {
+        for frame in frames {
+            let x = -6.0 + (frame % 7) as f64 * 2.0;
+            let batch = camera.capture(&grid, &truth.values, x, -4.0 + (frame % 3) as f64, 4.0);
+            map.fuse(&batch).unwrap();
+            let wire: Vec<WireMeasurement> =
+                batch.iter().map(terrain_processes::convert::wire).collect();
+            send_batch(&batches, header(frame, wire.len()), &wire);
+            wait_for("the ack", 60.0, || {
+                acks.receive().unwrap().is_some_and(|a| a.frame == frame)
+            });
+        }
+    };
+    let fresh = || Copy {
+        mean: vec![f64::NAN; n],
+        var: vec![f64::NAN; n],
+        held: None,
+        gaps: 0,
+    };
+    // Kept up with: every version applied, each a part of the map, and the map is fusion's.
+    let mut c = fresh();
+    wait_for("the prior", 60.0, || {
+        c.read(&snapshots, &grid);
+        c.held == Some(0)
+    });
+    for frame in 0..5 {
+        fly(frame..frame + 1, &mut map);
+        wait_for("the snapshot", 60.0, || {
+            c.read(&snapshots, &grid);
+            c.held == Some(frame + 1)
+        });
+    }
+    assert_eq!(c.gaps, 0);
+    assert_eq!((map.mean(), &map.variances()), (&c.mean[..], &c.var));
+    // Nothing read for more versions than the buffer holds: the oldest are gone, and one of
+    // the newest is a key frame.
+    let last = 7 + 2 * KEYFRAME_EVERY;
+    fly(5..last, &mut map);
+    std::thread::sleep(Duration::from_millis(100));
+    c.read(&snapshots, &grid);
+    assert!(c.gaps > 0, "no version was missed");
+    assert_eq!(c.held, Some(last));
+    assert_eq!((map.mean(), &map.variances()), (&c.mean[..], &c.var));
+    // A reader that joins now gets the newest version, a part of the map; it asks.
+    assert_ne!(last % KEYFRAME_EVERY, 0);
+    let late = subscriber(&bus.snapshots().unwrap(), "late").unwrap();
+    let mut l = fresh();
+    std::thread::sleep(Duration::from_millis(100));
+    l.read(&late, &grid);
+    assert_eq!((l.held, l.gaps), (None, 1));
+    status_pub
+        .send_copy(StatusEvent {
+            contract: CONTRACT_VERSION,
+            kind: status::MAP_WANTED,
+            ..Default::default()
+        })
+        .unwrap();
+    terrain_node::wake_peers();
+    wait_for("the whole map", 60.0, || {
+        l.read(&late, &grid);
+        l.held.is_some()
+    });
+    assert_eq!(l.held, Some(last));
+    assert_eq!((map.mean(), &map.variances()), (&l.mean[..], &l.var));
+    done(&status_pub);
+    drop((
+        snapshots, late, acks, batches, status_pub, factory, wake, bus,
+    ));
+    let (ok, err) = finish(fusion);
+    assert!(ok, "{err}");
+    assert!(terrain_node::bus::close_domain(&dom).is_empty());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,7 +1,8 @@
 //! A Python process reads a mission's map in place: python/examples/watch_map.py, attached to a
 //! real lockstep quick mission, views every snapshot's mean and covariance in shared memory
-//! (it asserts that its numpy arrays are the sample's memory) and its last map equals the run
-//! directory's final one exactly.
+//! (it asserts that its numpy arrays are the sample's memory; on a tiled map it keeps the map
+//! from the changed cells each snapshot carries) and its last map equals the run directory's
+//! final one exactly.
 //!
 //! Needs a `python3` with numpy and iceoryx2 (scripts/test.sh puts the project's .venv first on
 //! PATH; python/requirements.txt pins them).
@@ -17,12 +18,13 @@ fn watch_map_reads_the_final_map_in_place() {
     watch_and_compare(&dir, &common::root().join("configs/quick.toml"));
 }
 
-/// On a tiled map the snapshot holds the variances instead of the covariance; the watcher's
-/// Tr(P) and last mean are the run's all the same.
+/// On a tiled map a snapshot holds the mean and variances of the cells that changed (the whole
+/// map in a key frame); the watcher keeps the whole map from them, and its Tr(P) and last mean
+/// are the run's all the same.
 #[test]
-fn watch_map_reads_a_tiled_map_in_place() {
+fn watch_map_follows_a_tiled_map_from_its_changed_cells() {
     let dir = scratch("pywatch", "tiled");
-    let config = common::tiled_quick(&dir, "");
+    let config = common::tiled_wide(&dir, "");
     watch_and_compare(&dir, &config);
 }
 

@@ -145,13 +145,15 @@ fn every_process_killed_mid_mission_is_restarted_and_nothing_is_lost() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
-/// The same on a tiled map, whose planner waits on fusion for every window: fusion killed
-/// while a window is asked for is asked again, and the recorder rebuilds the same blocks.
+/// The same on a tiled map, whose planner waits on fusion for every window and keeps the map
+/// from snapshots of the cells that changed: fusion killed while a window is asked for is asked
+/// again, a restarted planner or recorder rebuilds its copy of the map, and the recorder
+/// rebuilds the same blocks.
 #[test]
 fn every_process_killed_mid_mission_on_a_tiled_map_is_restarted_and_nothing_is_lost() {
     let _serial = one_at_a_time();
     let d = scratch("tiled");
-    let config = tiled_quick(&d, "\n[pipeline]\nstartup_timeout_s = 30\n");
+    let config = tiled_wide(&d, "\n[pipeline]\nstartup_timeout_s = 30\n");
     kill_each_role(
         &d,
         &config,

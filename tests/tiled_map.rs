@@ -179,7 +179,19 @@ fn cmaes_plans_on_windows_of_a_tiled_map() {
 #[test]
 fn a_tiled_lockstep_mission_equals_sim() {
     let d = common::scratch("terrain-tiled", "pipeline");
-    let config = common::tiled_quick(&d, "");
+    lockstep_equals_sim(&d, &common::tiled_quick(&d, ""));
+}
+
+/// The same where each frame changes part of the map: the planner keeps the whole map from
+/// snapshots of the cells that changed, the recorder from frame reports of them.
+#[test]
+fn a_tiled_lockstep_mission_of_changed_cells_equals_sim() {
+    let d = common::scratch("terrain-tiled", "pipeline-wide");
+    lockstep_equals_sim(&d, &common::tiled_wide(&d, ""));
+}
+
+fn lockstep_equals_sim(d: &std::path::Path, config: &std::path::Path) {
+    let config = config.to_path_buf();
     for planner in ["lattice", "cmaes"] {
         let (m, s) = (
             d.join(format!("m-{planner}")),
@@ -220,7 +232,7 @@ fn a_tiled_lockstep_mission_equals_sim() {
         assert_eq!(log.matches("window 10 x 10 at").count(), plans, "{log}");
         assert!(windows.len() >= 2, "{planner}: windows at {windows:?}");
     }
-    std::fs::remove_dir_all(&d).unwrap();
+    std::fs::remove_dir_all(d).unwrap();
 }
 
 /// The hectare field flies through the pipeline and writes a run directory numpy reads; the

@@ -9,8 +9,10 @@
 //! the journal's later records and carries on: every acknowledged batch is in the map exactly
 //! once. It also replays frame reports from its journal to a restarted recorder.
 //!
-//! On a tiled map (`mapping.representation = "tiled"`) the snapshot is the mean and the
-//! variances, a planner's window request is answered with that window's dense covariance, and
+//! On a tiled map (`mapping.representation = "tiled"`) a snapshot is the mean and the variances
+//! of the cells changed since the previous one (the whole map in a key frame: for the prior,
+//! every `KEYFRAME_EVERY` versions, and when a process announces STARTED or asks with
+//! MAP_WANTED), a planner's window request is answered with that window's dense covariance, and
 //! no checkpoint is written: a restart re-fuses the whole journal.
 //!
 //! Subscribes `measurements`, `status` (and `window_request`); publishes `frames`, `snapshot`,
@@ -28,8 +30,8 @@ use std::time::{Duration, Instant};
 use terrain_config::Config;
 use terrain_mapping::{CellRect, FieldMap, GaussianMap, Measurement, Par, field_map};
 use terrain_msgs::{
-    AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, MEASUREMENT_F64S, MapShape, Role,
-    SnapshotHeader, StatusEvent, WindowHeader, WindowRequest, WireMeasurement, ack,
+    AckEvent, BatchHeader, CONTRACT_VERSION, FrameHeader, KEYFRAME_EVERY, MEASUREMENT_F64S,
+    MapShape, Role, SnapshotHeader, StatusEvent, WindowHeader, WindowRequest, WireMeasurement, ack,
     check_window_request, decode_batch, measurement_f64s, measurement_from_f64s, snapshot_layout,
     status,
 };
@@ -48,8 +50,10 @@ const LONG_ABOUT: &str = "Subscribes `measurements` and `status`; publishes \
                   (version, count, block outside the map, NaN value, variance <= 0) is refused \
                   whole, logged with the field and value, and counted; a batch seen before is \
                   dropped. With --state-dir: journal and checkpoints, restored on restart. \
-                  On a tiled map the snapshot is mean then variances, and `window_request`s \
-                  are answered on `window` (the window's mean, then its covariance).";
+                  On a tiled map a snapshot is the mean then the variances of the cells changed \
+                  since the previous one (the whole map every KEYFRAME_EVERY versions, and on a \
+                  process's STARTED or MAP_WANTED), and `window_request`s are answered on \
+                  `window` (the window's mean, then its covariance).";
 
 pub fn main_from(args: impl IntoIterator<Item = OsString>) -> ExitCode {
     terrain_node::main_common("terrain-fusion", ABOUT, LONG_ABOUT, args, run)
@@ -156,6 +160,8 @@ struct Fusion {
     map: FieldMap,
     /// Every cell's variance, kept up to date a frame's rectangle at a time.
     variances: Vec<f64>,
+    /// The snapshot published last was the whole map.
+    last_whole: bool,
     seq: Sequence,
     version: u64,
     epoch: u64,
@@ -173,24 +179,60 @@ struct Fusion {
 }
 
 impl Fusion {
-    /// Publishes the map.
-    fn snapshot(&mut self, ports: &Ports) -> anyhow::Result<()> {
+    /// Publishes the next version of the map; on a tiled map, the cells of `changed` (those
+    /// that changed since the previous version), or the whole map every [`KEYFRAME_EVERY`].
+    fn snapshot(&mut self, ports: &Ports, changed: CellRect) -> anyhow::Result<()> {
+        let whole = self.version.is_multiple_of(KEYFRAME_EVERY);
+        let rect = if whole {
+            CellRect::whole(&self.map.grid())
+        } else {
+            changed
+        };
+        self.publish_snapshot(ports, self.version, rect)?;
+        self.version += 1;
+        Ok(())
+    }
+
+    /// A tiled map's reader missed a version, or a process (re)started: the whole map again,
+    /// as the version last published, unless that one was whole already (the newest sample is
+    /// never dropped, and history hands it to a late reader).
+    fn keyframe(&mut self, ports: &Ports) -> anyhow::Result<()> {
+        if matches!(self.map, FieldMap::Tiled(_)) && self.version > 0 && !self.last_whole {
+            let whole = CellRect::whole(&self.map.grid());
+            self.publish_snapshot(ports, self.version - 1, whole)?;
+        }
+        Ok(())
+    }
+
+    fn publish_snapshot(
+        &mut self,
+        ports: &Ports,
+        version: u64,
+        rect: CellRect,
+    ) -> anyhow::Result<()> {
         let grid = self.map.grid();
-        let n = grid.cells();
         let frames_fused = self.map.frames_fused();
-        // A tiled map publishes its variances; its covariance goes out by windows.
-        let (layout, mean, second) = match &mut self.map {
+        let gathered;
+        let (layout, first, second, rect): (_, &[f64], &[f64], _) = match &mut self.map {
             FieldMap::Dense(m) => {
                 let (mean, cov) = m.mean_and_covariance();
-                (snapshot_layout::DENSE, mean, cov)
+                (snapshot_layout::DENSE, mean, cov, CellRect::whole(&grid))
             }
-            FieldMap::Tiled(m) => (snapshot_layout::TILED, &m.mean[..], &self.variances[..]),
+            // A tiled map's covariance goes out by windows.
+            FieldMap::Tiled(m) => {
+                gathered = (
+                    rect.gather(&m.mean, grid.cols),
+                    rect.gather(&self.variances, grid.cols),
+                );
+                (snapshot_layout::TILED, &gathered.0, &gathered.1, rect)
+            }
         };
-        let mut sample = ports.snapshots.loan_slice_uninit(n + second.len())?;
+        let k = first.len();
+        let mut sample = ports.snapshots.loan_slice_uninit(k + second.len())?;
         *sample.user_header_mut() = SnapshotHeader {
             contract: CONTRACT_VERSION,
             layout,
-            version: self.version,
+            version,
             frames_fused,
             next_frame: self.seq.next_frame,
             t_s: self.seq.last_t,
@@ -205,13 +247,17 @@ impl Fusion {
             capture_ns: self.seq.last_capture_ns,
             published_ns: 0,
             prior_build_s: self.prior_build_s,
+            row: rect.row as u64,
+            col: rect.col as u64,
+            rect_rows: rect.rows as u64,
+            rect_cols: rect.cols as u64,
         };
-        let mut sample = sample.write_from_fn(|i| if i < n { mean[i] } else { second[i - n] });
+        let mut sample = sample.write_from_fn(|i| if i < k { first[i] } else { second[i - k] });
         // Stamped once the payload is written: readers measure the hand-over alone.
         sample.user_header_mut().published_ns = monotonic_ns();
         sample.send()?;
         terrain_node::wake_peers();
-        self.version += 1;
+        self.last_whole = rect.cells() == grid.cells();
         Ok(())
     }
 
@@ -310,7 +356,7 @@ impl Fusion {
         }
         self.ack(ports, ack::REFUSED, header.frame)?;
         // Subscribers count refusals too, so waiting on frames never hangs.
-        self.snapshot(ports)
+        self.snapshot(ports, CellRect::default())
     }
 
     /// Fuses the next frame: journal, frame report, snapshot, acknowledgement, checkpoint.
@@ -356,7 +402,7 @@ impl Fusion {
             std::process::abort();
         }
         publish_report(ports, &record, self.map.grid().cells())?;
-        self.snapshot(ports)?;
+        self.snapshot(ports, rect)?;
         self.ack(ports, ack::FUSED, header.frame)?;
         self.since_checkpoint += 1;
         if self.since_checkpoint >= self.checkpoint_every {
@@ -713,6 +759,9 @@ struct FusionProcess {
     held: BTreeMap<u64, (BatchHeader, Vec<WireMeasurement>)>,
     /// The window request waiting for the frames it requires.
     window_request: Option<WindowRequest>,
+    /// A process asked for the whole map (STARTED, MAP_WANTED): sent once per step, however
+    /// many asked meanwhile.
+    keyframe_due: bool,
     /// Cells of the largest window the `window` service holds.
     window_cells: usize,
     gap_since: Option<Instant>,
@@ -757,6 +806,7 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         },
         f: Fusion {
             variances: map.variances(),
+            last_whole: false,
             map,
             seq,
             version,
@@ -772,12 +822,14 @@ pub fn run(common: &CommonArgs, config: &Config) -> anyhow::Result<Outcome> {
         },
         held: BTreeMap::new(),
         window_request: None,
+        keyframe_due: false,
         window_cells: node.bus.sizing.window_cells,
         gap_since: None,
         gap_timeout: Duration::from_secs_f64(config.pipeline.gap_timeout_s),
         grace: Duration::from_secs_f64(config.pipeline.startup_timeout_s),
     };
-    p.f.snapshot(&p.ports)?;
+    // The whole map, whatever the version a restart continues from.
+    p.f.snapshot(&p.ports, CellRect::whole(&p.f.map.grid()))?;
     p.f.ack(&p.ports, ack::STATE, 0)?;
     node.announce(p.f.seq.next_frame)?;
     tracing::info!(
@@ -838,6 +890,12 @@ impl FusionProcess {
 
 impl Process for FusionProcess {
     fn on_status(&mut self, node: &Node, s: &StatusEvent) -> anyhow::Result<()> {
+        // A process that (re)started, or a reader that missed a version, needs the whole map.
+        if s.kind == status::MAP_WANTED
+            || (s.kind == status::STARTED && s.sender() != Some(Role::Fusion))
+        {
+            self.keyframe_due = true;
+        }
         match (s.kind, s.sender()) {
             (status::STARTED, Some(Role::Ingest)) => self.f.ack(&self.ports, ack::STATE, 0)?,
             (status::RECORDED, Some(Role::Recorder)) => self.f.recorded = Some(s.frames),
@@ -951,6 +1009,9 @@ impl Process for FusionProcess {
             self.window_request = None;
             f.window(ports, &r)?;
         }
+        if std::mem::take(&mut self.keyframe_due) {
+            f.keyframe(ports)?;
+        }
         // Hands the newest snapshot (history 1) to subscribers that connected since.
         ports.snapshots.update_connections()?;
         Ok(Flow::Wait)
@@ -985,6 +1046,7 @@ mod tests {
         let map = field_map(&config, Par::Seq).unwrap();
         let mut f = Fusion {
             variances: map.variances(),
+            last_whole: false,
             map,
             seq: Sequence::default(),
             version: 1,

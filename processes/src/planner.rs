@@ -4,11 +4,14 @@
 //!
 //! It keeps every plan it published (on disk with `--state-dir`): a repeated request (the
 //! executor restarted, or this planner did) gets the same plan again, and a restarted recorder
-//! gets all of them. A restarted planner resumes from the newest snapshot (history 1).
+//! gets all of them. A restarted planner resumes from the newest snapshot (history 1; on a
+//! tiled map the key frame its STARTED brings).
 //!
-//! On a tiled map the snapshot holds mean and variances only: the planner picks the window to
-//! plan on from them (the global stage, as `sim` does), asks fusion for that window's dense
-//! covariance (`window_request`) and plans on the answer (`window`), again read in place.
+//! On a tiled map a snapshot holds the mean and variances of the cells that changed since the
+//! previous one (the whole map in a key frame): the planner keeps the whole map from them, asks
+//! for a key frame (`status::MAP_WANTED`) when it misses one, picks the window to plan on (the
+//! global stage, as `sim` does), asks fusion for that window's dense covariance
+//! (`window_request`) and plans on the answer (`window`), read in place.
 //!
 //! Subscribes `plan_request`, `snapshot`, `status` (and `window`); publishes `plan`, `status`
 //! (and `window_request`).
@@ -17,12 +20,12 @@ use crate::convert::shape;
 use crate::durable::{LogWriter, plan_header_from_words, plan_header_to_words};
 use clap::Parser;
 use std::collections::BTreeMap;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use terrain_config::Config;
-use terrain_mapping::{Grid, SensorModel};
+use terrain_mapping::{CellRect, Grid, SensorModel};
 use terrain_msgs::{
     CONTRACT_VERSION, MapShape, PlanHeader, PlanParts, PlanRequest, Role, Service, SnapshotHeader,
-    StatusEvent, WindowHeader, WindowRequest, check_contract, decode_snapshot,
+    StatusEvent, TiledSnapshot, WindowHeader, WindowRequest, check_contract, decode_snapshot,
     decode_tiled_snapshot, decode_window, encode_plan, status,
 };
 use terrain_node::bus::{Pub, SnapshotSample, Sub, slice_publisher, stream_publisher, subscriber};
@@ -53,48 +56,127 @@ pub struct PlannerArgs {
 
 terrain_node::process_args!(PlannerArgs, "planner", run);
 
-/// Keeps the newest snapshot that passes the contract checks.
+/// Keeps the newest snapshot that passes the contract checks; on a tiled map, the whole mean
+/// and variances, kept from the snapshots of what changed.
 struct Latest {
     sub: Sub<[f64], SnapshotHeader>,
+    /// A dense map's newest snapshot, read in place.
     sample: Option<SnapshotSample>,
     refused: u64,
-    /// The map is tiled: snapshots are mean and variances.
-    tiled: bool,
+    /// Tiled maps only.
+    follow: Option<Follow>,
+}
+
+/// A tiled map as the planner holds it.
+struct Follow {
+    mean: Vec<f64>,
+    variances: Vec<f64>,
+    cols: usize,
+    /// The header of the version held; None until a key frame, and after a missed version.
+    header: Option<SnapshotHeader>,
+    /// When the whole map was last asked for (`status::MAP_WANTED`).
+    asked: Option<Instant>,
+}
+
+/// How long a planner waits for a key frame it asked for before it asks again.
+const ASK_AGAIN: Duration = Duration::from_secs(1);
+
+impl Follow {
+    fn new(cells: usize, cols: usize) -> Self {
+        Self {
+            mean: vec![0.0; cells],
+            variances: vec![0.0; cells],
+            cols,
+            header: None,
+            asked: None,
+        }
+    }
+
+    /// Applies a snapshot: a key frame always, the change to the version held (same epoch)
+    /// when it is the next; a later one means a version was missed.
+    fn take(&mut self, h: &SnapshotHeader, s: &TiledSnapshot) {
+        let held = self.header.filter(|held| held.epoch == h.epoch);
+        if !s.whole && held.is_some_and(|held| h.version <= held.version) {
+            return; // a version held already
+        }
+        if s.whole || held.is_some_and(|held| h.version == held.version + 1) {
+            let rect = CellRect::from(s.rect);
+            rect.scatter(s.mean, &mut self.mean, self.cols);
+            rect.scatter(s.variances, &mut self.variances, self.cols);
+            self.header = Some(*h);
+            self.asked = None;
+        } else {
+            if self.header.is_some() {
+                tracing::info!(
+                    "planner: snapshot {} of epoch {} does not follow the map held: waiting for the whole map",
+                    h.version,
+                    h.epoch
+                );
+            }
+            self.header = None;
+        }
+    }
+
+    /// Without a map to plan on, and not asked for within [`ASK_AGAIN`]: ask now.
+    fn should_ask(&mut self) -> bool {
+        let ask = self.header.is_none() && self.asked.is_none_or(|t| t.elapsed() >= ASK_AGAIN);
+        if ask {
+            self.asked = Some(Instant::now());
+        }
+        ask
+    }
 }
 
 impl Latest {
     fn refresh(&mut self, grid: &MapShape) -> anyhow::Result<()> {
         while let Some(s) = self.sub.receive()? {
-            let decoded = if self.tiled {
-                decode_tiled_snapshot(s.user_header(), s.payload(), grid)
-            } else {
-                decode_snapshot(s.user_header(), s.payload(), grid)
-            };
-            match decoded {
-                // A non-finite mean or covariance would make every objective NaN.
-                Ok(_) if let Some(i) = s.payload().iter().position(|v| !v.is_finite()) => {
-                    self.refused += 1;
-                    tracing::error!(
-                        "planner: refused snapshot {}: value {i} = {} is not finite",
-                        s.user_header().version,
+            let h = *s.user_header();
+            // A non-finite mean or covariance would make every objective NaN.
+            let not_finite = || s.payload().iter().position(|v| !v.is_finite());
+            let refusal = match &mut self.follow {
+                Some(follow) => match decode_tiled_snapshot(&h, s.payload(), grid) {
+                    Ok(_) if let Some(i) = not_finite() => Some(format!(
+                        "snapshot {}: value {i} = {} is not finite",
+                        h.version,
                         s.payload()[i]
-                    );
-                }
-                Ok(_) => self.sample = Some(s),
-                Err(e) => {
-                    self.refused += 1;
-                    tracing::error!("planner: refused snapshot: {e}");
-                }
+                    )),
+                    Ok(t) => {
+                        follow.take(&h, &t);
+                        None
+                    }
+                    Err(e) => Some(e.to_string()),
+                },
+                None => match decode_snapshot(&h, s.payload(), grid) {
+                    Ok(_) if let Some(i) = not_finite() => Some(format!(
+                        "snapshot {}: value {i} = {} is not finite",
+                        h.version,
+                        s.payload()[i]
+                    )),
+                    Ok(_) => {
+                        self.sample = Some(s);
+                        None
+                    }
+                    Err(e) => Some(e.to_string()),
+                },
+            };
+            if let Some(e) = refusal {
+                self.refused += 1;
+                tracing::error!("planner: refused snapshot: {e}");
             }
         }
         Ok(())
     }
 
+    /// The header of the map held.
+    fn header(&self) -> Option<SnapshotHeader> {
+        match &self.follow {
+            Some(f) => f.header,
+            None => self.sample.as_ref().map(|s| *s.user_header()),
+        }
+    }
+
     fn covers(&self, frames: u64) -> bool {
-        self.sample.as_ref().is_some_and(|s| {
-            let h = s.user_header();
-            h.next_frame >= frames
-        })
+        self.header().is_some_and(|h| h.next_frame >= frames)
     }
 }
 
@@ -173,7 +255,10 @@ pub fn run(args: &PlannerArgs, config: &Config) -> anyhow::Result<Outcome> {
             sub: subscriber(&bus.snapshots()?, "snapshot")?,
             sample: None,
             refused: 0,
-            tiled: bus.sizing.tiled,
+            follow: bus
+                .sizing
+                .tiled
+                .then(|| Follow::new(grid.cells(), grid.cols)),
         },
         published: BTreeMap::new(),
         log: None,
@@ -237,21 +322,19 @@ impl Planner<'_> {
     /// fusion for the window to plan on instead.
     fn answer(&mut self, request: PlanRequest, received: Instant) -> anyhow::Result<()> {
         let shape = shape(&self.grid);
-        let Some(snapshot) = self.latest.sample.as_ref() else {
-            anyhow::bail!("plan {}: no snapshot to plan on", request.plan);
-        };
-        if let Some(ports) = &self.window_ports {
-            let (mean, variances) =
-                decode_tiled_snapshot(snapshot.user_header(), snapshot.payload(), &shape)?;
+        if let (Some(ports), Some(follow)) = (&self.window_ports, &self.latest.follow) {
+            let Some(held) = follow.header else {
+                anyhow::bail!("plan {}: no map to plan on", request.plan);
+            };
             // The map the window was chosen on, or a later one: in lockstep that is every frame
             // the request requires; in realtime the planner never waits for frames.
-            let frames_required = snapshot.user_header().next_frame;
+            let frames_required = held.next_frame;
             // The global stage, as `sim` runs it.
             let w = window_for(
                 self.config,
                 &self.grid,
-                mean,
-                variances,
+                &follow.mean,
+                &follow.variances,
                 self.settings.objective.threshold,
                 request.start,
             );
@@ -274,6 +357,9 @@ impl Planner<'_> {
             });
             return Ok(());
         }
+        let Some(snapshot) = self.latest.sample.as_ref() else {
+            anyhow::bail!("plan {}: no snapshot to plan on", request.plan);
+        };
         let (mean, cov) = decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape)?;
         let version = snapshot.user_header().version;
         let capture_ns = snapshot.user_header().capture_ns;
@@ -343,11 +429,7 @@ impl Planner<'_> {
         let shape = shape(&self.grid);
         // What fusion published meanwhile.
         self.latest.refresh(&shape)?;
-        header.snapshot_newest = self
-            .latest
-            .sample
-            .as_ref()
-            .map_or(version, |s| s.user_header().version);
+        header.snapshot_newest = self.latest.header().map_or(version, |h| h.version);
         header.planning_s = received.elapsed().as_secs_f64();
         header.snapshot_capture_ns = capture_ns;
         header.published_ns = monotonic_ns();
@@ -403,7 +485,7 @@ impl Process for Planner<'_> {
         node.done().is_some()
     }
 
-    fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
+    fn step(&mut self, node: &mut Node) -> anyhow::Result<Flow> {
         while let Some(r) = self.requests.receive()? {
             let r = *r.payload();
             match check_contract("plan request", r.contract) {
@@ -434,9 +516,14 @@ impl Process for Planner<'_> {
             return Ok(flow);
         }
         self.latest.refresh(&shape(&self.grid))?;
+        if let Some(follow) = &mut self.latest.follow
+            && follow.should_ask()
+        {
+            node.send(node.event(status::MAP_WANTED))?;
+        }
         let ready = match (&self.pending, self.args.common.clock) {
             (Some((r, _)), Clock::Lockstep) => self.latest.covers(r.frames_required),
-            (Some(_), Clock::Realtime) => self.latest.sample.is_some(),
+            (Some(_), Clock::Realtime) => self.latest.header().is_some(),
             (None, _) => false,
         };
         if ready && let Some((request, received)) = self.pending.take() {

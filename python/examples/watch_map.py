@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Prints Tr(P) and the variance map's extremes as a mission flies, reading every snapshot in
-place in shared memory (no copy of the map).
+place in shared memory (no copy of a dense map; a tiled map's snapshots carry the cells that
+changed, which terrain_ipp.bus.TiledMap applies to its copy of the whole map).
 
     terrain-ipp mission --config configs/quick.toml      # logs "... started in domain tippNxM"
     .venv/bin/python3 python/examples/watch_map.py --domain tippNxM
@@ -18,17 +19,15 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from terrain_ipp.bus import SnapshotError, SnapshotReader  # noqa: E402
+from terrain_ipp.bus import SnapshotError, SnapshotReader, TiledMap  # noqa: E402
 
 
-def describe(s):
-    h = s.header
-    var = s.variance
+def describe(h, var, trace):
     lo = np.unravel_index(int(np.argmin(var)), var.shape)
     hi = np.unravel_index(int(np.argmax(var)), var.shape)
     return (
         f"snapshot {h.version:4d}  frames {h.frames_fused:4d}  t = {h.t_s:7.1f} s  "
-        f"Tr(P) = {s.trace():10.4f}  variance min {var[lo]:.4f} at {tuple(map(int, lo))}  "
+        f"Tr(P) = {trace:10.4f}  variance min {var[lo]:.4f} at {tuple(map(int, lo))}  "
         f"max {var[hi]:.4f} at {tuple(map(int, hi))}"
     )
 
@@ -56,18 +55,29 @@ def main():
     except Exception as e:  # the binding raises its own error types, one per failure
         print(f"watch_map: cannot open the snapshots of domain `{domain}`: {e!r}", file=sys.stderr)
         return 1
-    last = None
+    last = None  # a dense map's newest snapshot, held in place
+    tiled = TiledMap()
     gone_since = None
     while reader.wait(0.01):
-        try:
-            s = reader.receive()
-        except SnapshotError as e:
-            print(f"watch_map: refused a snapshot: {e}", file=sys.stderr)
-            continue
-        if s is not None:
+        while True:
+            try:
+                s = reader.receive()
+            except SnapshotError as e:
+                print(f"watch_map: refused a snapshot: {e}", file=sys.stderr)
+                continue
+            if s is None:
+                break
+            if s.tiled:
+                if tiled.take(s):
+                    print(describe(tiled.header, tiled.variance, tiled.trace()), flush=True)
+                else:
+                    print(f"snapshot {s.header.version:4d}  missed the one before: waiting for "
+                          "the whole map", flush=True)
+                s.release()
+                continue
             # Checks that the arrays view the sample, not a copy of it.
             assert s.mean.ctypes.data == s.address and not s.mean.flags.owndata
-            print(describe(s), flush=True)
+            print(describe(s.header, s.variance, s.trace()), flush=True)
             if last is not None:
                 last.release()
             last = s
@@ -75,18 +85,25 @@ def main():
             break
         if reader.publishers() > 0:
             gone_since = None
-        elif last is not None:
+        elif last is not None or tiled.last is not None:
             gone_since = gone_since or time.monotonic()
             if time.monotonic() - gone_since > args.grace_s:
                 break
-    if last is None:
+    if last is not None:
+        h, mean, trace = last.header, last.mean, last.trace()
+    elif tiled.last is not None:
+        if tiled.header is None:
+            print(f"watch_map: the last map held is snapshot {tiled.last.version}'s; later "
+                  "ones were missed", file=sys.stderr)
+        h, mean, trace = tiled.last, tiled.mean, tiled.trace()
+    else:
         print("watch_map: no snapshot received", file=sys.stderr)
         return 1
-    h = last.header
-    print(f"last snapshot {h.version} after {h.frames_fused} frames: Tr(P) = {last.trace():.4f}")
+    print(f"last snapshot {h.version} after {h.frames_fused} frames: Tr(P) = {trace:.4f}")
     if args.save_mean:
-        np.save(args.save_mean, np.array(last.mean))
-    last.release()
+        np.save(args.save_mean, np.array(mean))
+    if last is not None:
+        last.release()
     return 0
 
 

@@ -88,8 +88,10 @@ class Snapshot:
     ``mean`` (rows x cols) and ``cov`` (n x n) are read-only numpy arrays over the sample's
     shared memory: nothing is copied, and they are valid only while this object is held (call
     ``release`` or drop it to give the sample back; a subscriber may hold two at once). A tiled
-    map's snapshot (``header.layout`` = SNAPSHOT_LAYOUT.TILED) holds the variances instead of
-    the covariance: ``cov`` is None and ``variance`` reads them.
+    map's snapshot (``header.layout`` = SNAPSHOT_LAYOUT.TILED) holds the cells that changed
+    since the previous version, ``rect`` (row, col, rows, cols; the whole map when ``whole``):
+    ``mean`` and ``variance`` are that rectangle's, and ``cov`` is None. ``TiledMap`` keeps the
+    whole map from them.
     """
 
     def __init__(self, sample):
@@ -104,32 +106,51 @@ class Snapshot:
         if h.layout not in (SNAPSHOT_LAYOUT.DENSE, SNAPSHOT_LAYOUT.TILED):
             raise SnapshotError(f"snapshot header `layout` is {h.layout}: neither dense (0) nor tiled (1)")
         self.tiled = h.layout == SNAPSHOT_LAYOUT.TILED
-        want = 2 * n if self.tiled else n + n * n
+        if self.tiled:
+            self.rect = (h.row, h.col, h.rect_rows, h.rect_cols)
+            empty = self.rect == (0, 0, 0, 0)
+            if not empty and not (h.rect_rows > 0 and h.rect_cols > 0
+                                  and h.row + h.rect_rows <= h.rows
+                                  and h.col + h.rect_cols <= h.cols):
+                raise SnapshotError(
+                    f"snapshot header `row, col, rect_rows, rect_cols` is {self.rect}: off the "
+                    f"{h.rows} x {h.cols} map"
+                )
+            k = h.rect_rows * h.rect_cols
+        else:
+            self.rect = (0, 0, h.rows, h.cols)
+            k = n
+        self.whole = k == n
+        want = 2 * k if self.tiled else n + n * n
         # The sample header counts the slice's elements (the binding's Slice.len() is in bytes).
         count = sample.header.number_of_elements
         if n == 0 or count != want:
             raise SnapshotError(
                 f"snapshot payload has {count} values; `rows` {h.rows} x `cols` {h.cols} "
-                f"needs {want}"
+                f"(rectangle {self.rect[2]} x {self.rect[3]}) needs {want}"
             )
         payload = sample.payload()
-        values = (ctypes.c_double * count).from_address(payload.as_ptr())
-        flat = np.ctypeslib.as_array(values)
-        flat.flags.writeable = False
         self.address = payload.as_ptr()
-        self.mean = flat[:n].reshape(h.rows, h.cols)
-        self._variances = flat[n:].reshape(h.rows, h.cols) if self.tiled else None
+        if count == 0:
+            flat = np.zeros(0)
+        else:
+            flat = np.ctypeslib.as_array((ctypes.c_double * count).from_address(self.address))
+        flat.flags.writeable = False
+        shape = (self.rect[2], self.rect[3])
+        self.mean = flat[:k].reshape(shape)
+        self._variances = flat[k:].reshape(shape) if self.tiled else None
         self.cov = None if self.tiled else flat[n:].reshape(n, n)
 
     @property
     def variance(self):
-        """The variance map (rows x cols): a strided view of the covariance's diagonal, or a
-        tiled map's variances."""
+        """The variance map (rows x cols): a strided view of the covariance's diagonal, or the
+        variances of a tiled map's rectangle."""
         if self.tiled:
             return self._variances
         return np.diagonal(self.cov).reshape(self.header.rows, self.header.cols)
 
     def trace(self):
+        """Tr(P); of a tiled map's rectangle only (``TiledMap.trace`` for the whole map)."""
         return float(self.variance.sum()) if self.tiled else float(np.trace(self.cov))
 
     def release(self):
@@ -140,8 +161,41 @@ class Snapshot:
             self._sample = None
 
 
+class TiledMap:
+    """A tiled map's whole mean and variances (rows x cols, copies), kept from its snapshots:
+    each holds the cells changed since the version before, and a key frame the whole map.
+    ``take`` applies one and says whether the map is now that snapshot's; after a missed version
+    it waits for the next key frame (fusion sends one at least every KEYFRAME_EVERY versions).
+    ``header`` is the version held (None while waiting), ``last`` the last one applied."""
+
+    def __init__(self):
+        self.mean = self.variance = None
+        self.header = self.last = None
+
+    def take(self, snap):
+        h = snap.header
+        held = self.header if self.header is not None and self.header.epoch == h.epoch else None
+        if not snap.whole and held is not None and h.version <= held.version:
+            return True  # a version held already
+        if snap.whole or (held is not None and h.version == held.version + 1):
+            if self.mean is None:
+                self.mean = np.empty((h.rows, h.cols))
+                self.variance = np.empty((h.rows, h.cols))
+            row, col, rows, cols = snap.rect
+            self.mean[row:row + rows, col:col + cols] = snap.mean
+            self.variance[row:row + rows, col:col + cols] = snap.variance
+            self.header = self.last = h
+            return True
+        self.header = None
+        return False
+
+    def trace(self):
+        return float(self.variance.sum())
+
+
 class SnapshotReader:
-    """Subscribes to a mission's snapshots; ``receive`` returns the newest unread one or None."""
+    """Subscribes to a mission's snapshots; ``receive`` returns the oldest unread one or None (a
+    dense map's service keeps one, the newest; a tiled map's the newest KEYFRAME_EVERY)."""
 
     def __init__(self, domain, name="python-reader"):
         self.node = node(domain, name)

@@ -8,7 +8,7 @@ mirror here against the layout the Rust crate prints, so a drift fails the test 
 
 import ctypes
 
-CONTRACT_VERSION = 6
+CONTRACT_VERSION = 7
 SERVICE_PREFIX = "terrain-ipp"
 SERVICE_ROOT = f"{SERVICE_PREFIX}/v{CONTRACT_VERSION}"
 
@@ -67,11 +67,15 @@ STATUS = Codes(
     PAUSED=8,
     RESUMED=9,
     RECORDED=10,
+    MAP_WANTED=11,
 )
 ENDING = Codes(BUDGET=0, PILOT=1, LINK_LOST=2, INTERRUPTED=3)
 EXECUTOR_KIND = Codes(SIM=0, MAVLINK=1, IMAGES=2)
-# SnapshotHeader.layout: mean then covariance (dense), or mean then variances (tiled).
+# SnapshotHeader.layout: mean then covariance (dense), or the mean then the variances of the
+# rectangle of cells changed since the previous version (tiled; the whole map at least every
+# KEYFRAME_EVERY versions).
 SNAPSHOT_LAYOUT = Codes(DENSE=0, TILED=1)
+KEYFRAME_EVERY = 16
 ROLE = Codes(
     ingest=1, fusion=2, planner=3, executor=4, recorder=5, probe=6, launcher=7, stress=8
 )
@@ -168,7 +172,9 @@ class ImageHeader(Payload):
 
 class SnapshotHeader(Payload):
     """Header of a map snapshot; payload: mean (n) then the covariance (n x n, row-major), or on
-    a tiled map (``layout`` = SNAPSHOT_LAYOUT.TILED) mean (n) then variances (n)."""
+    a tiled map (``layout`` = SNAPSHOT_LAYOUT.TILED) the mean then the variances of the cells
+    ``row``, ``col``, ``rect_rows`` x ``rect_cols`` (those changed since the previous version;
+    the whole map in a key frame)."""
 
     _fields_ = [
         ("contract", u32),
@@ -188,6 +194,10 @@ class SnapshotHeader(Payload):
         ("capture_ns", u64),
         ("published_ns", u64),
         ("prior_build_s", f64),
+        ("row", u64),
+        ("col", u64),
+        ("rect_rows", u64),
+        ("rect_cols", u64),
     ]
 
 

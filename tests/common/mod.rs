@@ -42,6 +42,20 @@ pub fn tiled_quick(dir: &Path, extra: &str) -> PathBuf {
     path
 }
 
+/// The tiled quick mission on a 40 x 40 map with a 6 m band: the UAV keeps to the quick flight
+/// box, so every frame changes part of the map only (its frame reports and snapshots carry
+/// rectangles, not the whole map).
+pub fn tiled_wide(dir: &Path, extra: &str) -> PathBuf {
+    let path = tiled_quick(dir, &format!("band_m = 6.0\n{extra}"));
+    let text = std::fs::read_to_string(&path).unwrap();
+    let wide = text.replacen("rows = 16\ncols = 16", "rows = 40\ncols = 40", 1);
+    assert_ne!(wide, text, "configs/quick.toml's grid is no longer 16 x 16");
+    std::fs::write(&path, wide).unwrap();
+    let config = terrain_config::Config::load(&path).unwrap();
+    assert!(terrain_config::footprint::changed_cells_per_frame(&config) < 1600);
+    path
+}
+
 /// Runs `terrain-ipp COMMAND --config configs/quick.toml ARGS --out OUT` to completion.
 pub fn run_quick(command: &str, args: &[&str], out: &Path) -> std::process::Output {
     run_config(command, args, &root().join("configs/quick.toml"), out)

@@ -55,13 +55,7 @@ impl MapCopy {
         if h.frames_fused > self.applied + 1 {
             return Taken::Early;
         }
-        let [row, col, rows, cols] = parts.rect;
-        let rect = CellRect {
-            row,
-            col,
-            rows,
-            cols,
-        };
+        let rect = CellRect::from(parts.rect);
         rect.scatter(parts.mean, &mut self.mean, self.cols);
         rect.scatter(parts.variances, &mut self.variances, self.cols);
         self.applied = h.frames_fused;

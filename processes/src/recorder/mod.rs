@@ -567,8 +567,9 @@ impl Recorder<'_> {
                 metrics::compute(mean, variances, &self.truth.values, self.threshold)
             };
             let decoded = if self.tiled {
+                // The prior is a key frame (the whole map).
                 decode_tiled_snapshot(&h, s.payload(), &self.shape)
-                    .map(|(mean, variances)| prior.then(|| metrics(mean, variances)))
+                    .map(|t| (prior && t.whole).then(|| metrics(t.mean, t.variances)))
             } else {
                 decode_snapshot(&h, s.payload(), &self.shape).map(|(mean, cov)| {
                     prior.then(|| {
@@ -824,15 +825,15 @@ impl Process for Recorder<'_> {
 
 /// A tiled map's covariance never crosses the bus whole: the recorder fuses the recorded
 /// measurements (`measurements.csv`, in frame order, exact f64) into the same prior with the
-/// same filter, which gives fusion's map bit for bit, and checks that against the final
-/// snapshot's mean and variances.
+/// same filter, which gives fusion's map bit for bit, and checks that against the mean and
+/// variances fusion reported, frame by frame, into `copy`.
 fn rebuild_tiled(
     config: &Config,
     csv: &Path,
     rows: &[u8],
-    mean: &[f64],
-    variances: &[f64],
+    copy: &MapCopy,
 ) -> anyhow::Result<FieldMap> {
+    let (mean, variances) = (&copy.mean, &copy.variances);
     let t0 = std::time::Instant::now();
     let mut map = terrain_mapping::field_map(config, terrain_mapping::Par::Seq)?;
     let frames = terrain_record::rundir::read_measurements_from(rows, csv)?;
@@ -848,7 +849,7 @@ fn rebuild_tiled(
     let ours = map.variances();
     if let Some(i) = differs(map.mean(), mean).or_else(|| differs(&ours, variances)) {
         anyhow::bail!(
-            "recorder: the map rebuilt from {} frames of recorded measurements differs from fusion's final snapshot at cell {i} (mean {} against {}, variance {} against {}): fusion did not fuse what it reported",
+            "recorder: the map rebuilt from {} frames of recorded measurements differs from the one fusion reported at cell {i} (mean {} against {}, variance {} against {}): fusion did not fuse what it reported",
             frames.len(),
             map.mean()[i],
             mean[i],
@@ -871,21 +872,6 @@ fn differs(a: &[f64], b: &[f64]) -> Option<usize> {
         .position(|(x, y)| x.to_bits() != y.to_bits())
 }
 
-/// The tiled map the frame reports built must be fusion's final one, bit for bit: the metrics of
-/// every frame were computed on it.
-fn check_copy(copy: &MapCopy, mean: &[f64], variances: &[f64]) -> anyhow::Result<()> {
-    if let Some(i) = differs(&copy.mean, mean).or_else(|| differs(&copy.variances, variances)) {
-        anyhow::bail!(
-            "recorder: the map built from the frame reports differs from fusion's final snapshot at cell {i} (mean {} against {}, variance {} against {}): a frame report did not carry every cell its frame changed",
-            copy.mean[i],
-            mean[i],
-            copy.variances[i],
-            variances[i]
-        );
-    }
-    Ok(())
-}
-
 fn finish(
     args: &RecorderArgs,
     config: &Config,
@@ -902,14 +888,11 @@ fn finish(
     let rejected = final_header.rejected_batches;
     let ranges: Vec<Rows> = r.frames.values().map(|f| f.rows).collect();
     let map = if config.mapping.representation == Representation::Tiled {
-        let (mean, variances) =
-            decode_tiled_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;
         // Read in place: the file is put in frame order only once the map is known good, so
         // a recorder restarted after a refusal finds its rows where its journal says.
         let rows = csv.rows_in_order(&ranges)?;
         let copy = copy.expect("a tiled map's recorder keeps a copy");
-        check_copy(copy, mean, variances)?;
-        rebuild_tiled(config, csv.path(), &rows, mean, variances)?
+        rebuild_tiled(config, csv.path(), &rows, copy)?
     } else {
         let (mean, cov) =
             decode_snapshot(snapshot.user_header(), snapshot.payload(), &shape(&grid))?;

@@ -104,6 +104,18 @@ pub struct CellRect {
     pub cols: usize,
 }
 
+impl From<[usize; 4]> for CellRect {
+    /// From row, col, rows, cols (as the wire carries them).
+    fn from([row, col, rows, cols]: [usize; 4]) -> Self {
+        Self {
+            row,
+            col,
+            rows,
+            cols,
+        }
+    }
+}
+
 impl CellRect {
     /// Every cell of `grid`.
     pub fn whole(grid: &Grid) -> Self {

@@ -32,6 +32,7 @@ pub enum WireError {
         want_rows: usize,
         want_cols: usize,
         want_len: usize,
+        tiled: bool,
     },
     FrameSize {
         cells: u64,
@@ -79,9 +80,15 @@ impl std::fmt::Display for WireError {
                 want_rows,
                 want_cols,
                 want_len,
+                tiled,
             } => write!(
                 f,
-                "snapshot: header says rows = {rows}, cols = {cols} and the payload holds {len} values; this map is {want_rows} x {want_cols} ({want_len} values: mean, then covariance)"
+                "snapshot: header says rows = {rows}, cols = {cols} and the payload holds {len} values; this map is {want_rows} x {want_cols} ({want_len} values: {})",
+                if *tiled {
+                    "the rectangle's mean, then its variances"
+                } else {
+                    "mean, then covariance"
+                }
             ),
             Self::FrameSize {
                 cells,
@@ -300,24 +307,69 @@ pub fn decode_snapshot<'a>(
     Ok(payload.split_at(n))
 }
 
-/// A tiled map's snapshot: its mean and variances (every variance finite and > 0).
+/// A tiled map's snapshot, checked: the rectangle it carries and its cells' mean and variances.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TiledSnapshot<'a> {
+    /// Row, col, rows, cols (0 x 0: nothing changed).
+    pub rect: [usize; 4],
+    pub mean: &'a [f64],
+    pub variances: &'a [f64],
+    /// The rectangle is the whole map: a key frame.
+    pub whole: bool,
+}
+
+/// A tiled map's snapshot: the rectangle on the map, its mean and variances (every variance
+/// finite and > 0).
 pub fn decode_tiled_snapshot<'a>(
     header: &SnapshotHeader,
     payload: &'a [f64],
     grid: &MapShape,
-) -> Result<(&'a [f64], &'a [f64]), WireError> {
-    let n = grid.cells();
-    snapshot_checks(header, payload, grid, snapshot_layout::TILED, 2 * n)?;
-    let (mean, variances) = payload.split_at(n);
+) -> Result<TiledSnapshot<'a>, WireError> {
+    const WHAT: &str = "snapshot";
+    check_contract(WHAT, header.contract)?;
+    let corners = [header.row, header.col, header.rect_rows, header.rect_cols];
+    let rect = rect_on_map(WHAT, corners, grid)?;
+    let k = rect[2] * rect[3];
+    snapshot_checks(header, payload, grid, snapshot_layout::TILED, 2 * k)?;
+    let (mean, variances) = payload.split_at(k);
     if let Some(i) = variances.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
         return Err(WireError::Field {
-            what: "snapshot",
-            field: format!("variance of cell {i}"),
+            what: WHAT,
+            field: format!("variance {i} of the rectangle"),
             value: variances[i].to_string(),
             reason: "must be finite and > 0",
         });
     }
-    Ok((mean, variances))
+    Ok(TiledSnapshot {
+        rect,
+        mean,
+        variances,
+        whole: k == grid.cells(),
+    })
+}
+
+/// A rectangle of cells (row, col, rows, cols) that lies on the map, or is 0 x 0 at (0, 0).
+fn rect_on_map(
+    what: &'static str,
+    corners: [u64; 4],
+    grid: &MapShape,
+) -> Result<[usize; 4], WireError> {
+    let empty = corners == [0; 4];
+    let on_map =
+        corners.iter().all(|&v| v <= u64::from(u32::MAX)) && grid.holds(corners.map(|v| v as u32));
+    if !(empty || on_map) {
+        let [row, col, rows, cols] = corners;
+        return Err(WireError::Field {
+            what,
+            field: "row, col, rows, cols".into(),
+            value: format!(
+                "{row}, {col}, {rows}, {cols} (map {} x {})",
+                grid.rows, grid.cols
+            ),
+            reason: "the rectangle must lie on the map, or be 0 x 0",
+        });
+    }
+    Ok(corners.map(|v| v as usize))
 }
 
 fn snapshot_checks(
@@ -356,6 +408,7 @@ fn snapshot_checks(
             want_rows: grid.rows,
             want_cols: grid.cols,
             want_len,
+            tiled: layout == snapshot_layout::TILED,
         });
     }
     Ok(())
@@ -473,23 +526,13 @@ pub fn decode_frame<'a>(
             reason: "a fused frame counts itself: at least 1",
         });
     }
-    let corners = [header.row, header.col, header.rows, header.cols];
-    let empty = corners == [0; 4];
-    let on_map =
-        corners.iter().all(|&v| v <= u64::from(u32::MAX)) && grid.holds(corners.map(|v| v as u32));
-    if !(empty || on_map) {
-        return Err(WireError::Field {
-            what: WHAT,
-            field: "row, col, rows, cols".into(),
-            value: format!(
-                "{}, {}, {}, {} (map {} x {})",
-                header.row, header.col, header.rows, header.cols, grid.rows, grid.cols
-            ),
-            reason: "the rectangle must lie on the map, or be 0 x 0",
-        });
-    }
+    let rect = rect_on_map(
+        WHAT,
+        [header.row, header.col, header.rows, header.cols],
+        grid,
+    )?;
     // On the map, so the product is at most n.
-    let k = (header.rows * header.cols) as usize;
+    let k = rect[2] * rect[3];
     let want = (header.measurements as usize)
         .checked_mul(MEASUREMENT_F64S)
         .and_then(|m| m.checked_add(2 * k));
@@ -539,7 +582,7 @@ pub fn decode_frame<'a>(
         })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(FrameParts {
-        rect: corners.map(|v| v as usize),
+        rect,
         mean,
         variances,
         measurements,

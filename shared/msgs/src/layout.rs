@@ -151,7 +151,11 @@ pub fn layouts() -> Vec<Layout> {
             epoch,
             capture_ns,
             published_ns,
-            prior_build_s
+            prior_build_s,
+            row,
+            col,
+            rect_rows,
+            rect_cols
         }),
         layout!(WindowRequest {
             contract,
@@ -275,7 +279,7 @@ pub fn codes() -> Vec<(&'static str, Vec<(&'static str, u32)>)> {
     vec![
         group!(ack: FUSED, REFUSED, DUPLICATE, STATE),
         group!(status: PLAN_FLOWN, DONE, HOVER, STARTED, FINISHED, PLAN_SLOWED, PLAN_REFUSED,
-            PAUSED, RESUMED, RECORDED),
+            PAUSED, RESUMED, RECORDED, MAP_WANTED),
         group!(ending: BUDGET, PILOT, LINK_LOST, INTERRUPTED),
         group!(executor_kind: SIM, MAVLINK, IMAGES),
         group!(snapshot_layout: DENSE, TILED),
@@ -291,7 +295,7 @@ pub fn contract_json() -> String {
     let _ = write!(s, "{{\n  \"version\": {CONTRACT_VERSION},\n");
     let _ = writeln!(
         s,
-        "  \"constants\": {{\"NOTE_BYTES\": {NOTE_BYTES}, \"MEASUREMENT_F64S\": {MEASUREMENT_F64S}}},"
+        "  \"constants\": {{\"NOTE_BYTES\": {NOTE_BYTES}, \"MEASUREMENT_F64S\": {MEASUREMENT_F64S}, \"KEYFRAME_EVERY\": {KEYFRAME_EVERY}}},"
     );
     // SAFETY: reads the primitive's built-in name.
     let f64_name = unsafe { <f64 as ZeroCopySend>::type_name() };

@@ -17,8 +17,8 @@
 //! |---|---|---|
 //! | `capture` | [`CaptureEvent`] | executor -> ingest |
 //! | `measurements` | [`BatchHeader`] + `[WireMeasurement]` | ingest -> fusion, recorder |
-//! | `frames` | [`FrameHeader`] + `[f64]` (mean, variances, 6 per measurement) | fusion -> recorder |
-//! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major; on a tiled map mean, then variances) | fusion -> planner, executor, recorder |
+//! | `frames` | [`FrameHeader`] + `[f64]` (the changed cells' mean and variances, 6 per measurement) | fusion -> recorder |
+//! | `snapshot` | [`SnapshotHeader`] + `[f64]` (mean, then covariance row-major; on a tiled map the mean, then the variances, of the cells changed since the previous version) | fusion -> planner, executor, recorder |
 //! | `plan_request` | [`PlanRequest`] | executor -> planner |
 //! | `plan` | [`PlanHeader`] + `[f64]` (waypoints, lattice waypoints, segment durations, coefficients) | planner -> executor, recorder |
 //! | `ack` | [`AckEvent`] | fusion -> ingest |
@@ -35,7 +35,7 @@
 //! Every stream except `snapshot` loses nothing: safe overflow off, publishers retry until
 //! delivered, no history, 256 samples buffered per subscriber (`pipeline.stream_buffer` for
 //! `frames` and `plan`), at most 12 publishers. `snapshot` keeps only the newest map: safe overflow on, history 1, a one-sample
-//! buffer, at most 2 publishers, so a slow planner always reads the newest map and never holds
+//! buffer ([`KEYFRAME_EVERY`] on a tiled map), at most 2 publishers, so a slow planner always reads the newest map and never holds
 //! fusion back. Every service admits its readers in the table above plus
 //! `pipeline.spare_ports` subscribers (`terrain_node::bus::Sizing`). iceoryx2 refuses to open a service whose settings differ from its
 //! creator's, so a replacement must ask for exactly these (`terrain-node`'s bus does).
@@ -81,7 +81,7 @@ pub use decode::*;
 pub use payload::*;
 
 /// Bumped whenever a payload's layout or meaning changes; part of every service name.
-pub const CONTRACT_VERSION: u32 = 6;
+pub const CONTRACT_VERSION: u32 = 7;
 
 /// First part of every service name.
 pub const SERVICE_PREFIX: &str = "terrain-ipp";

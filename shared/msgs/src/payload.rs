@@ -124,13 +124,23 @@ pub const MEASUREMENT_F64S: usize = 6;
 pub mod snapshot_layout {
     /// Mean (n), then the full covariance (n x n, row-major).
     pub const DENSE: u32 = 0;
-    /// Mean (n), then the variances (n): a tiled map's covariance never crosses the bus whole;
-    /// a planner asks fusion for the window it plans on (`window_request`, `window`).
+    /// The mean, then the variances, of the cells that changed since the previous version
+    /// (`SnapshotHeader::row`, `col`, `rect_rows` x `rect_cols`, row-major): a tiled map's
+    /// covariance never crosses the bus whole (a planner asks fusion for the window it plans on,
+    /// `window_request` and `window`), nor do its mean and variances every frame. The
+    /// rectangle is the whole map (a key frame) for the prior, every [`KEYFRAME_EVERY`]
+    /// versions, and whenever a process announces STARTED or asks with
+    /// [`status::MAP_WANTED`](crate::status::MAP_WANTED); such a key frame may repeat the
+    /// version before it, the map unchanged. A reader that holds version v - 1 (of the same
+    /// `epoch`) applies version v; one that missed a version waits for a key frame.
     pub const TILED: u32 = 1;
 }
 
+/// A tiled map's snapshot is the whole map at least every this many versions.
+pub const KEYFRAME_EVERY: u64 = 16;
+
 /// Header of a map snapshot; payload as [`snapshot_layout`] says: mean then covariance (dense),
-/// or mean then variances (tiled).
+/// or the mean then the variances of the cells changed since the previous version (tiled).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("terrain_ipp::SnapshotHeader")]
@@ -166,6 +176,11 @@ pub struct SnapshotHeader {
     pub published_ns: u64,
     /// Wall time fusion took to build the prior (s).
     pub prior_build_s: f64,
+    /// A tiled map's rectangle of cells in the payload (a dense map's: the whole map).
+    pub row: u64,
+    pub col: u64,
+    pub rect_rows: u64,
+    pub rect_cols: u64,
 }
 
 /// The executor asks for plan `plan` from `start` once `frames_required` frames are fused.
@@ -385,6 +400,8 @@ pub mod status {
     /// The recorder holds every frame report below `frames` durably: fusion need not keep
     /// older ones for a replay (it compacts its journal at checkpoints).
     pub const RECORDED: u32 = 10;
+    /// A reader of a tiled map's snapshots missed a version: fusion publishes the whole map.
+    pub const MAP_WANTED: u32 = 11;
 }
 
 /// Why a mission ended: [`status::DONE`]'s `value` and [`ExecutorReport::ended`].

@@ -227,11 +227,14 @@ fn a_snapshot_of_the_other_layout_is_refused_by_name() {
         layout: snapshot_layout::TILED,
         rows: 4,
         cols: 5,
+        rect_rows: 4,
+        rect_cols: 5,
         ..Default::default()
     };
     let mut tiled = vec![0.5; 2 * n];
-    let (mean, variances) = decode_tiled_snapshot(&h, &tiled, &g).unwrap();
-    assert_eq!((mean.len(), variances.len()), (n, n));
+    let key = decode_tiled_snapshot(&h, &tiled, &g).unwrap();
+    assert_eq!((key.mean.len(), key.variances.len()), (n, n));
+    assert!(key.whole);
     // The dense decoder refuses it whatever its length: the layout says what it is.
     let e = decode_snapshot(&h, &vec![0.0; n + n * n], &g)
         .unwrap_err()
@@ -250,7 +253,40 @@ fn a_snapshot_of_the_other_layout_is_refused_by_name() {
     let e = decode_tiled_snapshot(&h, &tiled, &g)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("variance of cell 7 = 0"), "{e}");
+    assert!(e.contains("variance 7 of the rectangle = 0"), "{e}");
+
+    // What changed since the previous version: 2 x 2 cells at (1, 3), or nothing.
+    let part = SnapshotHeader {
+        row: 1,
+        col: 3,
+        rect_rows: 2,
+        rect_cols: 2,
+        ..h
+    };
+    let d = decode_tiled_snapshot(&part, &[0.25; 8], &g).unwrap();
+    assert_eq!((d.rect, d.whole, d.mean.len()), ([1, 3, 2, 2], false, 4));
+    let e = decode_tiled_snapshot(&part, &tiled, &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("holds 40 values"), "{e}");
+    let none = SnapshotHeader {
+        rect_rows: 0,
+        rect_cols: 0,
+        ..h
+    };
+    assert_eq!(decode_tiled_snapshot(&none, &[], &g).unwrap().rect, [0; 4]);
+    let off = SnapshotHeader {
+        col: 4,
+        rect_cols: 2,
+        ..part
+    };
+    let e = decode_tiled_snapshot(&off, &[0.25; 8], &g)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("row, col, rows, cols = 1, 4, 2, 2 (map 4 x 5)"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use terrain_msgs::{
     BatchHeader, CONTRACT_VERSION, FrameHeader, MapShape, NOTE_BYTES, PlanHeader, SnapshotHeader,
     WindowHeader, WindowRequest, WireMeasurement, decode_batch, decode_frame, decode_plan,
-    decode_snapshot, decode_window,
+    decode_snapshot, decode_tiled_snapshot, decode_window, snapshot_layout,
 };
 
 const REGRESSIONS: &str = concat!(
@@ -403,6 +403,48 @@ fn frame_case() -> impl Strategy<Value = (usize, usize, FrameHeader, Vec<f64>)> 
     })
 }
 
+/// A tiled map's snapshot of a small map: its rectangle mostly on the map (sometimes empty or
+/// the whole map, sometimes off it), its payload mostly the rectangle's size, its values mostly
+/// positive.
+fn tiled_snapshot_case() -> impl Strategy<Value = (usize, usize, SnapshotHeader, Vec<f64>)> {
+    (1..6usize, 1..6usize).prop_flat_map(|(rows, cols)| {
+        let rect = prop_oneof![
+            5 => (0..rows as u64, 0..cols as u64).prop_flat_map(move |(r, c)| {
+                (Just(r), Just(c), 1..=rows as u64 - r, 1..=cols as u64 - c)
+            }),
+            1 => Just((0, 0, rows as u64, cols as u64)),
+            1 => Just((0, 0, 0, 0)),
+            1 => (0..8u64, 0..8u64, 0..8u64, 0..8u64),
+            1 => (any::<u64>(), any::<u64>(), any::<u64>(), any::<u64>()),
+        ];
+        (
+            Just(rows),
+            Just(cols),
+            (contract(), prop_oneof![8 => Just(1u32), 1 => 0..3u32], rect),
+        )
+            .prop_flat_map(move |(rows, cols, (contract, layout, (row, col, r, c)))| {
+                let h = SnapshotHeader {
+                    contract,
+                    layout,
+                    rows: rows as u64,
+                    cols: cols as u64,
+                    row,
+                    col,
+                    rect_rows: r,
+                    rect_cols: c,
+                    ..Default::default()
+                };
+                let k = r.saturating_mul(c).min(64) as usize;
+                let values = prop_oneof![
+                    6 => prop::collection::vec(0.01..10.0f64, 2 * k),
+                    1 => Just(2 * k).prop_flat_map(filled),
+                    1 => (0..2 * rows * cols + 3).prop_flat_map(filled),
+                ];
+                (Just(rows), Just(cols), Just(h), values)
+            })
+    })
+}
+
 /// A payload of `len` values for the decoders that check only its size: one hostile value
 /// everywhere and a few arbitrary bit patterns (generating each value separately is slow in debug).
 /// A window asked of a small map, and an answer whose geometry, plan and length may differ.
@@ -605,6 +647,39 @@ proptest! {
                 let e = e.to_string();
                 prop_assert!(e.starts_with("window: "), "{}", e);
             }
+        }
+    }
+
+    #[test]
+    fn tiled_snapshots_are_accepted_only_as_rectangles_on_the_map(
+        (rows, cols, header, payload) in tiled_snapshot_case()
+    ) {
+        let g = grid(rows, cols);
+        let (row, col, r, c) = (header.row, header.col, header.rect_rows, header.rect_cols);
+        let on_map = [row, col, r, c] == [0; 4]
+            || (r > 0
+                && c > 0
+                && row.checked_add(r).is_some_and(|e| e <= rows as u64)
+                && col.checked_add(c).is_some_and(|e| e <= cols as u64));
+        let k = r.saturating_mul(c) as usize;
+        let got = decode_tiled_snapshot(&header, &payload, &g);
+        let accept = header.contract == CONTRACT_VERSION
+            && on_map
+            && header.layout == snapshot_layout::TILED
+            && Some(payload.len()) == k.checked_mul(2)
+            && payload[k.min(payload.len())..].iter().all(|v| v.is_finite() && *v > 0.0);
+        prop_assert_eq!(got.is_ok(), accept, "{:?}", got);
+        match got {
+            Ok(t) => {
+                prop_assert_eq!(t.rect, [row, col, r, c].map(|v| v as usize));
+                prop_assert_eq!((t.mean.len(), t.variances.len()), (k, k));
+                prop_assert_eq!(t.whole, k == rows * cols);
+                prop_assert!(k == 0 || std::ptr::eq(t.mean.as_ptr(), payload.as_ptr()));
+            }
+            Err(e) if header.contract == CONTRACT_VERSION && !on_map => {
+                prop_assert!(e.to_string().contains("row, col, rows, cols"), "{}", e);
+            }
+            Err(_) => {}
         }
     }
 

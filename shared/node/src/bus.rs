@@ -6,8 +6,8 @@
 //! the streams that must not lose anything (captures, measurement batches, frame reports, plan
 //! requests, plans, acks, status) have safe overflow off, publishers that retry until delivered
 //! and 256 samples per reader (`pipeline.stream_buffer` for the large frame reports and plans). The snapshot service has safe overflow on,
-//! history 1 and a one-sample buffer: a slow planner always gets the newest map and can never
-//! hold fusion back. Every service admits its readers in the contract plus
+//! history 1 and a one-sample buffer (a tiled map's, whose snapshots are changes,
+//! `KEYFRAME_EVERY`): a slow planner always gets the newest map and can never hold fusion back. Every service admits its readers in the contract plus
 //! `pipeline.spare_ports`; every slice publisher is sized for the longest sample the config can
 //! produce.
 
@@ -193,6 +193,9 @@ impl Sizing {
     /// Samples a reader of `service` may have waiting.
     pub fn buffer(&self, service: Service) -> usize {
         match service {
+            // A tiled map's snapshots are changes: a reader that reads at least once every
+            // key frame's worth of versions misses none.
+            Service::Snapshot if self.tiled => terrain_msgs::KEYFRAME_EVERY as usize,
             Service::Snapshot => 1,
             Service::Frames | Service::Plan => self.stream_buffer,
             Service::Images => IMAGE_BUFFER,
@@ -496,7 +499,7 @@ impl Bus {
                 .publish_subscribe::<[f64]>()
                 .user_header::<SnapshotHeader>()
                 .enable_safe_overflow(true)
-                .subscriber_max_buffer_size(1)
+                .subscriber_max_buffer_size(self.sizing.buffer(Service::Snapshot))
                 .subscriber_max_borrowed_samples(SUBSCRIBER_BORROWED)
                 .history_size(1)
                 .max_subscribers(self.sizing.max_subscribers(Service::Snapshot))

@@ -373,8 +373,9 @@ mod tests {
         }
     }
 
-    /// On a tiled map the snapshot is mean and variances, and the window service is sized for
-    /// one window: the real publishers' segments are what the estimate says.
+    /// On a tiled map the snapshot is at most the whole mean and variances (a key frame) and
+    /// buffers `KEYFRAME_EVERY` of them per reader, and the window service is sized for one
+    /// window: the real publishers' segments are what the estimate says.
     #[test]
     fn tiled_services_match_the_estimate() {
         let mut cfg = Config::paper_sim();
@@ -384,11 +385,16 @@ mod tests {
         let n = cfg.cells();
         assert_eq!(sizing.max_len(Service::Snapshot), 2 * n);
         assert_eq!(sizing.max_len(Service::Window), 576 + 576 * 576);
+        assert_eq!(
+            sizing.buffer(Service::Snapshot),
+            terrain_msgs::KEYFRAME_EVERY as usize
+        );
         let domain = format!("fittiled{}", std::process::id());
         let bus = Bus::new(&domain, "fit", sizing).unwrap();
         let snap = bus.snapshots().unwrap();
         let windows = bus.windows().unwrap();
         let requests = bus.window_requests().unwrap();
+        assert_eq!(qos_of(snap.static_config()), sizing.qos(Service::Snapshot));
         assert_eq!(qos_of(windows.static_config()), sizing.qos(Service::Window));
         assert_eq!(
             qos_of(requests.static_config()),
