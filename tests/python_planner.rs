@@ -63,3 +63,32 @@ fn the_python_planner_flies_an_informative_mission() {
         "the Python planner's final Tr(P) {python} is not below coverage's {lawnmower}"
     );
 }
+
+/// The example planner plans on a dense covariance: on a tiled map it stops at its first
+/// snapshot, naming why, and the mission stops naming it.
+#[test]
+fn the_python_planner_refuses_a_tiled_map_by_name() {
+    python_common::require_python_packages();
+    let dir = scratch("pyplanner", "tiled");
+    let planner = root().join("python/examples/planner.py");
+    let config = common::tiled_quick(
+        &dir,
+        &format!(
+            "\n[pipeline]\non_crash = \"abort\"\n[pipeline.commands]\nplanner = [\"python3\", {:?}]\n",
+            planner.to_string_lossy()
+        ),
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_terrain-ipp"))
+        .args(["mission", "--clock", "lockstep", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(dir.join("m"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("planner.py: the map is tiled (mapping.representation)"),
+        "{err}"
+    );
+}

@@ -255,6 +255,9 @@ fn a_hectare_mission_flies_through_the_pipeline() {
     let frames = terrain_record::rundir::read_measurements(&out.join("measurements.csv")).unwrap();
     assert!(frames.len() >= 20, "{}", frames.len());
     check_rundir(&out);
+    // Fusion let its blocks go once every frame was in, before the recorder rebuilt its own.
+    let log = std::fs::read_to_string(out.join("logs/fusion.log")).unwrap();
+    assert!(log.contains("covariance blocks let go"), "{log}");
     // The viewer's map after the last frame is the recorder's: its Tr(P) is the last row's.
     let log = std::fs::read_to_string(out.join("logs/viewer.log")).unwrap();
     assert!(!log.contains("skipped"), "{log}");

@@ -266,6 +266,15 @@ impl Fusion {
         let (FieldMap::Tiled(m), Some((_, windows))) = (&self.map, &ports.windows) else {
             return Ok(());
         };
+        if !m.holds_covariance() {
+            // Asked as the mission ended: no plan is flown any more, so none is answered (a
+            // refusal would stop the planner).
+            tracing::info!(
+                "fusion: window request for plan {} dropped: the mission is over",
+                r.plan
+            );
+            return Ok(());
+        }
         let (origin, size) = (
             (r.row as usize, r.col as usize),
             (r.rows as usize, r.cols as usize),
@@ -864,6 +873,27 @@ fn open_map(
 }
 
 impl FusionProcess {
+    /// Once the mission is over and every frame handled, a tiled map's covariance blocks go: no
+    /// plan is flown any more (a window asked for later is dropped), and the recorder is about to
+    /// rebuild its own blocks, so the two maps are not held at once. The mean, and fusion's copy
+    /// of the variances, stay for snapshots.
+    fn release_when_done(&mut self, node: &Node) {
+        if let FieldMap::Tiled(m) = &mut self.f.map
+            && m.holds_covariance()
+            && node
+                .done()
+                .is_some_and(|d| self.f.seq.next_frame >= d.frames)
+        {
+            let bytes = m.stored_bytes();
+            m.release_covariance();
+            terrain_node::memory::release_freed();
+            tracing::info!(
+                "fusion: mission over, every frame handled: {} MB of covariance blocks let go",
+                bytes >> 20
+            );
+        }
+    }
+
     /// The mission is over: the last checkpoint and the counts.
     fn close(&mut self, node: &Node) -> anyhow::Result<()> {
         let f = &mut self.f;
@@ -915,7 +945,8 @@ impl Process for FusionProcess {
         Ok(())
     }
 
-    fn step(&mut self, _node: &mut Node) -> anyhow::Result<Flow> {
+    fn step(&mut self, node: &mut Node) -> anyhow::Result<Flow> {
+        self.release_when_done(node);
         let (f, ports) = (&mut self.f, &self.ports);
         while let Some(sample) = self.batches.receive()? {
             let header = *sample.user_header();
@@ -1009,6 +1040,9 @@ impl Process for FusionProcess {
             self.window_request = None;
             f.window(ports, &r)?;
         }
+        // The last frame may have been fused just now.
+        self.release_when_done(node);
+        let (f, ports) = (&mut self.f, &self.ports);
         if std::mem::take(&mut self.keyframe_due) {
             f.keyframe(ports)?;
         }

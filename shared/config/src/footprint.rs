@@ -184,6 +184,12 @@ pub fn total(parts: &[Part]) -> u128 {
 /// unbounded band) tiled by the band's downsampling factor, as `SensorModel::capture_blocks`
 /// tiles it. Without downsampling this is the cells seen; it never exceeds the map's cells.
 pub fn cells_per_frame(cfg: &Config) -> u128 {
+    measurements_below(cfg, None)
+}
+
+/// Measurements one capture yields at most when no capture is above `ceiling` (m): where the
+/// planners place every capture, the flight box's top. `None`: any altitude.
+pub fn measurements_below(cfg: &Config, ceiling: Option<f64>) -> u128 {
     let (rows, cols) = (cfg.grid.rows as u128, cfg.grid.cols as u128);
     let res = cfg.grid.resolution_m;
     // `SensorModel::footprint_edges`: ceil(2 h tan(fov / 2) / res), made odd; clipped to the map.
@@ -210,11 +216,19 @@ pub fn cells_per_frame(cfg: &Config) -> u128 {
         r.div_ceil(f) * c.div_ceil(f)
     };
     let envelopes = &cfg.sensor.envelopes;
+    let cap = |top: Option<f64>| match (top, ceiling) {
+        (Some(t), Some(c)) => Some(t.min(c)),
+        (t, c) => t.or(c),
+    };
     // Below the first envelope: full resolution up to its altitude (or at any altitude).
-    let mut most = blocks(envelopes.first().map(|e| e.above_altitude_m), 1);
+    let mut most = blocks(cap(envelopes.first().map(|e| e.above_altitude_m)), 1);
     for (i, e) in envelopes.iter().enumerate() {
+        // A band that starts at or above the ceiling holds no capture.
+        if ceiling.is_some_and(|c| e.above_altitude_m >= c) {
+            break;
+        }
         let top = envelopes.get(i + 1).map(|next| next.above_altitude_m);
-        most = most.max(blocks(top, e.downsample));
+        most = most.max(blocks(cap(top), e.downsample));
     }
     most.min(rows * cols)
 }
@@ -389,7 +403,12 @@ fn tiled_bytes(cfg: &Config, frames: u128, in_box: bool) -> TiledBytes {
 /// One fused frame in fusion's journal: the mean and variances after it of the cells it changed
 /// and its measurements (six f64 each).
 pub fn journal_frame_bytes(cfg: &Config) -> u128 {
-    (2 * changed_cells_per_frame(cfg) + 6 * cells_per_frame(cfg)) * F64 + 96
+    journal_record_bytes(cfg, cells_per_frame(cfg))
+}
+
+/// The same for a frame of at most `measurements` measurements.
+fn journal_record_bytes(cfg: &Config, measurements: u128) -> u128 {
+    (2 * changed_cells_per_frame(cfg) + 6 * measurements) * F64 + 96
 }
 
 /// Frames behind the newest a compacted log may still hold: the ones since the last
@@ -419,6 +438,13 @@ impl Footprint {
             _ => false,
         };
         let tiled_bytes = tiled_bytes(cfg, frames_n, in_box);
+        // Measurements per capture: in the box, at most those seen from its top.
+        let per_capture = if in_box {
+            measurements_below(cfg, Some(cfg.flight.altitude_max_m))
+        } else {
+            cells_per_frame(cfg)
+        };
+        let journal_frame = journal_record_bytes(cfg, per_capture);
         let tiled_memory = tiled_bytes.memory();
         let cov = n * n * F64;
         let planner_boxes = if 2 * cov * 2 <= PLANNER_BOXES_MAX_BYTES {
@@ -439,7 +465,7 @@ impl Footprint {
                 },
                 part(
                     "per-frame CSV rows",
-                    runs * frames_n * cells_per_frame(cfg) * MEASUREMENT_ROW_BYTES,
+                    runs * frames_n * per_capture * MEASUREMENT_ROW_BYTES,
                 ),
                 part("plots and summaries", runs * RUN_DIR_BASE_BYTES),
             ]
@@ -488,11 +514,11 @@ impl Footprint {
                 // Never compacted on a tiled map, and read whole by a restarted fusion.
                 f.memory.push(part(
                     "fusion: its journal read back after a restart",
-                    frames_n * journal_frame_bytes(cfg),
+                    frames_n * journal_frame,
                 ));
                 f.memory.push(part(
                     "recorder: the recorded measurements, read back to rebuild the map",
-                    frames_n * cells_per_frame(cfg) * (MEASUREMENT_ROW_BYTES + 6 * F64),
+                    frames_n * per_capture * (MEASUREMENT_ROW_BYTES + 6 * F64),
                 ));
                 f.memory
                     .push(part("process code and buffers", 5 * PROCESS_BASE_BYTES));
@@ -503,7 +529,7 @@ impl Footprint {
                     // A tiled map is restored from its journal alone: it is never compacted.
                     part(
                         "fusion journal and ingest outbox",
-                        frames_n * (journal_frame_bytes(cfg) + 6 * cells_per_frame(cfg) * F64),
+                        frames_n * (journal_frame + 6 * per_capture * F64),
                     ),
                     part(
                         "recorder and executor logs",
@@ -540,7 +566,7 @@ impl Footprint {
                         part(
                             "fusion journal and ingest outbox",
                             2 * frames_n.min(journal_window(cfg))
-                                * (journal_frame_bytes(cfg) + 6 * cells_per_frame(cfg) * F64),
+                                * (journal_frame + 6 * per_capture * F64),
                         ),
                         // The run's record: small per frame, plus two maps for the figure.
                         part(
@@ -926,6 +952,32 @@ mod tests {
         }
         let per_frame = journal_frame_bytes(&c);
         assert!(per_frame < 2 * 108 * 108 * 8 + 6 * cells_per_frame(&c) * 8 + 100);
+    }
+
+    #[test]
+    fn captures_below_the_flight_box_top_measure_what_they_see_from_it() {
+        let mut c = Config::paper_sim();
+        c.grid.rows = 1333;
+        c.grid.cols = 1333;
+        // At any altitude the top band's 2 x 2 blocks can cover the whole map.
+        assert_eq!(cells_per_frame(&c), 667 * 667);
+        // From 26 m: 41 x 41 cells in 2 x 2 blocks; from 5 m, 9 x 9 single cells.
+        assert_eq!(measurements_below(&c, Some(26.0)), 21 * 21);
+        assert_eq!(measurements_below(&c, Some(5.0)), 81);
+        // The simulated mission's estimate counts that many rows per frame, an autopilot's not.
+        c.mapping.representation = crate::Representation::Tiled;
+        let rows = |c: &Config| {
+            Footprint::estimate(c, Workload::Mission, &[])
+                .memory
+                .iter()
+                .find(|p| p.what.contains("recorded measurements"))
+                .map(|p| p.bytes)
+                .unwrap()
+        };
+        let sim = rows(&c);
+        c.executor.kind = crate::ExecutorKind::Mavlink;
+        let mavlink = rows(&c);
+        assert!(mavlink > 1000 * sim, "{mavlink} against {sim}");
     }
 
     #[test]

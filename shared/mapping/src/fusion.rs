@@ -34,6 +34,8 @@ pub enum FusionError {
     BadVariance { index: usize, variance: f64 },
     #[error("innovation covariance is not positive definite (pivot {index}); the map is unchanged")]
     NotPositiveDefinite { index: usize },
+    #[error("the map's covariance was let go when the mission ended: nothing more is fused")]
+    Released,
 }
 
 /// Scratch buffers reused across updates so a steady stream of frames does not allocate.

@@ -409,6 +409,7 @@ impl TiledMap {
 
     /// Covariance between cells (r1, c1) and (r2, c2); 0 beyond the band.
     pub fn covariance(&self, (r1, c1): (usize, usize), (r2, c2): (usize, usize)) -> f64 {
+        self.assert_held();
         let (t1, l1) = self.locate(r1, c1);
         let (t2, l2) = self.locate(r2, c2);
         let cpt = self.layout.cells_per_tile();
@@ -432,6 +433,7 @@ impl TiledMap {
         (r0, c0): (usize, usize),
         (rows, cols): (usize, usize),
     ) -> (Vec<f64>, Vec<f64>) {
+        self.assert_held();
         assert!(
             r0 + rows <= self.grid.rows && c0 + cols <= self.grid.cols,
             "window off the map"
@@ -463,6 +465,7 @@ impl TiledMap {
 
     /// Variances of the cells of `rect`, row by row.
     pub fn variances_in(&self, rect: CellRect) -> Vec<f64> {
+        self.assert_held();
         let cpt = self.layout.cells_per_tile();
         let mut out = Vec::with_capacity(rect.cells());
         for r in rect.row..rect.row + rect.rows {
@@ -491,6 +494,7 @@ impl TiledMap {
 
     /// Which exported block each kept tile pair is: see [`BlockIndex`].
     pub fn export_index(&self) -> BlockIndex {
+        self.assert_held();
         let l = &self.layout;
         let mut next = self.prior.blocks().len();
         let mut pairs = Vec::new();
@@ -519,12 +523,36 @@ impl TiledMap {
 
     /// The exported blocks in [`BlockIndex`] order, without copying them.
     pub fn export_blocks(&self) -> impl Iterator<Item = &[f64]> {
+        self.assert_held();
         let prior = self.prior.blocks().iter().map(|b| &b[..]);
         prior.chain(self.blocks.iter().flatten().map(|b| &b[..]))
     }
 
+    /// Lets the covariance go and keeps the mean: what a map needs no more once its mission is
+    /// over. After it, fusing and predicting return [`FusionError::Released`]; reading the
+    /// covariance or the variances is a programming error, and panics saying so.
+    pub fn release_covariance(&mut self) {
+        self.blocks = Vec::new();
+        self.scratch = Scratch::default();
+    }
+
+    /// The covariance is still held (see [`Self::release_covariance`]).
+    pub fn holds_covariance(&self) -> bool {
+        !self.blocks.is_empty()
+    }
+
+    fn assert_held(&self) {
+        assert!(
+            self.holds_covariance(),
+            "the tiled map's covariance was released"
+        );
+    }
+
     /// Fuses one frame (a batch of measurements). On error the map is unchanged.
     pub fn fuse(&mut self, batch: &[Measurement]) -> Result<(), FusionError> {
+        if !self.holds_covariance() {
+            return Err(FusionError::Released);
+        }
         validate(&self.grid, batch)?;
         let values: Vec<f64> = batch.iter().map(|m| m.value).collect();
         self.last_changed = self.update(batch, Some(&values))?;
@@ -535,6 +563,9 @@ impl TiledMap {
 
     /// Covariance-only update: what the map's covariance becomes after observing these blocks.
     pub fn predict_covariance<O: Observation>(&mut self, obs: &[O]) -> Result<(), FusionError> {
+        if !self.holds_covariance() {
+            return Err(FusionError::Released);
+        }
         for (index, o) in obs.iter().enumerate() {
             validate_observation(&self.grid, index, o)?;
         }
@@ -1100,6 +1131,33 @@ mod tests {
         );
         t.fuse(&[]).unwrap();
         assert_eq!(t.last_changed.cells(), 0);
+    }
+
+    #[test]
+    fn a_released_map_keeps_its_mean_and_refuses_to_fuse() {
+        let grid = Grid::new(30, 30, 0.75, 0.0, 0.0);
+        let mut t = tiled(grid, 1);
+        let batches = captures(&grid, 3, 8);
+        t.fuse(&batches[0]).unwrap();
+        let mean = t.mean.clone();
+        assert!(t.holds_covariance());
+        t.release_covariance();
+        assert!(!t.holds_covariance());
+        assert_eq!(t.stored_bytes(), 0);
+        assert_eq!(t.fuse(&batches[1]), Err(FusionError::Released));
+        assert_eq!(
+            t.predict_covariance(&batches[1]),
+            Err(FusionError::Released)
+        );
+        assert_eq!((t.mean, t.frames_fused), (mean, 1));
+    }
+
+    #[test]
+    #[should_panic(expected = "the tiled map's covariance was released")]
+    fn reading_a_released_covariance_says_so() {
+        let mut t = tiled(Grid::new(12, 12, 0.75, 0.0, 0.0), 1);
+        t.release_covariance();
+        let _ = t.variances();
     }
 
     #[test]
