@@ -564,10 +564,39 @@ pub fn subscribers<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
     factory.dynamic_config().number_of_subscribers()
 }
 
+/// How long a shared-memory file may stay empty while its creator sets it up.
+const UNFINISHED_AFTER: Duration = Duration::from_secs(5);
+
+/// Removes the domain's shared-memory files that are still empty `UNFINISHED_AFTER` after they
+/// were made: their creator was killed between creating and sizing them. iceoryx2 0.10 would
+/// wait forever to open one (an empty mapping is retried without a timeout), and removing a
+/// dead node's resources opens them. Returns how many it removed.
+pub fn remove_unfinished_creations(domain: &str) -> usize {
+    let prefix = format!("{domain}_");
+    files_below(vec![std::path::PathBuf::from("/dev/shm")], |name| {
+        name.starts_with(&prefix)
+    })
+    .into_iter()
+    .filter(|f| {
+        std::fs::metadata(f).is_ok_and(|m| {
+            m.len() == 0
+                && m.modified()
+                    .is_ok_and(|t| t.elapsed().is_ok_and(|age| age >= UNFINISHED_AFTER))
+        }) && std::fs::remove_file(f).is_ok()
+    })
+    .count()
+}
+
 /// Removes what dead nodes of a domain left behind (after a process was killed); returns how
 /// many nodes were cleaned.
 pub fn cleanup_domain(domain: &str) -> Result<usize, BusError> {
     let config = domain_config(domain)?;
+    let unfinished = remove_unfinished_creations(domain);
+    if unfinished > 0 {
+        tracing::warn!(
+            "domain {domain}: removed {unfinished} shared-memory files a killed process never finished creating"
+        );
+    }
     let mut cleaned = 0;
     Node::<Svc>::list(&config, |state| {
         if let NodeState::Dead(dead) = state
@@ -702,6 +731,32 @@ pub fn close_domain(domain: &str) -> Vec<std::path::PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn files_a_killed_creator_left_empty_are_removed_and_nothing_else() {
+        let domain = format!("tippunfinished{}", std::process::id());
+        let shm = std::path::Path::new("/dev/shm");
+        let (old, fresh, sized) = (
+            shm.join(format!("{domain}_a.dynamic")),
+            shm.join(format!("{domain}_b.dynamic")),
+            shm.join(format!("{domain}_c.dynamic")),
+        );
+        let long_ago = std::time::SystemTime::now() - Duration::from_secs(60);
+        for (f, len, when) in [
+            (&old, 0, long_ago),
+            (&fresh, 0, std::time::SystemTime::now()),
+            (&sized, 8, long_ago),
+        ] {
+            let file = std::fs::File::create(f).unwrap();
+            file.set_len(len).unwrap();
+            file.set_modified(when).unwrap();
+        }
+        assert_eq!(remove_unfinished_creations(&domain), 1);
+        assert!(!old.exists() && fresh.exists() && sized.exists());
+        for f in [fresh, sized] {
+            std::fs::remove_file(f).unwrap();
+        }
+    }
     use std::cell::Cell;
 
     // Long enough that a retried permanent error would be called again; the transient case
