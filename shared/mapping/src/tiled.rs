@@ -235,12 +235,18 @@ pub struct TiledMap {
     prior: Arc<Prior>,
     threads: usize,
     /// Downdates of a tile pair bounded below this are skipped: [`SKIP_BELOW`] x the signal
-    /// variance.
+    /// variance, scaled down where the two tiles' smallest variances (their geometric mean)
+    /// have fallen below `skip_reference`.
     skip_below: f64,
+    /// The prior's smallest variance; 0 while the prior itself is built (no scaling).
+    skip_reference: f64,
     scratch: Scratch,
 }
 
-/// Relative to the signal variance, the largest covariance change a skipped downdate could make.
+/// Relative to the signal variance, the largest covariance change a skipped downdate could make
+/// between tiles still at the prior's variance. Where captures have lowered the variances, the
+/// threshold falls with them, so repeated captures keep lowering a place's variance far longer
+/// (a capture's change falls like the variance squared, so a floor remains, much lower).
 pub const SKIP_BELOW: f64 = 1e-6;
 
 /// How the band and tiles are chosen.
@@ -298,6 +304,7 @@ impl TiledMap {
             Arc::new(Prior::Stationary(kernel_blocks)),
             threads,
             SKIP_BELOW * kernel.signal_variance,
+            0.0,
         );
         // One pseudo-observation per cell, a tile at a time; their value is the prior mean, so
         // only the covariance moves.
@@ -327,7 +334,7 @@ impl TiledMap {
                 _ => unreachable!("pseudo-observations lie on the map"),
             })?;
         }
-        let rep_blocks = rep
+        let rep_blocks: Vec<Box<[f64]>> = rep
             .blocks
             .into_iter()
             .enumerate()
@@ -343,6 +350,14 @@ impl TiledMap {
                 })
             })
             .collect();
+        // The prior's smallest variance, on the diagonals of the tiles' own blocks.
+        let half = layout.half.len();
+        let cpt = layout.cells_per_tile();
+        let skip_reference = rep_blocks
+            .iter()
+            .step_by(half)
+            .flat_map(|b| (0..cpt).map(move |l| b[l * cpt + l]))
+            .fold(f64::INFINITY, f64::min);
         let prior = Prior::Representative {
             blocks: rep_blocks,
             half: layout.half.len(),
@@ -356,6 +371,7 @@ impl TiledMap {
             Arc::new(prior),
             threads,
             SKIP_BELOW * kernel.signal_variance,
+            skip_reference,
         ))
     }
 
@@ -366,6 +382,7 @@ impl TiledMap {
         prior: Arc<Prior>,
         threads: usize,
         skip_below: f64,
+        skip_reference: f64,
     ) -> Self {
         Self {
             mean: vec![prior_mean; grid.cells()],
@@ -378,6 +395,7 @@ impl TiledMap {
             prior,
             threads,
             skip_below,
+            skip_reference,
             scratch: Scratch::default(),
         }
     }
@@ -728,8 +746,10 @@ impl TiledMap {
         // have a zero row of G and do not move.
         let half = layout.half.len();
         // |G_a G_b^T| <= |G_a| |G_b| entry by entry (Cauchy-Schwarz on rows): a pair whose
-        // bound is below `skip_below` would move by less than that, and is left alone. Near the
-        // band's edge most pairs are such; the variances stay within 1e-5 of the dense filter's.
+        // bound is below `skip_below` (scaled down by the two tiles' smallest variances where
+        // they are below the prior's) would move by less than that, and is left alone. Near the
+        // band's edge most pairs are such; the variances stay within 1e-5 of the dense filter's
+        // (and within 1e-3 relatively after 400 captures of one spot, as tested).
         let norms: Vec<f64> = (0..sc.window.len())
             .map(|k| {
                 sc.pht[k * cpt * m..(k + 1) * cpt * m]
@@ -738,12 +758,26 @@ impl TiledMap {
                     .fold(0.0, f64::max)
             })
             .collect();
+        let floors: Vec<f64> = sc
+            .window
+            .iter()
+            .map(|&t| {
+                let own = self.block(t, 0);
+                (0..cpt)
+                    .map(|l| own[l * cpt + l])
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
         let mut todo = Vec::new();
         for &t in &sc.window {
             for (h, &off) in layout.half.iter().enumerate() {
                 if let Some(u) = layout.neighbour(t, off)
                     && sc.slot[u] != u32::MAX
-                    && norms[sc.slot[t] as usize] * norms[sc.slot[u] as usize] >= self.skip_below
+                    && {
+                        let (a, b) = (sc.slot[t] as usize, sc.slot[u] as usize);
+                        let scale = (floors[a] * floors[b]).sqrt() / self.skip_reference;
+                        norms[a] * norms[b] >= self.skip_below * scale.min(1.0)
+                    }
                 {
                     todo.push((t * half + h, t, u));
                 }
@@ -797,6 +831,7 @@ impl Clone for TiledMap {
             prior: Arc::clone(&self.prior),
             threads: self.threads,
             skip_below: self.skip_below,
+            skip_reference: self.skip_reference,
             scratch: Scratch::default(),
         }
     }
@@ -979,6 +1014,7 @@ mod tests {
             )),
             0,
             SKIP_BELOW * SF2,
+            0.0,
         );
         for t in 0..layout.tiles() {
             let (r0, c0) = ((t / layout.tcols) * 6, (t % layout.tcols) * 6);
@@ -1085,8 +1121,14 @@ mod tests {
             "{:?}",
             t.last_changed
         );
+        // The same place again: at most a few more blocks, at the band's edge, where the lower
+        // variances make smaller downdates count.
         t.fuse(&batch).unwrap();
-        assert_eq!(t.stored_bytes(), stored);
+        assert!(
+            t.stored_bytes() <= stored + stored / 100,
+            "{stored} -> {}",
+            t.stored_bytes()
+        );
         let v = t.variances();
         let centre = grid.cell_at(500.0, 500.0).unwrap();
         assert!(v[grid.index(centre.0, centre.1)] < 0.02);
@@ -1158,6 +1200,37 @@ mod tests {
         let mut t = tiled(Grid::new(12, 12, 0.75, 0.0, 0.0), 1);
         t.release_covariance();
         let _ = t.variances();
+    }
+
+    #[test]
+    fn repeated_captures_keep_lowering_the_variance_as_the_dense_filter_does() {
+        // A camera that keeps seeing one place: the variance there falls far below where a
+        // threshold fixed to the prior's scale stopped the downdates (about 1.7e-4 here).
+        let grid = Grid::new(40, 40, 0.75, 0.0, 0.0);
+        let (mut t, mut d) = (tiled(grid, 1), dense(grid));
+        let s = sensor();
+        for k in 0..400 {
+            let batch: Vec<Measurement> = s
+                .capture_blocks(&grid, 15.0 + (k % 3) as f64, 15.0, 4.0)
+                .into_iter()
+                .map(|block| Measurement {
+                    block,
+                    value: 0.7,
+                    variance: s.variance(4.0),
+                })
+                .collect();
+            t.fuse(&batch).unwrap();
+            d.fuse(&batch).unwrap();
+        }
+        let (tv, dv) = (t.variances(), d.variances());
+        let centre = grid.index(20, 20);
+        assert!(dv[centre] < 1e-4, "{}", dv[centre]);
+        let worst = tv
+            .iter()
+            .zip(&dv)
+            .map(|(a, b)| (a - b).abs() / b)
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-3, "variances differ by up to {worst} relatively");
     }
 
     #[test]
