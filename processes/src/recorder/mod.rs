@@ -393,8 +393,6 @@ struct Recorder<'a> {
     config: &'a Config,
     grid: Grid,
     shape: MapShape,
-    /// Snapshots are mean and variances (`mapping.representation = "tiled"`).
-    tiled: bool,
     truth: GroundTruth,
     threshold: f64,
     /// Taken when the run directory is written.
@@ -422,10 +420,9 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
     let bus = &node.bus;
     // Keyed by the mission, so a restarted recorder finds the rows it streamed.
     let run_dir = RunDir::create_keyed(&args.out, &args.common.domain, node.state.is_some())?;
-    let tiled = config.mapping.representation == Representation::Tiled;
     // A tiled map's reports carry the cells their frame changed: they are applied to the prior,
     // built as fusion builds it.
-    let map = if tiled {
+    let map = if config.mapping.representation == Representation::Tiled {
         let prior = terrain_mapping::field_map(config, terrain_mapping::Par::Seq)?;
         Some(MapCopy::new(
             prior.mean().to_vec(),
@@ -440,7 +437,6 @@ pub fn run(args: &RecorderArgs, config: &Config) -> anyhow::Result<Outcome> {
         config,
         grid,
         shape: shape(&grid),
-        tiled,
         truth: GroundTruth::from_config(config, args.common.seed)?,
         threshold: config.metrics.interesting_threshold,
         run_dir: Some(run_dir),
@@ -566,7 +562,7 @@ impl Recorder<'_> {
             let metrics = |mean: &[f64], variances: &[f64]| {
                 metrics::compute(mean, variances, &self.truth.values, self.threshold)
             };
-            let decoded = if self.tiled {
+            let decoded = if self.map.is_some() {
                 // The prior is a key frame (the whole map).
                 decode_tiled_snapshot(&h, s.payload(), &self.shape)
                     .map(|t| (prior && t.whole).then(|| metrics(t.mean, t.variances)))
@@ -887,11 +883,11 @@ fn finish(
     let final_header = *snapshot.user_header();
     let rejected = final_header.rejected_batches;
     let ranges: Vec<Rows> = r.frames.values().map(|f| f.rows).collect();
-    let map = if config.mapping.representation == Representation::Tiled {
+    // A tiled map's recorder keeps a copy of it.
+    let map = if let Some(copy) = copy {
         // Read in place: the file is put in frame order only once the map is known good, so
         // a recorder restarted after a refusal finds its rows where its journal says.
         let rows = csv.rows_in_order(&ranges)?;
-        let copy = copy.expect("a tiled map's recorder keeps a copy");
         rebuild_tiled(config, csv.path(), &rows, copy)?
     } else {
         let (mean, cov) =
